@@ -1,0 +1,1 @@
+//! `metafly bench`: throughput and latency measurements that print their figures.

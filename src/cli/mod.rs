@@ -1,0 +1,38 @@
+//! Command-line front end: clap arguments turned once into validated
+//! configuration, then handed to the library. Errors are `anyhow` here only.
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+mod sim;
+
+/// metafly: fly and adapt a Reptile+GAIL meta-policy for a planar drone over MAVLink.
+#[derive(Parser, Debug)]
+#[command(name = "metafly", version, about, long_about = None)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// The bundled simulator core: run headless episodes, verify against reference files.
+    #[command(subcommand)]
+    Sim(sim::SimCommand),
+}
+
+/// Parses the command line and runs it; prints the error chain on failure.
+pub fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Sim(c) => sim::run(c),
+    };
+    match result {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::from(2)
+        }
+    }
+}

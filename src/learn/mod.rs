@@ -1,0 +1,1 @@
+//! Learners: rollout buffers, PPO, GAIL, Reptile and demonstrations.

@@ -1,0 +1,43 @@
+//! metafly: fly and adapt a Reptile+GAIL meta-policy for a planar drone over MAVLink.
+//!
+//! # Layout
+//!
+//! Everything is pure, deterministic code that takes time as an argument,
+//! except two thin edges: the tokio/MAVLink I/O loop ([`io`]) and the CLI
+//! (`src/cli`, binary only; `anyhow` lives there).
+//!
+//! | module | holds |
+//! | --- | --- |
+//! | [`sim`] | exact drone2d dynamics (3 bodies, 6 pivot joints, sequential impulses), the env logic (draws, throw, fall, observation, reward, termination), task parameters and scenarios, batched stepping, the reference-file verifier |
+//! | [`frames`] | env units (px, y up) ↔ SI/NED (m, z down), motor order, action `a` ↔ normalised thrust `u` |
+//! | [`nn`] | MLPs with exact hand-written gradients, Gaussian policy head, Adam |
+//! | [`policy`] | the [`policy::Policy`] trait, the versioned policy file with its frozen normaliser |
+//! | [`learn`] | rollouts, PPO, GAIL, Reptile, demonstrations |
+//! | [`mav`] | MAVLink message mapping (the only code naming generated MAVLink types), tlog, link statistics |
+//! | [`companion`] | the sans-IO companion state machine (`handle_message(now, ..)`, `handle_timeout(now)`, `poll_transmit()`) |
+//! | [`vehicle`] | the SITL vehicle state machine: modes, arming, AUTO controller, lockstep, episodes |
+//! | [`io`] | tokio drivers: UDP/TCP/serial links, timers, shutdown |
+//! | [`bench`] | `metafly bench` measurements |
+//!
+//! Data flow in flight:
+//!
+//! ```text
+//! MAVLink bytes ─► io (udp/tcp/serial, tlog tap) ─► mav (messages ↔ planar telemetry / thrust)
+//!   ─► companion: estimate ─► sim::obs::observe ─► normaliser ─► policy ─► frames (a → u) ─► setpoint
+//!   ─► mav ─► io ─► MAVLink bytes
+//! ```
+//!
+//! The SITL vehicle is the same [`sim`] dynamics behind a [`vehicle`] state
+//! machine; training runs [`sim`] + [`nn`] + [`learn`] in-process with no
+//! MAVLink at all.
+
+pub mod bench;
+pub mod companion;
+pub mod frames;
+pub mod io;
+pub mod learn;
+pub mod mav;
+pub mod nn;
+pub mod policy;
+pub mod sim;
+pub mod vehicle;

@@ -1,0 +1,1 @@
+//! MAVLink message mapping between generated MAVLink types and planar telemetry / thrust.

@@ -1,0 +1,1 @@
+//! Small dense neural networks with hand-written, finite-difference-checked gradients.

@@ -1,0 +1,1 @@
+//! Reader and verifier for the recorded drone2d reference files.

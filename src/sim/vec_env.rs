@@ -1,0 +1,1 @@
+//! Many environments stepped together over threads, with auto-reset.

@@ -1,0 +1,1 @@
+//! The SITL vehicle state machine: modes, arming, AUTO controller, lockstep and episodes.
