@@ -1,1 +1,0 @@
-//! `metafly bench`: throughput and latency measurements that print their figures.

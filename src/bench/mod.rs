@@ -1,0 +1,2 @@
+//! `metafly bench`: throughput and latency measurements that print their
+//! figures. Timings live here and in criterion benches, never in tests.
