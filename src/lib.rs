@@ -10,10 +10,11 @@
 //! | --- | --- |
 //! | [`sim`] | exact drone2d dynamics (3 bodies, 6 pivot joints, sequential impulses), the env logic (draws, throw, fall, observation, reward, termination), task parameters and scenarios, batched stepping, the reference-file verifier |
 //! | [`frames`] | env units (px, y up) ↔ SI/NED (m, z down), motor order, action `a` ↔ normalised thrust `u` |
+//! | [`control`] | model-based controllers on the true dynamics: the SITL's AUTO mode, a second expert |
 //! | [`nn`] | MLPs with exact hand-written gradients, Gaussian policy head, Adam |
 //! | [`policy`] | the [`policy::Policy`] trait, the versioned policy file with its frozen normaliser |
 //! | [`learn`] | rollouts, PPO, GAIL, Reptile, demonstrations |
-//! | [`mav`] | MAVLink message mapping (the only code naming generated MAVLink types), tlog, link statistics |
+//! | [`mav`] | the planar protocol types, MAVLink message mapping (the only code naming generated MAVLink types), tlog, link statistics |
 //! | [`companion`] | the sans-IO companion state machine (`handle_message(now, ..)`, `handle_timeout(now)`, `poll_transmit()`) |
 //! | [`vehicle`] | the SITL vehicle state machine: modes, arming, AUTO controller, lockstep, episodes |
 //! | [`io`] | tokio drivers: UDP/TCP/serial links, timers, shutdown |
@@ -33,6 +34,7 @@
 
 pub mod bench;
 pub mod companion;
+pub mod control;
 pub mod frames;
 pub mod io;
 pub mod learn;
