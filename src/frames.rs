@@ -111,9 +111,19 @@ mod tests {
     #[test]
     fn axes_point_the_documented_way() {
         // 2 m north, 3 m up, climbing 1 m/s, pitched nose-up.
-        let s = NedState { x: 2.0, z: -3.0, pitch: 0.1, vx: 0.0, vz: -1.0, pitch_rate: 0.2 };
+        let s = NedState {
+            x: 2.0,
+            z: -3.0,
+            pitch: 0.1,
+            vx: 0.0,
+            vz: -1.0,
+            pitch_rate: 0.2,
+        };
         let e = s.to_env();
-        assert_eq!((e.x, e.y, e.vy, e.theta, e.w), (200.0, 300.0, 100.0, 0.1, 0.2));
+        assert_eq!(
+            (e.x, e.y, e.vy, e.theta, e.w),
+            (200.0, 300.0, 100.0, 0.1, 0.2)
+        );
         assert_eq!(target_to_env(4.0, -5.0), [400.0, 500.0]);
         assert_eq!(target_from_env([400.0, 500.0]), (4.0, -5.0));
     }

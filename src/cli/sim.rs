@@ -3,20 +3,16 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use clap::Subcommand;
+
+use metafly::sim::reference;
 
 #[derive(Subcommand, Debug)]
 pub enum SimCommand {
-    /// Run one headless episode with a hover-and-steer controller and print a summary.
-    Run {
-        /// Episode seed (Python `random.seed(k)` draws).
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-    },
-    /// Replay a reference file and compare every recorded value.
+    /// Replay a reference file and compare every recorded value; exit 0 only when all episodes are within bounds.
     Verify {
-        /// A `trajectories.jsonl` or `expert_demos.jsonl` file (optionally .gz).
+        /// A `trajectories.jsonl` or `expert_demos.jsonl` file (plain or gzipped).
         #[arg(long)]
         reference: PathBuf,
     },
@@ -24,13 +20,17 @@ pub enum SimCommand {
 
 pub fn run(cmd: SimCommand) -> Result<ExitCode> {
     match cmd {
-        SimCommand::Run { seed } => {
-            let _ = seed;
-            Ok(ExitCode::SUCCESS)
-        }
-        SimCommand::Verify { reference } => {
-            let _ = reference;
-            Ok(ExitCode::SUCCESS)
-        }
+        SimCommand::Verify { reference } => verify(&reference),
     }
+}
+
+fn verify(path: &std::path::Path) -> Result<ExitCode> {
+    let episodes = reference::read_file(path).context("reading the reference file")?;
+    let report = reference::verify(&episodes);
+    println!("{}", report.render());
+    Ok(if report.passed() == episodes.len() {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::FAILURE
+    })
 }

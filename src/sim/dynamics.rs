@@ -102,7 +102,7 @@ impl Body {
     }
 
     #[inline(always)]
-    fn to_world(&self, x: f64, y: f64) -> (f64, f64) {
+    fn world_point(&self, x: f64, y: f64) -> (f64, f64) {
         let (rx, ry) = self.rot(x, y);
         (rx + self.p[0], ry + self.p[1])
     }
@@ -110,7 +110,7 @@ impl Body {
     /// Adds a world-frame force at a world point (`cpBodyApplyForceAtWorldPoint`).
     pub fn apply_force_at_world_point(&mut self, f: [f64; 2], point: [f64; 2]) {
         self.f = [self.f[0] + f[0], self.f[1] + f[1]];
-        let (ox, oy) = self.to_world(0.0, 0.0);
+        let (ox, oy) = self.world_point(0.0, 0.0);
         let r = [point[0] - ox, point[1] - oy];
         self.t += r[0] * f[1] - r[1] * f[0];
     }
@@ -118,7 +118,7 @@ impl Body {
     /// Adds a body-frame force at a body-frame point (`cpBodyApplyForceAtLocalPoint`).
     pub fn apply_force_at_local_point(&mut self, f: [f64; 2], point: [f64; 2]) {
         let (fx, fy) = self.rot(f[0], f[1]);
-        let (px, py) = self.to_world(point[0], point[1]);
+        let (px, py) = self.world_point(point[0], point[1]);
         self.apply_force_at_world_point([fx, fy], [px, py]);
     }
 
@@ -256,16 +256,15 @@ impl Drone {
         } else {
             dt / self.prev_dt
         };
-        for ji in 0..self.joints.len() {
+        for (ji, &(ia, _, _)) in JOINTS.iter().enumerate() {
             let joint = self.joints[ji];
             let j = [joint.j_acc[0] * coef, joint.j_acc[1] * coef];
-            self.apply_pair(JOINTS[ji].0, joint.r1, joint.r2, j);
+            self.apply_pair(ia, joint.r1, joint.r2, j);
         }
 
         // 5. Sequential impulses.
         for _ in 0..ITERATIONS {
-            for ji in 0..self.joints.len() {
-                let ia = JOINTS[ji].0;
+            for (ji, &(ia, _, _)) in JOINTS.iter().enumerate() {
                 let joint = self.joints[ji];
                 let a = &self.bodies[ia];
                 let b = &self.bodies[FRAME];

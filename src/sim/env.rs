@@ -16,6 +16,9 @@ use super::params::{MdpParams, TaskParams};
 use super::rng::{DrawSource, EpisodeDraws, Mt19937};
 use super::{Action, Obs};
 
+/// Salt that keeps the sensing-noise stream apart from other per-seed streams.
+const NOISE_STREAM: u64 = 0x6e6f_6973_6500_0000;
+
 /// Draws one episode's values in the reference order from `src`: start
 /// position and angle, target, then (only with the throw on) its angle,
 /// force and rotation. Without a throw the last three are 0.
@@ -146,7 +149,8 @@ impl Env {
         self.params = params;
         let d = &params.dynamics;
         self.drone = Drone::new(d.mass_scale, d.inertia_scale);
-        self.drone.place(draws.drone_x0, draws.drone_y0, draws.angle0);
+        self.drone
+            .place(draws.drone_x0, draws.drone_y0, draws.angle0);
         self.draws = draws;
         self.target = [draws.target_x, draws.target_y];
         self.phase = if params.mdp.initial_throw {
@@ -167,7 +171,7 @@ impl Env {
         self.noise = if std > 0.0 {
             Normal::new(0.0, std)
                 .ok()
-                .map(|n| (ChaCha8Rng::seed_from_u64(noise_seed ^ 0x6e6f_6973_65), n))
+                .map(|n| (ChaCha8Rng::seed_from_u64(noise_seed ^ NOISE_STREAM), n))
         } else {
             None
         };
@@ -267,7 +271,11 @@ impl Env {
                 self.phase = if n > 0 { Phase::Fall(n) } else { Phase::Active };
             }
             Phase::Fall(n) => {
-                self.phase = if n > 1 { Phase::Fall(n - 1) } else { Phase::Active };
+                self.phase = if n > 1 {
+                    Phase::Fall(n - 1)
+                } else {
+                    Phase::Active
+                };
             }
             Phase::Active => {
                 let d = &self.params.dynamics;
@@ -326,7 +334,11 @@ impl Env {
 
     /// Like [`Env::step`], calling `on_substep` with the world after each
     /// physics sub-step (the reference files record the first step's 12).
-    pub fn step_observed(&mut self, action: Action, mut on_substep: impl FnMut(&Drone)) -> StepResult {
+    pub fn step_observed(
+        &mut self,
+        action: Action,
+        mut on_substep: impl FnMut(&Drone),
+    ) -> StepResult {
         while self.phase != Phase::Active {
             self.substep(action);
             on_substep(&self.drone);

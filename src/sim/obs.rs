@@ -108,7 +108,6 @@ pub fn failure(o: &Obs) -> Option<Failure> {
     }
 }
 
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -140,16 +139,35 @@ mod tests {
         assert_eq!(failure(&observe(&floor, t, b)), Some(Failure::Ground));
         let wall = FrameState { x: 800.0, ..base };
         assert_eq!(failure(&observe(&wall, t, b)), Some(Failure::OutOfBox));
-        let nan = FrameState { vx: f64::NAN, ..base };
+        let nan = FrameState {
+            vx: f64::NAN,
+            ..base
+        };
         assert_eq!(failure(&observe(&nan, t, b)), Some(Failure::NonFinite));
     }
 
     #[test]
     fn target_term_signs() {
         let b = [800.0, 800.0];
-        let left = observe(&FrameState { x: 100.0, y: 400.0, ..Default::default() }, [400.0, 400.0], b);
+        let left = observe(
+            &FrameState {
+                x: 100.0,
+                y: 400.0,
+                ..Default::default()
+            },
+            [400.0, 400.0],
+            b,
+        );
         assert!(left[4] < 0.0);
-        let right = observe(&FrameState { x: 700.0, y: 400.0, ..Default::default() }, [400.0, 400.0], b);
+        let right = observe(
+            &FrameState {
+                x: 700.0,
+                y: 400.0,
+                ..Default::default()
+            },
+            [400.0, 400.0],
+            b,
+        );
         assert!(right[4] > 0.0 && right[4] <= 1.0);
     }
 }
