@@ -20,6 +20,11 @@ pub const FORCE_PER_N: f64 = 100.0;
 /// Thrust of one motor at u = 1 [N].
 pub const MAX_THRUST_N: f64 = 10.0;
 
+/// The action mapping every policy and demo file declares; loading a file
+/// with another mapping is refused.
+pub const ACTION_MAPPING: &str =
+    "a in [-1,1]^2 -> u = a/2 + 0.5; [rear (motor 1, env left), front (motor 2, env right)]";
+
 /// Planar vehicle state in SI units, local NED (y = vy = 0).
 #[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct NedState {

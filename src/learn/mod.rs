@@ -1,1 +1,6 @@
 //! Learners: rollout buffers, PPO, GAIL, Reptile and demonstrations.
+//!
+//! * [`demos`]: the demonstration file format, its reader (also for the
+//!   reference `expert_demos.jsonl`) and a streaming, atomic writer.
+
+pub mod demos;

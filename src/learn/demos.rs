@@ -1,0 +1,494 @@
+//! Expert demonstrations: state–action pairs for imitation learning.
+//!
+//! # Format `metafly-demos/1`
+//!
+//! JSON Lines. The first line is a header:
+//!
+//! ```json
+//! {"format":"metafly-demos/1","obs_layout":"drone2d-obs/1",
+//!  "action_mapping":"a in [-1,1]^2 -> u = a/2 + 0.5; [rear ...]",
+//!  "source":"policies/expert.json on sitl/scenarios/default.toml","command":"metafly demos ..."}
+//! ```
+//!
+//! Every further line is one pair: `{"episode":0,"t":0,"obs":[8 numbers],"a":[2 numbers],"done":false}`.
+//! `obs` is the observation the expert acted on (built by
+//! [`crate::sim::obs::observe`]), `a` the action it took in [-1, 1]², and
+//! `done` marks the last pair of an episode that ended (failure or time
+//! limit) — GAIL uses it to avoid rewarding episode ends.
+//!
+//! The reader also takes the reference `drone2d-expert-demo/1` files, whose
+//! steps carry `obs_in` (the observation acted on) and `a`.
+
+use std::io::{BufRead, BufWriter, Write};
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::frames::ACTION_MAPPING;
+use crate::sim::reference;
+use crate::sim::{Action, Obs, OBS_LAYOUT};
+
+/// Format tag of the demo files this module writes.
+pub const FORMAT: &str = "metafly-demos/1";
+
+/// The header line.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DemoHeader {
+    /// Must be [`FORMAT`].
+    pub format: String,
+    /// Must be [`OBS_LAYOUT`].
+    pub obs_layout: String,
+    /// Must be [`ACTION_MAPPING`].
+    pub action_mapping: String,
+    /// Who demonstrated (a policy file, the SITL's AUTO mode, a recording).
+    #[serde(default)]
+    pub source: String,
+    /// The command line that made the file.
+    #[serde(default)]
+    pub command: String,
+}
+
+impl DemoHeader {
+    /// A header for this build's layout and mapping.
+    pub fn new(source: impl Into<String>, command: impl Into<String>) -> Self {
+        DemoHeader {
+            format: FORMAT.into(),
+            obs_layout: OBS_LAYOUT.into(),
+            action_mapping: ACTION_MAPPING.into(),
+            source: source.into(),
+            command: command.into(),
+        }
+    }
+}
+
+/// One state–action pair.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DemoPair {
+    /// Episode index within the file.
+    pub episode: u32,
+    /// Step index within the episode.
+    pub t: u32,
+    /// Observation acted on.
+    pub obs: Obs,
+    /// Action taken, in [-1, 1]².
+    pub a: Action,
+    /// Last pair of an ended episode.
+    #[serde(default)]
+    pub done: bool,
+}
+
+/// A loaded demonstration set.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Demos {
+    /// The header (synthesised for reference files).
+    pub header: DemoHeader,
+    /// All pairs in file order.
+    pub pairs: Vec<DemoPair>,
+}
+
+impl Demos {
+    /// Number of distinct episodes.
+    pub fn episodes(&self) -> usize {
+        let mut n = 0;
+        let mut last = None;
+        for p in &self.pairs {
+            if last != Some(p.episode) {
+                n += 1;
+                last = Some(p.episode);
+            }
+        }
+        n
+    }
+
+    /// Keeps the first `n` pairs (whole file if shorter).
+    pub fn truncate(&mut self, n: usize) {
+        self.pairs.truncate(n);
+    }
+}
+
+/// Errors reading or writing demonstrations; each names the file and, for
+/// content errors, the line and field.
+#[derive(Debug, thiserror::Error)]
+pub enum DemoError {
+    /// I/O failure.
+    #[error("{path}: {source}")]
+    Io {
+        /// File.
+        path: String,
+        /// Cause.
+        source: std::io::Error,
+    },
+    /// A line is malformed or inconsistent.
+    #[error("{path}:{line}: field `{field}`: {message}")]
+    Invalid {
+        /// File.
+        path: String,
+        /// 1-based line.
+        line: usize,
+        /// Field path.
+        field: String,
+        /// What is wrong.
+        message: String,
+    },
+    /// The file has no pairs.
+    #[error("{path}: no demonstration pairs")]
+    Empty {
+        /// File.
+        path: String,
+    },
+    /// A reference file failed to parse.
+    #[error(transparent)]
+    Reference(#[from] reference::ReferenceError),
+}
+
+fn invalid(path: &str, line: usize, field: &str, message: impl Into<String>) -> DemoError {
+    DemoError::Invalid {
+        path: path.into(),
+        line,
+        field: field.into(),
+        message: message.into(),
+    }
+}
+
+fn check_pair(p: &DemoPair, path: &str, line: usize) -> Result<(), DemoError> {
+    for (i, v) in p.obs.iter().enumerate() {
+        if !v.is_finite() || v.abs() > 1.0 {
+            return Err(invalid(
+                path,
+                line,
+                &format!("obs[{i}]"),
+                format!("{v} is not a finite value in [-1, 1]"),
+            ));
+        }
+    }
+    for (i, v) in p.a.iter().enumerate() {
+        if !v.is_finite() || v.abs() > 1.0 {
+            return Err(invalid(
+                path,
+                line,
+                &format!("a[{i}]"),
+                format!("{v} is not a finite action in [-1, 1]"),
+            ));
+        }
+    }
+    Ok(())
+}
+
+fn parse_line<T: for<'de> Deserialize<'de>>(
+    text: &str,
+    path: &str,
+    line: usize,
+) -> Result<T, DemoError> {
+    let de = &mut serde_json::Deserializer::from_str(text);
+    serde_path_to_error::deserialize(de).map_err(|e| {
+        let field = e.path().to_string();
+        let field = if field == "." {
+            "(line)".to_string()
+        } else {
+            field
+        };
+        invalid(path, line, &field, e.into_inner().to_string())
+    })
+}
+
+/// Reads a demo file: `metafly-demos/1`, or a reference
+/// `drone2d-expert-demo/1` / `drone2d-reference-trajectory/1` file (plain or
+/// gzipped), whose steps become pairs.
+pub fn read(path: &Path) -> Result<Demos, DemoError> {
+    let name = path.display().to_string();
+    let io = |source| DemoError::Io {
+        path: name.clone(),
+        source,
+    };
+    let mut reader = reference::open_maybe_gz(path).map_err(io)?;
+    let mut first = String::new();
+    reader.read_line(&mut first).map_err(io)?;
+    if first.trim().is_empty() {
+        return Err(DemoError::Empty { path: name });
+    }
+    if first.contains("\"schema\"") {
+        let mut text = first;
+        reader.read_to_string(&mut text).map_err(io)?;
+        return from_reference(reference::read_lines(text.as_bytes(), &name)?, &name);
+    }
+    let header: DemoHeader = parse_line(first.trim_end(), &name, 1)?;
+    if header.format != FORMAT {
+        return Err(invalid(
+            &name,
+            1,
+            "format",
+            format!("{:?} is not {FORMAT:?}", header.format),
+        ));
+    }
+    if header.obs_layout != OBS_LAYOUT {
+        return Err(invalid(
+            &name,
+            1,
+            "obs_layout",
+            format!(
+                "{:?}, but this build uses {OBS_LAYOUT:?}",
+                header.obs_layout
+            ),
+        ));
+    }
+    if header.action_mapping != ACTION_MAPPING {
+        return Err(invalid(
+            &name,
+            1,
+            "action_mapping",
+            format!(
+                "{:?}, but this build uses {ACTION_MAPPING:?}",
+                header.action_mapping
+            ),
+        ));
+    }
+    let mut pairs = Vec::new();
+    let mut buf = String::new();
+    let mut line = 1;
+    loop {
+        buf.clear();
+        let n = reader.read_line(&mut buf).map_err(|source| DemoError::Io {
+            path: format!("{name}:{}", line + 1),
+            source,
+        })?;
+        if n == 0 {
+            break;
+        }
+        line += 1;
+        if buf.trim().is_empty() {
+            continue;
+        }
+        let p: DemoPair = parse_line(buf.trim_end(), &name, line)?;
+        check_pair(&p, &name, line)?;
+        pairs.push(p);
+    }
+    if pairs.is_empty() {
+        return Err(DemoError::Empty { path: name });
+    }
+    Ok(Demos { header, pairs })
+}
+
+fn from_reference(eps: Vec<reference::RecordedEpisode>, name: &str) -> Result<Demos, DemoError> {
+    let mut pairs = Vec::new();
+    for (e, ep) in eps.iter().enumerate() {
+        let mut prev = ep.init_obs;
+        for (k, st) in ep.steps.iter().enumerate() {
+            let obs = st.obs_in.unwrap_or(prev);
+            let p = DemoPair {
+                episode: e as u32,
+                t: k as u32,
+                obs,
+                a: [st.a[0] as f32, st.a[1] as f32],
+                done: st.done,
+            };
+            check_pair(&p, name, e + 1)?;
+            pairs.push(p);
+            prev = st.obs;
+        }
+    }
+    let source = eps[0]
+        .policy
+        .clone()
+        .unwrap_or_else(|| eps[0].schema.clone());
+    Ok(Demos {
+        header: DemoHeader::new(source, String::new()),
+        pairs,
+    })
+}
+
+/// Streams pairs to a temporary file beside `path` and renames it into
+/// place on [`DemoWriter::finish`], so a crash or Ctrl-C never leaves a
+/// half-written demo file under the final name.
+pub struct DemoWriter {
+    out: BufWriter<std::fs::File>,
+    tmp: PathBuf,
+    path: PathBuf,
+    pairs: usize,
+}
+
+impl DemoWriter {
+    /// Creates the temporary file and writes the header.
+    pub fn create(path: &Path, header: &DemoHeader) -> Result<Self, DemoError> {
+        let name = path.display().to_string();
+        let io = |source| DemoError::Io {
+            path: name.clone(),
+            source,
+        };
+        let tmp = temp_path(path);
+        let file = std::fs::File::create(&tmp).map_err(io)?;
+        let mut w = DemoWriter {
+            out: BufWriter::new(file),
+            tmp,
+            path: path.to_path_buf(),
+            pairs: 0,
+        };
+        let line = serde_json::to_string(header).expect("header serialises");
+        writeln!(w.out, "{line}").map_err(io)?;
+        Ok(w)
+    }
+
+    /// Appends one pair.
+    pub fn push(&mut self, p: &DemoPair) -> Result<(), DemoError> {
+        let line = serde_json::to_string(p).expect("pair serialises");
+        writeln!(self.out, "{line}").map_err(|source| DemoError::Io {
+            path: self.tmp.display().to_string(),
+            source,
+        })?;
+        self.pairs += 1;
+        Ok(())
+    }
+
+    /// Pairs written so far.
+    pub fn len(&self) -> usize {
+        self.pairs
+    }
+
+    /// True before the first pair.
+    pub fn is_empty(&self) -> bool {
+        self.pairs == 0
+    }
+
+    /// Flushes, syncs and renames the file into place.
+    pub fn finish(self) -> Result<PathBuf, DemoError> {
+        let name = self.path.display().to_string();
+        let io = |source| DemoError::Io {
+            path: name.clone(),
+            source,
+        };
+        let file = self.out.into_inner().map_err(|e| io(e.into_error()))?;
+        file.sync_all().map_err(io)?;
+        std::fs::rename(&self.tmp, &self.path).map_err(io)?;
+        Ok(self.path)
+    }
+}
+
+/// A hidden temporary name in the same directory (so rename is atomic).
+pub fn temp_path(path: &Path) -> PathBuf {
+    let file = path
+        .file_name()
+        .map(|f| f.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    path.with_file_name(format!(".{file}.tmp-{}", std::process::id()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn pair(e: u32, t: u32) -> DemoPair {
+        DemoPair {
+            episode: e,
+            t,
+            obs: [0.1, -0.2, 0.0, 0.3, -0.5, 0.25, 0.0, 1.0],
+            a: [0.5, -1.0],
+            done: t == 2,
+        }
+    }
+
+    #[test]
+    fn round_trip_and_atomic_rename() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("d.jsonl");
+        let mut w = DemoWriter::create(&path, &DemoHeader::new("test", "cmd")).unwrap();
+        for e in 0..2 {
+            for t in 0..3 {
+                w.push(&pair(e, t)).unwrap();
+            }
+        }
+        assert!(!path.exists(), "nothing under the final name before finish");
+        w.finish().unwrap();
+        let d = read(&path).unwrap();
+        assert_eq!(d.pairs.len(), 6);
+        assert_eq!(d.episodes(), 2);
+        assert_eq!(d.pairs[4], pair(1, 1));
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
+    }
+
+    #[test]
+    fn reads_reference_expert_demos() {
+        let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/expert_demos.jsonl.gz");
+        let d = read(&p).unwrap();
+        assert_eq!(d.episodes(), 20);
+        assert_eq!(d.pairs.len(), 18 * 500 + 33 + 26);
+        assert_eq!(d.pairs[0].a, [1.0, -1.0]);
+        assert!(d.pairs.iter().filter(|p| p.done).count() == 20);
+    }
+
+    fn write(dir: &Path, name: &str, text: &str) -> PathBuf {
+        let p = dir.join(name);
+        std::fs::write(&p, text).unwrap();
+        p
+    }
+
+    #[test]
+    fn refusals_name_file_line_and_field() {
+        let dir = tempfile::tempdir().unwrap();
+        let header = serde_json::to_string(&DemoHeader::new("s", "c")).unwrap();
+        let good = serde_json::to_string(&pair(0, 0)).unwrap();
+
+        let e = read(&write(dir.path(), "empty.jsonl", "")).unwrap_err();
+        assert!(matches!(e, DemoError::Empty { .. }), "{e}");
+        let e = read(&write(dir.path(), "h.jsonl", &format!("{header}\n"))).unwrap_err();
+        assert!(
+            e.to_string().contains("h.jsonl: no demonstration pairs"),
+            "{e}"
+        );
+
+        let bad_layout = header.replace(OBS_LAYOUT, "drone2d-obs/0");
+        let e = read(&write(
+            dir.path(),
+            "l.jsonl",
+            &format!("{bad_layout}\n{good}\n"),
+        ))
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("l.jsonl:1: field `obs_layout`"), "{e}");
+
+        let bad_map = header.replace("u = a/2 + 0.5", "u = a");
+        let e = read(&write(
+            dir.path(),
+            "m.jsonl",
+            &format!("{bad_map}\n{good}\n"),
+        ))
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("m.jsonl:1: field `action_mapping`"), "{e}");
+
+        let nan = good.replacen("0.1", "NaN", 1);
+        let e = read(&write(
+            dir.path(),
+            "n.jsonl",
+            &format!("{header}\n{good}\n{nan}\n"),
+        ))
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("n.jsonl:3:"), "{e}");
+
+        let wide = good.replacen("\"a\":[0.5", "\"a\":[1.5", 1);
+        let e = read(&write(
+            dir.path(),
+            "w.jsonl",
+            &format!("{header}\n{wide}\n"),
+        ))
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("w.jsonl:2: field `a[0]`"), "{e}");
+
+        let short = good.replacen(",0.0,1.0]", "]", 1);
+        let e = read(&write(
+            dir.path(),
+            "s.jsonl",
+            &format!("{header}\n{short}\n"),
+        ))
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("s.jsonl:2: field `obs`"), "{e}");
+
+        let e = read(&dir.path().join("missing.jsonl"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("missing.jsonl"), "{e}");
+    }
+}
