@@ -2,5 +2,7 @@
 //!
 //! * [`demos`]: the demonstration file format, its reader (also for the
 //!   reference `expert_demos.jsonl`) and a streaming, atomic writer.
+//! * [`eval`]: deterministic evaluation over episode seeds.
 
 pub mod demos;
+pub mod eval;
