@@ -725,7 +725,8 @@ class Vehicle:
 
     def _send_state(self, now: float) -> None:
         b, tb = self.body, time_boot_ms(self.k)
-        pwm = [int(round(1000 + 1000 * u)) for u in self.applied]
+        # Half up (not Python's half-to-even), as Rust's f64::round does for these values.
+        pwm = [int(math.floor(1000.0 + 1000.0 * u + 0.5)) for u in self.applied]
         self.out.append(mavlink.MAVLink_attitude_message(tb, 0.0, b.pitch, 0.0, 0.0, b.q, 0.0))
         self.out.append(mavlink.MAVLink_local_position_ned_message(tb, b.x, 0.0, b.z, b.vx, 0.0, b.vz))
         self.out.append(mavlink.MAVLink_servo_output_raw_message(
@@ -900,6 +901,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="system id whose HIL_ACTUATOR_CONTROLS are obeyed (default: --sysid)")
     ap.add_argument("--auto-arm", choices=("off", "auto", "offboard"), default="off",
                     help="arm itself 0.5 s after each episode end (and at start) in this mode")
+    ap.add_argument("--offline", action="store_true",
+                    help="no network: fly --episodes N in AUTO on a simulated clock (as fast as the CPU "
+                         "allows) and print their JSON lines; evaluates the AUTO controller")
     ap.add_argument("--self-test", action="store_true",
                     help="run sitl/test_pymavlink_sim.py (needs nothing else) and exit")
     ap.add_argument("-v", "--verbose", action="store_true", help="debug logging on stderr")
@@ -926,6 +930,19 @@ def config_from_args(a: argparse.Namespace) -> Config:
                   lockstep=a.lockstep, episodes=a.episodes, seed=seed, target=a.target,
                   episode_steps=max(1, int(round(a.episode_seconds * RATE_HZ))),
                   throw=a.throw == "on", fall_steps=a.fall_steps, auto_arm=auto_arm)
+
+
+def run_offline(cfg: Config, emit: Callable[[dict], None]) -> int:
+    """Runs the vehicle without sockets on a simulated clock that jumps from deadline to deadline."""
+    veh = Vehicle(cfg, 0.0)
+    now = 0.0
+    while not veh.finished:
+        veh.poll(now)
+        for r in veh.results:
+            emit(r)
+        veh.results.clear()
+        now = max(now, veh.next_deadline())
+    return 0
 
 
 def run(cfg: Config, link: UdpLink, emit: Callable[[dict], None],
@@ -981,6 +998,18 @@ def main(argv: Optional[List[str]] = None) -> int:
         import test_pymavlink_sim  # noqa: E402  (the self-test lives beside this file)
         return test_pymavlink_sim.main([])
     cfg = config_from_args(a)
+
+    def emit(r: dict) -> None:
+        sys.stdout.write(json.dumps(r) + "\n")
+        sys.stdout.flush()
+
+    if a.offline:
+        if cfg.episodes <= 0:
+            raise SystemExit("--offline needs --episodes N")
+        if cfg.auto_arm is None:
+            cfg.auto_arm = MODE_AUTO
+        LOG.info("offline, seed %d, params %s", cfg.seed, cfg.params)
+        return run_offline(cfg, emit)
     try:
         link = UdpLink(a.connect, cfg.sysid, cfg.compid)
     except (ValueError, OSError) as e:
@@ -990,11 +1019,6 @@ def main(argv: Optional[List[str]] = None) -> int:
              link.local_port(), cfg.seed, "lockstep" if cfg.lockstep else "real time", cfg.params)
     stop = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
-
-    def emit(r: dict) -> None:
-        sys.stdout.write(json.dumps(r) + "\n")
-        sys.stdout.flush()
-
     try:
         return run(cfg, link, emit, lambda: bool(stop))
     except KeyboardInterrupt:

@@ -419,8 +419,14 @@ def test_realtime_offboard_follows_last_controls():
     v.poll(0.0)
     offboard_armed(v, peer, 0.0)
     v.handle(peer.controls(0, 0.3, 0.7), 0.001)  # any time_usec in real time
+    (st,) = states(v.poll(1e-9 + S.DT))
+    assert (st[2].servo1_raw, st[2].servo2_raw) == (1300, 1700)
+    v.handle(peer.controls(0, 0.0625, 0.9375), 0.02)  # 1062.5 and 1937.5 us: halves round up
+    (st,) = states(v.poll(1e-9 + 2 * S.DT))
+    assert (st[2].servo1_raw, st[2].servo2_raw) == (1063, 1938), st[2]
+    v.handle(peer.controls(0, 0.3, 0.7), 0.04)
     seen = []
-    for i in range(1, 6):
+    for i in range(3, 8):
         seen += states(v.poll(i * S.DT + 1e-9))
     assert len(seen) == 5 and all((s[2].servo1_raw, s[2].servo2_raw) == (1300, 1700) for s in seen), seen
 
@@ -650,6 +656,8 @@ def test_e2e_companion_dies_mid_flight():
 
 
 def main(argv=None) -> int:
+    import logging
+    logging.getLogger("pymavlink_sim").setLevel(logging.WARNING)  # in-process vehicles: quiet
     tests = [(n, f) for n, f in sorted(globals().items(), key=lambda kv: getattr(kv[1], "__code__", None)
                                        and kv[1].__code__.co_firstlineno or 0)
              if n.startswith("test_") and callable(f)]
