@@ -199,7 +199,9 @@ class Companion:
             if not self.armed:
                 self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
             self.next_cmd = now + 0.5
-        if self.target is not None and self.vehicle_target != self.target and now >= self.next_target:
+        if self.target is not None and now >= self.next_target and (
+                self.vehicle_target is None
+                or max(abs(a - b) for a, b in zip(self.vehicle_target, self.target)) > 1e-4):  # float32 on the wire
             self.conn.mav.set_position_target_local_ned_send(
                 0, self.a.vehicle_sysid, 1, mavlink.MAV_FRAME_LOCAL_NED, POSITION_ONLY_MASK,
                 self.target[0], 0, self.target[1], 0, 0, 0, 0, 0, 0, 0, 0)

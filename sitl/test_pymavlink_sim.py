@@ -16,7 +16,6 @@ import math
 import os
 import random
 import socket
-import struct
 import subprocess
 import sys
 import threading
@@ -621,7 +620,8 @@ def test_e2e_garbage_sender():
     t = threading.Thread(target=garbage_sender, args=(port, stop, counts), daemon=True)
     time.sleep(0.2)
     t.start()
-    comp = start(COMPANION, "--connect", "udpout:127.0.0.1:%d" % port, "--lockstep", "--episodes", 3)
+    comp = start(COMPANION, "--connect", "udpout:127.0.0.1:%d" % port, "--lockstep", "--episodes", 3,
+                 "--target", "3.3,-5.7")
     try:
         rc, out, err = finish(sim, 40)
     finally:
@@ -632,6 +632,8 @@ def test_e2e_garbage_sender():
     res = episode_lines(out)
     assert len(res) == 3, (out, err[-2000:])
     assert all(r["reason"] == "time_limit" and r["final_distance_m"] < 0.5 for r in res), res
+    assert all(abs(r["target_m"][0] - 3.3) < 1e-6 and abs(r["target_m"][1] + 5.7) < 1e-6 for r in res), res
+    assert "target refused" in err and err.count("target set") == 1, "garbage targets refused, ours set once"
     last = res[-1]
     assert counts[0] > 500, counts
     assert last["parse_errors"] > 0 and last["refused_controls"] > 0 and last["foreign"] > 0, last
