@@ -1,0 +1,335 @@
+//! Diagonal Gaussian policy head with a state-independent log standard
+//! deviation (SB3's `DiagGaussianDistribution`, CleanRL's `actor_logstd`):
+//! the network outputs the mean `μ(s)`, a free parameter vector `log σ`
+//! (one per action dimension, initialised to 0) sets the spread.
+//!
+//! Where `log σ` lives is up to the owner; [`crate::nn::ActorCritic`] keeps
+//! it in the flat parameter vector right after the actor's weights so that
+//! Adam, gradient clipping and Reptile see one vector.
+//!
+//! Per sample, with `d` dimensions and `z_i = (a_i − μ_i) / σ_i`:
+//!
+//! * `log p(a) = Σ_i [ −z_i²/2 − log σ_i − ln(2π)/2 ]`
+//! * `∂ log p / ∂μ_i = z_i / σ_i`, `∂ log p / ∂ log σ_i = z_i² − 1`
+//! * `H = Σ_i [ 1/2 + ln(2π)/2 + log σ_i ]`, `∂H / ∂ log σ_i = 1`
+//!
+//! Actions are sampled unclipped (PPO's log-probabilities refer to these);
+//! the env and the flight path clip to [-1, 1] ([`DiagGaussian::deterministic`]).
+
+use rand::Rng;
+use rand_distr::StandardNormal;
+
+use super::real::Real;
+
+/// `ln(2π) / 2`.
+const HALF_LN_2PI: f64 = 0.918_938_533_204_672_8;
+
+/// A diagonal Gaussian over `dim` action dimensions.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct DiagGaussian {
+    /// Number of action dimensions.
+    pub dim: usize,
+}
+
+impl DiagGaussian {
+    /// A head over `dim` dimensions.
+    pub fn new(dim: usize) -> DiagGaussian {
+        DiagGaussian { dim }
+    }
+
+    /// `log p(action | mean, log_std)` for one sample.
+    pub fn log_prob<T: Real>(&self, mean: &[T], log_std: &[T], action: &[T]) -> T {
+        self.check(mean, log_std, action);
+        let mut lp = T::ZERO;
+        for i in 0..self.dim {
+            let z = (action[i] - mean[i]) / log_std[i].exp();
+            lp -= T::from_f64(0.5) * z * z + log_std[i] + T::from_f64(HALF_LN_2PI);
+        }
+        lp
+    }
+
+    /// Log-probability and its gradients for one sample: overwrites
+    /// `d_mean` with `∂ log p / ∂μ`, adds `∂ log p / ∂ log σ` to
+    /// `d_log_std`; returns `log p`.
+    pub fn log_prob_grad<T: Real>(
+        &self,
+        mean: &[T],
+        log_std: &[T],
+        action: &[T],
+        d_mean: &mut [T],
+        d_log_std: &mut [T],
+    ) -> T {
+        self.check(mean, log_std, action);
+        assert!(d_mean.len() == self.dim && d_log_std.len() == self.dim);
+        let mut lp = T::ZERO;
+        for i in 0..self.dim {
+            let inv_std = (-log_std[i]).exp();
+            let z = (action[i] - mean[i]) * inv_std;
+            lp -= T::from_f64(0.5) * z * z + log_std[i] + T::from_f64(HALF_LN_2PI);
+            d_mean[i] = z * inv_std;
+            d_log_std[i] += z * z - T::ONE;
+        }
+        lp
+    }
+
+    /// Log-probabilities of a batch: `means` and `actions` are
+    /// `batch × dim`, `out` is `batch`.
+    pub fn log_prob_batch<T: Real>(
+        &self,
+        means: &[T],
+        log_std: &[T],
+        actions: &[T],
+        out: &mut [T],
+    ) {
+        assert_eq!(means.len(), out.len() * self.dim, "means length");
+        assert_eq!(actions.len(), means.len(), "actions length");
+        let norm: T =
+            log_std.iter().copied().sum::<T>() + T::from_f64(HALF_LN_2PI * self.dim as f64);
+        for ((o, m), a) in out
+            .iter_mut()
+            .zip(means.chunks_exact(self.dim))
+            .zip(actions.chunks_exact(self.dim))
+        {
+            let mut q = T::ZERO;
+            for i in 0..self.dim {
+                let z = (a[i] - m[i]) * (-log_std[i]).exp();
+                q += z * z;
+            }
+            *o = -(T::from_f64(0.5) * q) - norm;
+        }
+    }
+
+    /// Backward of [`DiagGaussian::log_prob_batch`]: given `d_logp`
+    /// (∂loss/∂log p per sample), overwrites `d_means` (`batch × dim`) with
+    /// ∂loss/∂μ and adds ∂loss/∂log σ to `d_log_std`.
+    pub fn log_prob_backward_batch<T: Real>(
+        &self,
+        means: &[T],
+        log_std: &[T],
+        actions: &[T],
+        d_logp: &[T],
+        d_means: &mut [T],
+        d_log_std: &mut [T],
+    ) {
+        assert_eq!(means.len(), d_logp.len() * self.dim, "means length");
+        assert_eq!(actions.len(), means.len(), "actions length");
+        assert_eq!(d_means.len(), means.len(), "d_means length");
+        assert!(log_std.len() == self.dim && d_log_std.len() == self.dim);
+        for (((dm, m), a), &g) in d_means
+            .chunks_exact_mut(self.dim)
+            .zip(means.chunks_exact(self.dim))
+            .zip(actions.chunks_exact(self.dim))
+            .zip(d_logp)
+        {
+            for i in 0..self.dim {
+                let inv_std = (-log_std[i]).exp();
+                let z = (a[i] - m[i]) * inv_std;
+                dm[i] = g * z * inv_std;
+                d_log_std[i] += g * (z * z - T::ONE);
+            }
+        }
+    }
+
+    /// Entropy (independent of the mean).
+    pub fn entropy<T: Real>(&self, log_std: &[T]) -> T {
+        assert_eq!(log_std.len(), self.dim);
+        log_std.iter().copied().sum::<T>() + T::from_f64((0.5 + HALF_LN_2PI) * self.dim as f64)
+    }
+
+    /// Adds `scale · ∂H/∂log σ` (= `scale` per dimension) to `d_log_std`.
+    pub fn entropy_grad<T: Real>(&self, scale: T, d_log_std: &mut [T]) {
+        assert_eq!(d_log_std.len(), self.dim);
+        d_log_std.iter_mut().for_each(|d| *d += scale);
+    }
+
+    /// Draws `action = μ + σ ε`, `ε ~ N(0, I)` from `rng` (not clipped).
+    pub fn sample<T: Real, R: Rng + ?Sized>(
+        &self,
+        mean: &[T],
+        log_std: &[T],
+        rng: &mut R,
+        action: &mut [T],
+    ) {
+        self.check(mean, log_std, action);
+        for i in 0..self.dim {
+            let eps: f64 = rng.sample(StandardNormal);
+            action[i] = mean[i] + log_std[i].exp() * T::from_f64(eps);
+        }
+    }
+
+    /// The deterministic action: `clip(μ, −1, 1)` per dimension (NaN → 0,
+    /// so a flight path never emits NaN).
+    pub fn deterministic<T: Real>(&self, mean: &[T], action: &mut [T]) {
+        assert!(mean.len() == self.dim && action.len() == self.dim);
+        for (a, m) in action.iter_mut().zip(mean) {
+            *a = clip_unit(*m);
+        }
+    }
+
+    fn check<T>(&self, mean: &[T], log_std: &[T], action: &[T]) {
+        assert!(
+            mean.len() == self.dim && log_std.len() == self.dim && action.len() == self.dim,
+            "Gaussian head over {} dimensions: lengths {}, {}, {}",
+            self.dim,
+            mean.len(),
+            log_std.len(),
+            action.len()
+        );
+    }
+}
+
+/// `clip(x, −1, 1)`, NaN → 0.
+#[inline]
+pub fn clip_unit<T: Real>(x: T) -> T {
+    if x > T::ONE {
+        T::ONE
+    } else if x < -T::ONE {
+        -T::ONE
+    } else if x.is_finite() {
+        x
+    } else {
+        T::ZERO
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+
+    fn fd(f: impl Fn(f64) -> f64, x: f64) -> f64 {
+        let h = 1e-6;
+        (f(x + h) - f(x - h)) / (2.0 * h)
+    }
+
+    #[test]
+    fn log_prob_matches_closed_form_density() {
+        let g = DiagGaussian::new(2);
+        let (m, ls, a) = ([0.3, -0.2], [-0.5, 0.1], [0.1, 0.4]);
+        let dens: f64 = (0..2)
+            .map(|i| {
+                let s = f64::exp(ls[i]);
+                (-(a[i] - m[i]) * (a[i] - m[i]) / (2.0 * s * s)).exp()
+                    / (s * (2.0 * std::f64::consts::PI).sqrt())
+            })
+            .product();
+        assert!((g.log_prob(&m, &ls, &a) - dens.ln()).abs() < 1e-12);
+        let mut out = [0.0];
+        g.log_prob_batch(&m, &ls, &a, &mut out);
+        assert!((out[0] - dens.ln()).abs() < 1e-12);
+    }
+
+    #[test]
+    fn log_prob_and_entropy_gradients_match_central_differences() {
+        let g = DiagGaussian::new(3);
+        let m = [0.3, -0.2, 0.9];
+        let ls = [-0.5, 0.1, -1.2];
+        let a = [0.1, 0.4, 0.2];
+        let mut dm = [0.0; 3];
+        let mut dls = [0.0; 3];
+        g.log_prob_grad(&m, &ls, &a, &mut dm, &mut dls);
+        for i in 0..3 {
+            let f_m = |x: f64| {
+                let mut mm = m;
+                mm[i] = x;
+                g.log_prob(&mm, &ls, &a)
+            };
+            let f_s = |x: f64| {
+                let mut ll = ls;
+                ll[i] = x;
+                g.log_prob(&m, &ll, &a)
+            };
+            assert!((dm[i] - fd(f_m, m[i])).abs() < 1e-7, "d mean {i}");
+            assert!((dls[i] - fd(f_s, ls[i])).abs() < 1e-7, "d log_std {i}");
+            let f_h = |x: f64| {
+                let mut ll = ls;
+                ll[i] = x;
+                g.entropy(&ll)
+            };
+            let mut dh = [0.0; 3];
+            g.entropy_grad(1.0, &mut dh);
+            assert!((dh[i] - fd(f_h, ls[i])).abs() < 1e-8, "d entropy {i}");
+        }
+    }
+
+    #[test]
+    fn batched_backward_matches_central_differences() {
+        let g = DiagGaussian::new(2);
+        let means = [0.3, -0.2, 0.5, 0.1, -0.7, 0.0];
+        let actions = [0.1, 0.4, 0.6, -0.3, -0.2, 0.05];
+        let ls = [-0.4, 0.3];
+        let w = [0.7, -1.3, 0.4]; // loss = Σ w_b log p_b
+        let loss = |m: &[f64], l: &[f64]| {
+            let mut out = [0.0; 3];
+            g.log_prob_batch(m, l, &actions, &mut out);
+            out.iter().zip(&w).map(|(a, b)| a * b).sum::<f64>()
+        };
+        let mut dm = [f64::NAN; 6];
+        let mut dls = [0.5, 0.5];
+        g.log_prob_backward_batch(&means, &ls, &actions, &w, &mut dm, &mut dls);
+        for i in 0..6 {
+            let f = |x: f64| {
+                let mut mm = means;
+                mm[i] = x;
+                loss(&mm, &ls)
+            };
+            assert!((dm[i] - fd(f, means[i])).abs() < 1e-7);
+        }
+        for i in 0..2 {
+            let f = |x: f64| {
+                let mut ll = ls;
+                ll[i] = x;
+                loss(&means, &ll)
+            };
+            assert!((dls[i] - 0.5 - fd(f, ls[i])).abs() < 1e-7);
+        }
+    }
+
+    #[test]
+    fn entropy_matches_closed_form_and_sampling_has_right_moments() {
+        let g = DiagGaussian::new(2);
+        let ls = [-0.5f64, 0.2];
+        let want: f64 = ls
+            .iter()
+            .map(|l| 0.5 * (2.0 * std::f64::consts::PI * std::f64::consts::E).ln() + l)
+            .sum();
+        assert!((g.entropy(&ls) - want).abs() < 1e-12);
+
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let mean = [0.25f32, -0.5];
+        let ls32 = [-0.5f32, 0.2];
+        let n = 200_000;
+        let (mut s, mut s2) = ([0.0f64; 2], [0.0f64; 2]);
+        let mut a = [0.0f32; 2];
+        for _ in 0..n {
+            g.sample(&mean, &ls32, &mut rng, &mut a);
+            for i in 0..2 {
+                s[i] += a[i] as f64;
+                s2[i] += (a[i] as f64).powi(2);
+            }
+        }
+        for i in 0..2 {
+            let mu = s[i] / n as f64;
+            let sd = (s2[i] / n as f64 - mu * mu).sqrt();
+            assert!((mu - mean[i] as f64).abs() < 0.01, "mean {mu}");
+            assert!((sd - (ls32[i] as f64).exp()).abs() < 0.01, "std {sd}");
+        }
+        // Same seed, same draws.
+        let (mut r1, mut r2) = (ChaCha8Rng::seed_from_u64(4), ChaCha8Rng::seed_from_u64(4));
+        let (mut a1, mut a2) = ([0.0f32; 2], [0.0f32; 2]);
+        g.sample(&mean, &ls32, &mut r1, &mut a1);
+        g.sample(&mean, &ls32, &mut r2, &mut a2);
+        assert_eq!(a1, a2);
+    }
+
+    #[test]
+    fn deterministic_action_is_clipped_mean() {
+        let g = DiagGaussian::new(2);
+        let mut a = [0.0f32; 2];
+        g.deterministic(&[1.7, -0.3], &mut a);
+        assert_eq!(a, [1.0, -0.3]);
+        g.deterministic(&[f32::NAN, f32::NEG_INFINITY], &mut a);
+        assert_eq!(a, [0.0, -1.0]);
+    }
+}
