@@ -1,5 +1,14 @@
 //! Policies: the [`Policy`] trait that the companion, evaluation and the
-//! trainers drive, and the versioned policy file with its frozen normaliser.
+//! trainers drive, the frozen observation [`Normaliser`], the flight
+//! [`MlpPolicy`] and the versioned [`PolicyFile`].
+
+pub mod file;
+mod mlp_policy;
+pub mod normaliser;
+
+pub use file::{PolicyFile, PolicyFileError, Provenance, ACTION_MAPPING, POLICY_FORMAT};
+pub use mlp_policy::MlpPolicy;
+pub use normaliser::{Normaliser, NormaliserError, RunningStats, NORM_CLIP, NORM_EPS};
 
 use crate::sim::{Action, Obs};
 

@@ -1,0 +1,1068 @@
+//! The versioned policy file: one JSON document holding everything the
+//! flight program and on-site adaptation need, and nothing they would have
+//! to guess.
+//!
+//! ```text
+//! {
+//!   "format": "metafly-policy/1",
+//!   "obs_layout": "drone2d-obs/1",            (must equal crate::sim::OBS_LAYOUT)
+//!   "action_mapping": "a in [-1,1]^2 -> ...",  (must equal ACTION_MAPPING)
+//!   "actor":  { "sizes": [8, 64, 64, 2], "activation": "tanh",
+//!               "layers": [ { "inputs": 8, "outputs": 64,
+//!                             "w": [[...8 values...], ... 64 rows],   (outputs × inputs)
+//!                             "b": [...64 values...] }, ... ] },
+//!   "log_std": [..2 values..],
+//!   "critic": { ...same shape, [8, 64, 64, 1]... },   (optional)
+//!   "normaliser": { "mean": [..8..], "var": [..8..], "count": n },
+//!   "provenance": { "command_line": [...], "seed": s, "code_revision": "...",
+//!                   "env_steps": n, "wall_time_s": t, "evaluation": {...} }
+//! }
+//! ```
+//!
+//! Weights are written as f32 in their shortest round-trip form, one
+//! matrix row per line, so files stay small (≈ 0.1 MB for actor and critic)
+//! and diff line by line. Loading checks everything and refuses with a
+//! [`PolicyFileError`] naming the problem; [`PolicyFile::save_atomic`]
+//! never leaves a half-written file.
+
+use std::fs;
+use std::io::{self, Write};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use serde::{Deserialize, Serialize};
+use serde_json::ser::{CompactFormatter, Formatter};
+
+use super::mlp_policy::MlpPolicy;
+use super::normaliser::{Normaliser, NormaliserError};
+use crate::nn::{Activation, ActorCritic, Mlp};
+use crate::sim::{ACT_DIM, OBS_DIM, OBS_LAYOUT};
+
+/// Value of the `format` field this build reads and writes.
+pub const POLICY_FORMAT: &str = "metafly-policy/1";
+
+/// The action convention every policy file declares: network outputs
+/// `a ∈ [-1, 1]²` map to normalised thrust `u = a/2 + 0.5` (see
+/// [`crate::frames`]), first the rear motor (motor 1, env left), then the
+/// front motor (motor 2, env right).
+pub const ACTION_MAPPING: &str =
+    "a in [-1,1]^2 -> u = a/2 + 0.5; [rear(motor 1, env left), front(motor 2, env right)]";
+
+/// Where a policy came from.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Provenance {
+    /// The command line that produced the policy, argument by argument.
+    pub command_line: Vec<String>,
+    /// Training seed.
+    pub seed: u64,
+    /// Code revision (e.g. `git describe --always --dirty`).
+    pub code_revision: String,
+    /// Environment steps of training.
+    pub env_steps: u64,
+    /// Wall-clock training time [s].
+    pub wall_time_s: f64,
+    /// Free-form evaluation summary.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub evaluation: Option<serde_json::Map<String, serde_json::Value>>,
+}
+
+/// Why a policy file was refused (or could not be written).
+#[derive(Debug, thiserror::Error)]
+pub enum PolicyFileError {
+    /// The file could not be read.
+    #[error("cannot read policy file {path}: {source}")]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// The I/O error.
+        source: io::Error,
+    },
+    /// The file could not be written (the target is left as it was).
+    #[error("cannot write policy file {path}: {source}")]
+    Write {
+        /// The file.
+        path: PathBuf,
+        /// The I/O error.
+        source: io::Error,
+    },
+    /// Not JSON (truncated, corrupt) or not this schema (missing or unknown
+    /// field, wrong type).
+    #[error("policy file is not valid {kind} at line {line}, column {column}: {message}")]
+    Json {
+        /// `"JSON"` for syntax and truncation, `"policy JSON"` for schema errors.
+        kind: &'static str,
+        /// 1-based line.
+        line: usize,
+        /// 1-based column.
+        column: usize,
+        /// serde_json's description.
+        message: String,
+    },
+    /// No `format` field.
+    #[error("not a metafly policy file: no \"format\" field (expected \"{POLICY_FORMAT}\")")]
+    MissingFormat,
+    /// A `format` this build does not read.
+    #[error("unsupported policy format {found}, this build reads \"{POLICY_FORMAT}\"")]
+    UnsupportedFormat {
+        /// The field's JSON text.
+        found: String,
+    },
+    /// Observations laid out differently from this build's.
+    #[error("policy observation layout \"{found}\" does not match this build's \"{OBS_LAYOUT}\"")]
+    ObsLayout {
+        /// The file's layout.
+        found: String,
+    },
+    /// Actions mapped differently from this build's.
+    #[error("policy action mapping \"{found}\" does not match this build's \"{ACTION_MAPPING}\"")]
+    ActionMapping {
+        /// The file's mapping.
+        found: String,
+    },
+    /// Layer sizes unusable for this task.
+    #[error("invalid {net} architecture {sizes:?}: {reason}")]
+    Architecture {
+        /// `"actor"` or `"critic"`.
+        net: &'static str,
+        /// The declared sizes.
+        sizes: Vec<usize>,
+        /// What is wrong.
+        reason: String,
+    },
+    /// A count that does not match the architecture.
+    #[error("{what}: expected {expected}, found {found}")]
+    Shape {
+        /// Which array or field.
+        what: String,
+        /// Required count.
+        expected: usize,
+        /// Count in the file.
+        found: usize,
+    },
+    /// A NaN, infinite or f32-overflowing value.
+    #[error("{what} is not a finite f32 ({value})")]
+    NonFinite {
+        /// Which value, e.g. `actor layer 1 w[3][7]`.
+        what: String,
+        /// Its value.
+        value: f64,
+    },
+    /// A normaliser statistic that is NaN or infinite.
+    #[error("normaliser {field}[{dim}] is not finite ({value})")]
+    NonFiniteNormaliser {
+        /// `"mean"` or `"var"`.
+        field: &'static str,
+        /// Dimension.
+        dim: usize,
+        /// Value.
+        value: f64,
+    },
+    /// A negative normaliser variance.
+    #[error("normaliser var[{dim}] is negative ({value})")]
+    NegativeVariance {
+        /// Dimension.
+        dim: usize,
+        /// Value.
+        value: f64,
+    },
+}
+
+impl From<NormaliserError> for PolicyFileError {
+    fn from(e: NormaliserError) -> Self {
+        match e {
+            NormaliserError::NonFinite { field, dim, value } => {
+                PolicyFileError::NonFiniteNormaliser { field, dim, value }
+            }
+            NormaliserError::NegativeVariance { dim, value } => {
+                PolicyFileError::NegativeVariance { dim, value }
+            }
+            NormaliserError::Dimension { expected, found } => PolicyFileError::Shape {
+                what: "normaliser statistics".into(),
+                expected,
+                found,
+            },
+            NormaliserError::Empty => PolicyFileError::Shape {
+                what: "normaliser sample count".into(),
+                expected: 1,
+                found: 0,
+            },
+        }
+    }
+}
+
+/// A validated policy: the model's architecture and flat parameters
+/// (`[actor | log_std | critic]`, see [`ActorCritic`]), its frozen
+/// normaliser and its provenance.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PolicyFile {
+    model: ActorCritic,
+    params: Vec<f32>,
+    normaliser: Normaliser,
+    /// Where the policy came from.
+    pub provenance: Provenance,
+}
+
+impl PolicyFile {
+    /// Checks and bundles a trained model: the actor must map
+    /// [`OBS_DIM`] → [`ACT_DIM`], the critic (if any) [`OBS_DIM`] → 1, and
+    /// `params` must have the model's length with only finite values.
+    pub fn new(
+        model: ActorCritic,
+        params: Vec<f32>,
+        normaliser: Normaliser,
+        provenance: Provenance,
+    ) -> Result<PolicyFile, PolicyFileError> {
+        check_arch("actor", &model.actor, ACT_DIM)?;
+        if let Some(c) = &model.critic {
+            check_arch("critic", c, 1)?;
+        }
+        if params.len() != model.n_params() {
+            return Err(PolicyFileError::Shape {
+                what: "parameter vector".into(),
+                expected: model.n_params(),
+                found: params.len(),
+            });
+        }
+        if let Some((i, v)) = params.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+            return Err(PolicyFileError::NonFinite {
+                what: format!("parameter {i}"),
+                value: *v as f64,
+            });
+        }
+        Ok(PolicyFile {
+            model,
+            params,
+            normaliser,
+            provenance,
+        })
+    }
+
+    /// Architecture and parameter layout.
+    pub fn model(&self) -> &ActorCritic {
+        &self.model
+    }
+
+    /// All parameters, `[actor | log_std | critic]`.
+    pub fn params(&self) -> &[f32] {
+        &self.params
+    }
+
+    /// The actor's parameters.
+    pub fn actor_params(&self) -> &[f32] {
+        &self.params[self.model.actor_range()]
+    }
+
+    /// The log standard deviations.
+    pub fn log_std(&self) -> &[f32] {
+        &self.params[self.model.log_std_range()]
+    }
+
+    /// The critic's parameters, if the file has a critic.
+    pub fn critic_params(&self) -> Option<&[f32]> {
+        self.model.critic_range().map(|r| &self.params[r])
+    }
+
+    /// The frozen normaliser.
+    pub fn normaliser(&self) -> &Normaliser {
+        &self.normaliser
+    }
+
+    /// The deterministic flight policy (normalise → actor → clip).
+    pub fn policy(&self) -> MlpPolicy {
+        MlpPolicy::new(
+            &self.model.actor,
+            self.actor_params(),
+            self.normaliser.clone(),
+        )
+    }
+
+    /// The file's JSON text (see the module docs for the layout).
+    pub fn to_json(&self) -> String {
+        let parts = self.model.split(&self.params);
+        let repr = Repr {
+            format: POLICY_FORMAT.into(),
+            obs_layout: OBS_LAYOUT.into(),
+            action_mapping: ACTION_MAPPING.into(),
+            actor: NetRepr::of(&self.model.actor, parts.actor),
+            log_std: parts.log_std.to_vec(),
+            critic: self
+                .model
+                .critic
+                .as_ref()
+                .zip(parts.critic)
+                .map(|(m, p)| NetRepr::of(m, p)),
+            normaliser: NormRepr {
+                mean: self.normaliser.mean().to_vec(),
+                var: self.normaliser.var().to_vec(),
+                count: self.normaliser.count(),
+            },
+            provenance: self.provenance.clone(),
+        };
+        let mut out = Vec::new();
+        let mut ser = serde_json::Serializer::with_formatter(&mut out, RowsFormatter::default());
+        repr.serialize(&mut ser)
+            .expect("serialising to memory cannot fail");
+        out.push(b'\n');
+        String::from_utf8(out).expect("serde_json writes UTF-8")
+    }
+
+    /// Parses and validates JSON text.
+    pub fn from_json(text: &[u8]) -> Result<PolicyFile, PolicyFileError> {
+        // The format first (on the whole document, so syntax errors surface
+        // here with their position), so that a different version is reported
+        // as such rather than as whatever schema difference it has.
+        let probe: Probe = serde_json::from_slice(text).map_err(json_error)?;
+        match probe.format {
+            None => return Err(PolicyFileError::MissingFormat),
+            Some(serde_json::Value::String(s)) if s == POLICY_FORMAT => {}
+            Some(other) => {
+                return Err(PolicyFileError::UnsupportedFormat {
+                    found: other.to_string(),
+                })
+            }
+        }
+        let r: Repr = serde_json::from_slice(text).map_err(json_error)?;
+        if r.obs_layout != OBS_LAYOUT {
+            return Err(PolicyFileError::ObsLayout {
+                found: r.obs_layout,
+            });
+        }
+        if r.action_mapping != ACTION_MAPPING {
+            return Err(PolicyFileError::ActionMapping {
+                found: r.action_mapping,
+            });
+        }
+        let (actor, mut params) = r.actor.into_params("actor", ACT_DIM)?;
+        if r.log_std.len() != ACT_DIM {
+            return Err(PolicyFileError::Shape {
+                what: "log_std".into(),
+                expected: ACT_DIM,
+                found: r.log_std.len(),
+            });
+        }
+        check_finite(&r.log_std, || "log_std".into())?;
+        params.extend_from_slice(&r.log_std);
+        let critic = match r.critic {
+            Some(c) => {
+                let (m, p) = c.into_params("critic", 1)?;
+                params.extend_from_slice(&p);
+                Some(m)
+            }
+            None => None,
+        };
+        let n = &r.normaliser;
+        for (what, v) in [("normaliser mean", &n.mean), ("normaliser var", &n.var)] {
+            if v.len() != OBS_DIM {
+                return Err(PolicyFileError::Shape {
+                    what: what.into(),
+                    expected: OBS_DIM,
+                    found: v.len(),
+                });
+            }
+        }
+        let normaliser = Normaliser::new(
+            std::array::from_fn(|i| n.mean[i]),
+            std::array::from_fn(|i| n.var[i]),
+            n.count,
+        )?;
+        PolicyFile::new(
+            ActorCritic { actor, critic },
+            params,
+            normaliser,
+            r.provenance,
+        )
+    }
+
+    /// Reads and validates a policy file.
+    pub fn load(path: impl AsRef<Path>) -> Result<PolicyFile, PolicyFileError> {
+        let path = path.as_ref();
+        let bytes = fs::read(path).map_err(|source| PolicyFileError::Read {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        PolicyFile::from_json(&bytes)
+    }
+
+    /// Writes the file atomically: to a temporary file in the same
+    /// directory, flushed to disk (`fsync`), then renamed over `path` (and
+    /// the directory synced, best effort). On any error the temporary file
+    /// is removed and `path` is untouched.
+    pub fn save_atomic(&self, path: impl AsRef<Path>) -> Result<(), PolicyFileError> {
+        let path = path.as_ref();
+        write_atomic(path, self.to_json().as_bytes()).map_err(|source| PolicyFileError::Write {
+            path: path.to_path_buf(),
+            source,
+        })
+    }
+}
+
+fn check_arch(net: &'static str, mlp: &Mlp, outputs: usize) -> Result<(), PolicyFileError> {
+    if mlp.inputs() != OBS_DIM || mlp.outputs() != outputs {
+        return Err(PolicyFileError::Architecture {
+            net,
+            sizes: mlp.sizes().to_vec(),
+            reason: format!("must map {OBS_DIM} observations to {outputs} outputs"),
+        });
+    }
+    Ok(())
+}
+
+fn check_finite(v: &[f32], what: impl Fn() -> String) -> Result<(), PolicyFileError> {
+    match v.iter().position(|x| !x.is_finite()) {
+        None => Ok(()),
+        Some(i) => Err(PolicyFileError::NonFinite {
+            what: format!("{}[{i}]", what()),
+            value: v[i] as f64,
+        }),
+    }
+}
+
+fn json_error(e: serde_json::Error) -> PolicyFileError {
+    use serde_json::error::Category;
+    PolicyFileError::Json {
+        kind: match e.classify() {
+            Category::Data => "policy JSON",
+            Category::Io | Category::Syntax | Category::Eof => "JSON",
+        },
+        line: e.line(),
+        column: e.column(),
+        message: e.to_string(),
+    }
+}
+
+#[derive(Deserialize)]
+struct Probe {
+    format: Option<serde_json::Value>,
+}
+
+#[derive(Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Repr {
+    format: String,
+    obs_layout: String,
+    action_mapping: String,
+    actor: NetRepr,
+    log_std: Vec<f32>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    critic: Option<NetRepr>,
+    normaliser: NormRepr,
+    provenance: Provenance,
+}
+
+#[derive(Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct NetRepr {
+    sizes: Vec<usize>,
+    activation: Activation,
+    layers: Vec<LayerRepr>,
+}
+
+#[derive(Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct LayerRepr {
+    inputs: usize,
+    outputs: usize,
+    /// `outputs` rows of `inputs` values.
+    w: Vec<Vec<f32>>,
+    b: Vec<f32>,
+}
+
+#[derive(Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct NormRepr {
+    mean: Vec<f64>,
+    var: Vec<f64>,
+    count: u64,
+}
+
+impl NetRepr {
+    fn of(mlp: &Mlp, params: &[f32]) -> NetRepr {
+        NetRepr {
+            sizes: mlp.sizes().to_vec(),
+            activation: mlp.activation(),
+            layers: (0..mlp.layers().len())
+                .map(|l| {
+                    let v = mlp.layer(params, l);
+                    LayerRepr {
+                        inputs: v.inputs,
+                        outputs: v.outputs,
+                        w: v.w.chunks_exact(v.inputs).map(<[f32]>::to_vec).collect(),
+                        b: v.b.to_vec(),
+                    }
+                })
+                .collect(),
+        }
+    }
+
+    /// Checks the network against its declared sizes and the task, and
+    /// flattens its weights into the [`Mlp`] layout.
+    fn into_params(
+        self,
+        net: &'static str,
+        outputs: usize,
+    ) -> Result<(Mlp, Vec<f32>), PolicyFileError> {
+        let mlp =
+            Mlp::new(&self.sizes, self.activation).map_err(|e| PolicyFileError::Architecture {
+                net,
+                sizes: self.sizes.clone(),
+                reason: e.to_string(),
+            })?;
+        check_arch(net, &mlp, outputs)?;
+        let shape = |what: String, expected: usize, found: usize| {
+            if expected == found {
+                Ok(())
+            } else {
+                Err(PolicyFileError::Shape {
+                    what,
+                    expected,
+                    found,
+                })
+            }
+        };
+        shape(
+            format!("{net} layers"),
+            mlp.layers().len(),
+            self.layers.len(),
+        )?;
+        let mut params = vec![0.0f32; mlp.n_params()];
+        for (l, layer) in self.layers.into_iter().enumerate() {
+            let v = mlp.layer_mut(&mut params, l);
+            let name = format!("{net} layer {l}");
+            shape(format!("{name} inputs"), v.inputs, layer.inputs)?;
+            shape(format!("{name} outputs"), v.outputs, layer.outputs)?;
+            shape(format!("{name} w rows"), v.outputs, layer.w.len())?;
+            for (o, row) in layer.w.iter().enumerate() {
+                shape(format!("{name} w[{o}] length"), v.inputs, row.len())?;
+                check_finite(row, || format!("{name} w[{o}]"))?;
+                v.w[o * v.inputs..(o + 1) * v.inputs].copy_from_slice(row);
+            }
+            shape(format!("{name} b length"), v.outputs, layer.b.len())?;
+            check_finite(&layer.b, || format!("{name} b"))?;
+            v.b.copy_from_slice(&layer.b);
+        }
+        Ok((mlp, params))
+    }
+}
+
+/// serde_json's pretty layout, except that arrays of scalars stay on one
+/// line: a weight row is one line, a layer one object.
+#[derive(Default)]
+struct RowsFormatter {
+    depth: usize,
+    stack: Vec<Frame>,
+    /// Set between `begin_array_value` and the value's first byte: whether
+    /// it is the array's first element.
+    pending: Option<bool>,
+}
+
+enum Frame {
+    Array { multiline: bool },
+    Object { keys: bool },
+}
+
+impl RowsFormatter {
+    fn newline<W: ?Sized + Write>(&self, w: &mut W, depth: usize) -> io::Result<()> {
+        w.write_all(b"\n")?;
+        for _ in 0..depth {
+            w.write_all(b"  ")?;
+        }
+        Ok(())
+    }
+
+    /// Writes the separator before an array element, once its kind is known.
+    fn before_value<W: ?Sized + Write>(&mut self, w: &mut W, container: bool) -> io::Result<()> {
+        if let Some(first) = self.pending.take() {
+            if container {
+                if !first {
+                    w.write_all(b",")?;
+                }
+                self.newline(w, self.depth)?;
+                if let Some(Frame::Array { multiline }) = self.stack.last_mut() {
+                    *multiline = true;
+                }
+            } else if !first {
+                w.write_all(b", ")?;
+            }
+        }
+        Ok(())
+    }
+}
+
+macro_rules! scalar {
+    ($($name:ident($t:ty)),* $(,)?) => {
+        $(
+            fn $name<W: ?Sized + Write>(&mut self, w: &mut W, v: $t) -> io::Result<()> {
+                self.before_value(w, false)?;
+                CompactFormatter.$name(w, v)
+            }
+        )*
+    };
+}
+
+impl Formatter for RowsFormatter {
+    scalar!(
+        write_bool(bool),
+        write_i8(i8),
+        write_i16(i16),
+        write_i32(i32),
+        write_i64(i64),
+        write_i128(i128),
+        write_u8(u8),
+        write_u16(u16),
+        write_u32(u32),
+        write_u64(u64),
+        write_u128(u128),
+        write_f32(f32),
+        write_f64(f64),
+        write_number_str(&str),
+    );
+
+    fn write_null<W: ?Sized + Write>(&mut self, w: &mut W) -> io::Result<()> {
+        self.before_value(w, false)?;
+        CompactFormatter.write_null(w)
+    }
+
+    fn begin_string<W: ?Sized + Write>(&mut self, w: &mut W) -> io::Result<()> {
+        self.before_value(w, false)?;
+        CompactFormatter.begin_string(w)
+    }
+
+    fn begin_array<W: ?Sized + Write>(&mut self, w: &mut W) -> io::Result<()> {
+        self.before_value(w, true)?;
+        self.depth += 1;
+        self.stack.push(Frame::Array { multiline: false });
+        w.write_all(b"[")
+    }
+
+    fn end_array<W: ?Sized + Write>(&mut self, w: &mut W) -> io::Result<()> {
+        self.depth -= 1;
+        if let Some(Frame::Array { multiline: true }) = self.stack.pop() {
+            self.newline(w, self.depth)?;
+        }
+        w.write_all(b"]")
+    }
+
+    fn begin_array_value<W: ?Sized + Write>(&mut self, _w: &mut W, first: bool) -> io::Result<()> {
+        self.pending = Some(first);
+        Ok(())
+    }
+
+    fn end_array_value<W: ?Sized + Write>(&mut self, _w: &mut W) -> io::Result<()> {
+        Ok(())
+    }
+
+    fn begin_object<W: ?Sized + Write>(&mut self, w: &mut W) -> io::Result<()> {
+        self.before_value(w, true)?;
+        self.depth += 1;
+        self.stack.push(Frame::Object { keys: false });
+        w.write_all(b"{")
+    }
+
+    fn end_object<W: ?Sized + Write>(&mut self, w: &mut W) -> io::Result<()> {
+        self.depth -= 1;
+        if let Some(Frame::Object { keys: true }) = self.stack.pop() {
+            self.newline(w, self.depth)?;
+        }
+        w.write_all(b"}")
+    }
+
+    fn begin_object_key<W: ?Sized + Write>(&mut self, w: &mut W, first: bool) -> io::Result<()> {
+        if let Some(Frame::Object { keys }) = self.stack.last_mut() {
+            *keys = true;
+        }
+        if !first {
+            w.write_all(b",")?;
+        }
+        self.newline(w, self.depth)
+    }
+
+    fn end_object_key<W: ?Sized + Write>(&mut self, _w: &mut W) -> io::Result<()> {
+        Ok(())
+    }
+
+    fn begin_object_value<W: ?Sized + Write>(&mut self, w: &mut W) -> io::Result<()> {
+        w.write_all(b": ")
+    }
+
+    fn end_object_value<W: ?Sized + Write>(&mut self, _w: &mut W) -> io::Result<()> {
+        Ok(())
+    }
+}
+
+/// Temp file in `path`'s directory, fsync, rename over `path`.
+fn write_atomic(path: &Path, bytes: &[u8]) -> io::Result<()> {
+    static COUNTER: AtomicU64 = AtomicU64::new(0);
+    let dir = match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p,
+        _ => Path::new("."),
+    };
+    let name = path
+        .file_name()
+        .ok_or_else(|| io::Error::new(io::ErrorKind::InvalidInput, "path has no file name"))?
+        .to_string_lossy()
+        .into_owned();
+    let (tmp, mut file) = loop {
+        let n = COUNTER.fetch_add(1, Ordering::Relaxed);
+        let tmp = dir.join(format!(".{name}.{}.{n}.tmp", std::process::id()));
+        match fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(&tmp)
+        {
+            Ok(f) => break (tmp, f),
+            Err(e) if e.kind() == io::ErrorKind::AlreadyExists && n < 1_000_000 => continue,
+            Err(e) => return Err(e),
+        }
+    };
+    let result = file
+        .write_all(bytes)
+        .and_then(|_| file.sync_all())
+        .and_then(|_| {
+            drop(file);
+            fs::rename(&tmp, path)
+        });
+    if result.is_err() {
+        let _ = fs::remove_file(&tmp);
+        return result;
+    }
+    // Makes the rename itself durable; the new file is in place either way.
+    #[cfg(unix)]
+    if let Ok(d) = fs::File::open(dir) {
+        let _ = d.sync_all();
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::policy::Policy;
+    use crate::sim::Obs;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+    use serde_json::{json, Value};
+
+    fn sample_file(act: Activation, critic: bool) -> PolicyFile {
+        let mut rng = ChaCha8Rng::seed_from_u64(17);
+        let mut model = ActorCritic::mlp_64x64(OBS_DIM, ACT_DIM, act);
+        if !critic {
+            model.critic = None;
+        }
+        let mut params: Vec<f32> = model.init(-0.5, &mut rng);
+        // Arbitrary bit patterns, not just tidy initial values.
+        params
+            .iter_mut()
+            .for_each(|p| *p += rng.random_range(-0.1f32..0.1));
+        let normaliser = Normaliser::new(
+            std::array::from_fn(|i| 0.1 * i as f64 - 0.3),
+            std::array::from_fn(|i| 0.05 + 0.2 * i as f64),
+            12345,
+        )
+        .unwrap();
+        let provenance = Provenance {
+            command_line: vec![
+                "metafly".into(),
+                "train".into(),
+                "--seed".into(),
+                "3".into(),
+            ],
+            seed: 3,
+            code_revision: "abc1234-dirty".into(),
+            env_steps: 1_000_000,
+            wall_time_s: 812.5,
+            evaluation: Some(
+                json!({"mean_return": 412.3, "episodes": 100})
+                    .as_object()
+                    .unwrap()
+                    .clone(),
+            ),
+        };
+        PolicyFile::new(model, params, normaliser, provenance).unwrap()
+    }
+
+    fn obs(rng: &mut ChaCha8Rng) -> Obs {
+        std::array::from_fn(|_| rng.random_range(-1.0..1.0))
+    }
+
+    #[test]
+    fn round_trip_is_bit_exact_and_acts_identically() {
+        let dir = tempfile::tempdir().unwrap();
+        for (act, critic) in [(Activation::Tanh, true), (Activation::Relu, false)] {
+            let f = sample_file(act, critic);
+            let path = dir.path().join("policy.json");
+            f.save_atomic(&path).unwrap();
+            let g = PolicyFile::load(&path).unwrap();
+            assert_eq!(f, g);
+            assert!(f
+                .params()
+                .iter()
+                .zip(g.params())
+                .all(|(a, b)| a.to_bits() == b.to_bits()));
+            assert_eq!(g.critic_params().is_some(), critic);
+            let (mut pf, mut pg) = (f.policy(), g.policy());
+            let mut rng = ChaCha8Rng::seed_from_u64(5);
+            for _ in 0..500 {
+                let o = obs(&mut rng);
+                let (a, b) = (pf.act(&o), pg.act(&o));
+                assert_eq!(a.map(f32::to_bits), b.map(f32::to_bits));
+            }
+            // Saving again gives the same bytes (deterministic, diffable).
+            assert_eq!(fs::read_to_string(&path).unwrap(), g.to_json());
+        }
+    }
+
+    #[test]
+    fn shortest_f32_text_round_trips_every_bit_pattern_sampled() {
+        let mut rng = ChaCha8Rng::seed_from_u64(8);
+        let xs: Vec<f32> = (0..200_000)
+            .map(|_| f32::from_bits(rng.random::<u32>()))
+            .filter(|x| x.is_finite())
+            .collect();
+        let mut out = Vec::new();
+        xs.serialize(&mut serde_json::Serializer::with_formatter(
+            &mut out,
+            RowsFormatter::default(),
+        ))
+        .unwrap();
+        let back: Vec<f32> = serde_json::from_slice(&out).unwrap();
+        assert!(xs
+            .iter()
+            .zip(&back)
+            .all(|(a, b)| a.to_bits() == b.to_bits()));
+    }
+
+    #[test]
+    fn layout_is_pretty_small_and_one_row_per_line() {
+        let text = sample_file(Activation::Tanh, true).to_json();
+        assert!(text.starts_with(
+            "{\n  \"format\": \"metafly-policy/1\",\n  \"obs_layout\": \"drone2d-obs/1\",\n"
+        ));
+        assert!(text.len() < 200_000, "{} bytes", text.len());
+        // 64 + 64 + 2 weight rows in the actor, 64 + 64 + 1 in the critic.
+        let rows = text
+            .lines()
+            .filter(|l| l.trim_start().starts_with('[') && l.len() > 40)
+            .count();
+        assert_eq!(rows, 64 + 64 + 2 + 64 + 64 + 1);
+        assert!(text.contains("\"sizes\": [8, 64, 64, 2]"));
+        assert!(text.contains("\"activation\": \"tanh\""));
+        let v: Value = serde_json::from_str(&text).unwrap();
+        assert_eq!(v["actor"]["layers"].as_array().unwrap().len(), 3);
+        assert_eq!(v["provenance"]["evaluation"]["episodes"], 100);
+    }
+
+    /// The sample file's JSON with `edit` applied, then loaded.
+    fn load_edited(edit: impl FnOnce(&mut Value)) -> PolicyFileError {
+        let mut v: Value =
+            serde_json::from_str(&sample_file(Activation::Tanh, true).to_json()).unwrap();
+        edit(&mut v);
+        PolicyFile::from_json(serde_json::to_string_pretty(&v).unwrap().as_bytes()).unwrap_err()
+    }
+
+    #[test]
+    fn refuses_missing_or_wrong_format() {
+        let e = load_edited(|v| {
+            v.as_object_mut().unwrap().remove("format");
+        });
+        assert!(matches!(e, PolicyFileError::MissingFormat), "{e}");
+        let e = load_edited(|v| v["format"] = json!("metafly-policy/2"));
+        assert!(
+            matches!(&e, PolicyFileError::UnsupportedFormat { found } if found == "\"metafly-policy/2\""),
+            "{e}"
+        );
+        assert!(e.to_string().contains("metafly-policy/1"));
+        let e = load_edited(|v| v["format"] = json!(1));
+        assert!(
+            matches!(e, PolicyFileError::UnsupportedFormat { .. }),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn refuses_wrong_obs_layout_and_action_mapping() {
+        let e = load_edited(|v| v["obs_layout"] = json!("drone2d-obs/0"));
+        assert!(
+            matches!(&e, PolicyFileError::ObsLayout { found } if found == "drone2d-obs/0"),
+            "{e}"
+        );
+        let e = load_edited(|v| v["action_mapping"] = json!("a -> u = a"));
+        assert!(matches!(e, PolicyFileError::ActionMapping { .. }), "{e}");
+    }
+
+    #[test]
+    fn refuses_shapes_that_do_not_match_the_architecture() {
+        let e = load_edited(|v| {
+            v["actor"]["layers"][1]["w"][5]
+                .as_array_mut()
+                .unwrap()
+                .pop()
+                .map(|_| ())
+                .unwrap()
+        });
+        assert!(
+            matches!(&e, PolicyFileError::Shape { what, expected: 64, found: 63 } if what == "actor layer 1 w[5] length"),
+            "{e}"
+        );
+        let e = load_edited(|v| v["critic"]["layers"][2]["b"] = json!([0.0, 1.0]));
+        assert!(
+            matches!(&e, PolicyFileError::Shape { what, expected: 1, found: 2 } if what == "critic layer 2 b length"),
+            "{e}"
+        );
+        let e = load_edited(|v| {
+            v["actor"]["layers"].as_array_mut().unwrap().pop();
+        });
+        assert!(
+            matches!(&e, PolicyFileError::Shape { what, .. } if what == "actor layers"),
+            "{e}"
+        );
+        let e = load_edited(|v| v["log_std"] = json!([0.0]));
+        assert!(
+            matches!(&e, PolicyFileError::Shape { what, .. } if what == "log_std"),
+            "{e}"
+        );
+        let e = load_edited(|v| v["normaliser"]["var"] = json!([1.0, 1.0]));
+        assert!(
+            matches!(&e, PolicyFileError::Shape { what, expected: 8, found: 2 } if what == "normaliser var"),
+            "{e}"
+        );
+        // Architecture itself: wrong observation width, wrong critic output.
+        let e = load_edited(|v| v["actor"]["sizes"] = json!([10, 64, 64, 2]));
+        assert!(
+            matches!(e, PolicyFileError::Architecture { net: "actor", .. }),
+            "{e}"
+        );
+        let e = load_edited(|v| v["critic"]["sizes"] = json!([8, 64, 64, 2]));
+        assert!(
+            matches!(e, PolicyFileError::Architecture { net: "critic", .. }),
+            "{e}"
+        );
+        let e = load_edited(|v| v["actor"]["sizes"] = json!([8, 0, 2]));
+        assert!(matches!(e, PolicyFileError::Architecture { .. }), "{e}");
+    }
+
+    #[test]
+    fn refuses_non_finite_values_and_negative_variance() {
+        // 1e39 is a valid JSON number but overflows f32: serde_json refuses
+        // it with its position (JSON itself has no NaN or infinity).
+        let e = load_edited(|v| v["actor"]["layers"][0]["w"][3][2] = json!(1e39));
+        assert!(
+            matches!(&e, PolicyFileError::Json { message, line, .. } if message.contains("out of range") && *line > 1),
+            "{e}"
+        );
+        let e = load_edited(|v| v["log_std"][1] = json!(-1e300));
+        assert!(
+            matches!(&e, PolicyFileError::Json { message, .. } if message.contains("out of range")),
+            "{e}"
+        );
+        let e = load_edited(|v| v["normaliser"]["var"][4] = json!(-0.25));
+        assert!(
+            matches!(e, PolicyFileError::NegativeVariance { dim: 4, value } if value == -0.25),
+            "{e}"
+        );
+        // JSON has no NaN: serde_json writes it as null, which is refused as a type error.
+        let e = load_edited(|v| v["normaliser"]["mean"][0] = Value::Null);
+        assert!(
+            matches!(
+                e,
+                PolicyFileError::Json {
+                    kind: "policy JSON",
+                    ..
+                }
+            ),
+            "{e}"
+        );
+        // In memory, non-finite statistics and parameters are refused too.
+        assert!(matches!(
+            PolicyFileError::from(Normaliser::new([f64::NAN; 8], [1.0; 8], 1).unwrap_err()),
+            PolicyFileError::NonFiniteNormaliser {
+                field: "mean",
+                dim: 0,
+                ..
+            }
+        ));
+        let f = sample_file(Activation::Tanh, false);
+        let mut p = f.params().to_vec();
+        p[7] = f32::NAN;
+        let e = PolicyFile::new(
+            f.model().clone(),
+            p,
+            Normaliser::identity(),
+            Provenance::default(),
+        )
+        .unwrap_err();
+        assert!(
+            matches!(&e, PolicyFileError::NonFinite { what, .. } if what == "parameter 7"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn refuses_truncated_corrupt_or_unknown_json_with_position() {
+        let text = sample_file(Activation::Tanh, true).to_json();
+        let cut = &text.as_bytes()[..text.len() / 2];
+        match PolicyFile::from_json(cut).unwrap_err() {
+            PolicyFileError::Json {
+                kind: "JSON",
+                line,
+                column,
+                ..
+            } => {
+                assert_eq!(line, 1 + cut.iter().filter(|&&c| c == b'\n').count());
+                assert!(column > 0);
+            }
+            e => panic!("{e}"),
+        }
+        let mut bad = text.clone().into_bytes();
+        let at = text.find("\"seed\"").unwrap();
+        bad[at + 8] = b'#';
+        let e = PolicyFile::from_json(&bad).unwrap_err();
+        assert!(
+            matches!(e, PolicyFileError::Json { kind: "JSON", line, .. } if line > 100),
+            "{e}"
+        );
+        assert!(e.to_string().contains("line"), "{e}");
+        let e = PolicyFile::from_json(b"").unwrap_err();
+        assert!(matches!(e, PolicyFileError::Json { .. }), "{e}");
+        let e = load_edited(|v| v["normaliser"]["extra"] = json!(1));
+        assert!(
+            matches!(&e, PolicyFileError::Json { kind: "policy JSON", message, .. } if message.contains("extra")),
+            "{e}"
+        );
+        let e = load_edited(|v| {
+            v.as_object_mut().unwrap().remove("provenance");
+        });
+        assert!(
+            matches!(&e, PolicyFileError::Json { message, .. } if message.contains("provenance")),
+            "{e}"
+        );
+        let e = PolicyFile::load("/nonexistent/metafly/policy.json").unwrap_err();
+        assert!(matches!(e, PolicyFileError::Read { .. }), "{e}");
+    }
+
+    #[test]
+    fn save_atomic_replaces_whole_files_and_never_clobbers_on_error() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("p.json");
+        fs::write(&path, "old contents").unwrap();
+        let f = sample_file(Activation::Tanh, true);
+        f.save_atomic(&path).unwrap();
+        assert_eq!(PolicyFile::load(&path).unwrap(), f);
+
+        // Renaming onto a directory fails: the directory stays, no temp file remains.
+        let blocked = dir.path().join("blocked");
+        fs::create_dir(&blocked).unwrap();
+        fs::write(blocked.join("keep"), "x").unwrap();
+        let e = f.save_atomic(&blocked).unwrap_err();
+        assert!(matches!(e, PolicyFileError::Write { .. }), "{e}");
+        assert!(blocked.join("keep").exists());
+        // A missing directory fails before anything is written.
+        assert!(f.save_atomic(dir.path().join("missing/p.json")).is_err());
+        let names: Vec<_> = fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
+        assert_eq!(names.len(), 2, "{names:?}");
+        assert_eq!(PolicyFile::load(&path).unwrap(), f);
+    }
+}
