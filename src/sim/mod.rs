@@ -3,7 +3,8 @@
 //!
 //! * [`rng`]: MT19937 seeded like Python's `random.seed(k)`, and injected draws.
 //! * [`dynamics`]: three rigid bodies, six pivot joints, Chipmunk's sequential-impulse step.
-//! * [`params`]: grouped task parameters (dynamics, MDP, sensing) and scenario files.
+//! * [`params`]: grouped task parameters (dynamics, MDP, sensing) and their validation.
+//! * [`scenario`]: named task distributions from `sitl/scenarios/*.toml`, per-episode sampling.
 //! * [`obs`]: the one observation builder, shared by training and flight.
 //! * [`env`]: episode logic: draws, throw, fall steps, thrust mapping, reward, termination.
 //! * [`reference`]: reader and verifier for the recorded reference trajectories.
@@ -18,6 +19,7 @@ pub mod obs;
 pub mod params;
 pub mod reference;
 pub mod rng;
+pub mod scenario;
 pub mod vec_env;
 
 /// Observation length (o0–o7).
