@@ -5,6 +5,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+mod bench;
 mod sim;
 
 /// metafly: fly and adapt a Reptile+GAIL meta-policy for a planar drone over MAVLink.
@@ -20,6 +21,9 @@ enum Command {
     /// The bundled simulator core: run headless episodes, verify against reference files.
     #[command(subcommand)]
     Sim(sim::SimCommand),
+    /// Throughput measurements that print their figures.
+    #[command(subcommand)]
+    Bench(bench::BenchCommand),
 }
 
 /// Parses the command line and runs it; prints the error chain on failure.
@@ -27,6 +31,7 @@ pub fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Sim(c) => sim::run(c),
+        Command::Bench(c) => bench::run(c),
     };
     match result {
         Ok(code) => code,
