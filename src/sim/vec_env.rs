@@ -726,6 +726,21 @@ mod tests {
     }
 
     #[test]
+    fn vec_env_can_move_between_threads() {
+        fn send_sync<T: Send + Sync>() {}
+        send_sync::<VecEnv>();
+        let v = VecEnv::new(Scenario::default(), 2, 0, 2);
+        let obs = thread::spawn(move || {
+            let mut v = v;
+            v.step(&[[0.0, 0.0]; 2]);
+            v.obs().to_vec()
+        })
+        .join()
+        .unwrap();
+        assert_eq!(obs.len(), 2);
+    }
+
+    #[test]
     fn idle_workers_park_and_resume() {
         let mut v = VecEnv::with_spin(Scenario::default(), 4, 0, 2, Duration::from_micros(1));
         let mut w = VecEnv::new(Scenario::default(), 4, 0, 1);
