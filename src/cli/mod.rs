@@ -6,7 +6,10 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 mod bench;
+mod common;
+mod eval;
 mod sim;
+mod train;
 
 /// metafly: fly and adapt a Reptile+GAIL meta-policy for a planar drone over MAVLink.
 #[derive(Parser, Debug)]
@@ -24,6 +27,11 @@ enum Command {
     /// Throughput measurements that print their figures.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
+    /// Train a policy: PPO (and the imitation and meta-learners).
+    #[command(subcommand)]
+    Train(train::TrainCommand),
+    /// Evaluate a policy file deterministically over episode seeds.
+    Eval(eval::EvalArgs),
 }
 
 /// Parses the command line and runs it; prints the error chain on failure.
@@ -32,6 +40,8 @@ pub fn main() -> ExitCode {
     let result = match cli.command {
         Command::Sim(c) => sim::run(c),
         Command::Bench(c) => bench::run(c),
+        Command::Train(c) => train::run(c),
+        Command::Eval(a) => eval::run(a),
     };
     match result {
         Ok(code) => code,

@@ -41,12 +41,8 @@ use crate::sim::{ACT_DIM, OBS_DIM, OBS_LAYOUT};
 /// Value of the `format` field this build reads and writes.
 pub const POLICY_FORMAT: &str = "metafly-policy/1";
 
-/// The action convention every policy file declares: network outputs
-/// `a ∈ [-1, 1]²` map to normalised thrust `u = a/2 + 0.5` (see
-/// [`crate::frames`]), first the rear motor (motor 1, env left), then the
-/// front motor (motor 2, env right).
-pub const ACTION_MAPPING: &str =
-    "a in [-1,1]^2 -> u = a/2 + 0.5; [rear(motor 1, env left), front(motor 2, env right)]";
+/// The action convention every policy file declares (see [`crate::frames`]).
+pub use crate::frames::ACTION_MAPPING;
 
 /// Where a policy came from.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]

@@ -221,6 +221,11 @@ impl Normaliser {
         &self.var
     }
 
+    /// Per-dimension scale `sqrt(var + 1e-8)` that inputs are divided by.
+    pub fn std(&self) -> &[f64; OBS_DIM] {
+        &self.std
+    }
+
     /// Number of samples the statistics came from.
     pub fn count(&self) -> u64 {
         self.count

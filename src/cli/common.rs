@@ -1,0 +1,76 @@
+//! Helpers shared by the commands: provenance, progress bars, CSV curves.
+
+use std::io::Write;
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use metafly::learn::eval::EvalSummary;
+use metafly::policy::Provenance;
+
+/// The code revision this binary was built from.
+pub const CODE_REVISION: &str = env!("METAFLY_GIT_REV");
+
+/// Provenance of a policy made by this process.
+pub fn provenance(
+    seed: u64,
+    env_steps: u64,
+    wall_time_s: f64,
+    eval: Option<&EvalSummary>,
+) -> Provenance {
+    Provenance {
+        command_line: std::env::args().collect(),
+        seed,
+        code_revision: CODE_REVISION.to_string(),
+        env_steps,
+        wall_time_s,
+        evaluation: eval.map(|e| match serde_json::to_value(e) {
+            Ok(serde_json::Value::Object(m)) => m,
+            _ => serde_json::Map::new(),
+        }),
+    }
+}
+
+/// A progress bar over `total` env steps (hidden when stderr is not a terminal).
+pub fn steps_bar(total: u64) -> ProgressBar {
+    let bar = ProgressBar::new(total);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} steps {per_sec} {msg}",
+        )
+        .expect("valid template"),
+    );
+    bar
+}
+
+/// A CSV file with a header line, flushed per row so a killed run keeps its curve.
+pub struct Csv {
+    out: std::io::BufWriter<std::fs::File>,
+}
+
+impl Csv {
+    /// Creates `path` (and its directory) with `header`.
+    pub fn create(path: &Path, header: &str) -> Result<Self> {
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        }
+        let f =
+            std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
+        let mut out = std::io::BufWriter::new(f);
+        writeln!(out, "{header}")?;
+        Ok(Csv { out })
+    }
+
+    /// Appends one row.
+    pub fn row(&mut self, fields: &[String]) -> Result<()> {
+        writeln!(self.out, "{}", fields.join(","))?;
+        self.out.flush()?;
+        Ok(())
+    }
+}
+
+/// Where a learning curve goes by default: beside the output, `.curve.csv`.
+pub fn default_curve_path(out: &Path) -> std::path::PathBuf {
+    out.with_extension("curve.csv")
+}

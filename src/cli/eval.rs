@@ -1,0 +1,69 @@
+//! `metafly eval`: deterministic evaluation of a policy file on a scenario.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::{Context, Result};
+use clap::Args;
+
+use metafly::learn::eval::evaluate;
+use metafly::policy::PolicyFile;
+
+use super::bench::scenario_arg;
+
+#[derive(Args, Debug)]
+pub struct EvalArgs {
+    /// Policy file to evaluate.
+    #[arg(long)]
+    pub policy: PathBuf,
+    /// Scenario: a shipped name or a path to a .toml file.
+    #[arg(long, default_value = "sitl/scenarios/default.toml")]
+    pub scenario: String,
+    /// Number of episodes.
+    #[arg(long, default_value_t = 200)]
+    pub episodes: usize,
+    /// Seed of the first episode; episode i uses seed + i (Python's random.seed on the default scenario).
+    #[arg(long, default_value_t = 1000)]
+    pub seed: u64,
+    /// Print one JSON object instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn run(a: EvalArgs) -> Result<ExitCode> {
+    anyhow::ensure!(a.episodes > 0, "--episodes must be positive");
+    let file = PolicyFile::load(&a.policy)?;
+    let scenario = scenario_arg(&a.scenario).context("loading the scenario")?;
+    let mut policy = file.policy();
+    let (s, _) = evaluate(
+        &mut policy,
+        |seed| scenario.episode_params(seed),
+        a.seed,
+        a.episodes,
+    );
+    if a.json {
+        let mut v = serde_json::to_value(&s)?;
+        v["policy"] = a.policy.display().to_string().into();
+        v["scenario"] = scenario.name.clone().into();
+        println!("{v}");
+    } else {
+        println!(
+            "policy {} on scenario {} (seeds {}..{})",
+            a.policy.display(),
+            scenario.name,
+            a.seed,
+            a.seed + a.episodes as u64 - 1
+        );
+        println!("{:<22} {:>10}", "episodes", s.episodes);
+        println!("{:<22} {:>10.1}", "mean return", s.mean_return);
+        println!("{:<22} {:>10.1}", "median return", s.median_return);
+        println!("{:<22} {:>9.1}%", "failure rate", 100.0 * s.failure_rate);
+        println!("{:<22} {:>10.1}", "mean length", s.mean_length);
+        println!("{:<22} {:>9.1}%", "arrival rate", 100.0 * s.arrival_rate);
+        println!(
+            "{:<22} {:>10.3}",
+            "mean final distance m", s.mean_final_distance_m
+        );
+    }
+    Ok(ExitCode::SUCCESS)
+}

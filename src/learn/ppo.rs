@@ -1,0 +1,912 @@
+//! Proximal Policy Optimisation following Stable-Baselines3 / CleanRL
+//! `ppo_continuous_action`: GAE, the clipped surrogate, per-minibatch
+//! advantage normalisation, MSE value loss (optionally clipped), entropy
+//! bonus, minibatch epochs, global grad-norm clipping, actions clipped to
+//! the bounds only for the env (the unclipped sample is what is trained on),
+//! bootstrapping on time-limit truncation, orthogonal init and optional
+//! linear learning-rate annealing.
+//!
+//! The learner is split in three calls so that GAIL can swap the reward:
+//! [`Ppo::collect`] fills the rollout buffer from a [`VecEnv`],
+//! [`Ppo::compute_advantages`] runs GAE over the env reward or any other
+//! per-step reward, [`Ppo::update`] does the epochs. [`Ppo::iterate`] is the
+//! three in a row with the env reward.
+//!
+//! Speed: the rollout evaluates actor and critic once per step for all envs
+//! as one batch; the update runs the actor and the critic on the two cores
+//! (`rayon::join`) over batched matrix kernels of [`crate::nn`].
+//!
+//! Normalisation follows the paper: observation statistics are gathered
+//! from the experience of a training stage and frozen; at a stage boundary
+//! the new statistics replace the old ones and the first layers of the actor
+//! and critic are re-parameterised so that the networks compute exactly the
+//! same function of the raw observation (see [`fold_normaliser`]).
+
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::nn::{
+    clip_grad_norm, Activation, ActorCritic, Adam, AdamConfig, DiagGaussian, Mlp, MlpWorkspace,
+};
+use crate::policy::normaliser::{Normaliser, RunningStats};
+use crate::sim::vec_env::{EpisodeEnd, EpisodeStats, VecEnv};
+use crate::sim::{Obs, ACT_DIM, OBS_DIM};
+
+/// PPO hyper-parameters. [`PpoConfig::sb3`] is Stable-Baselines3's default
+/// schedule; [`PpoConfig::fast`] is this crate's best measured schedule.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PpoConfig {
+    /// Parallel envs.
+    pub n_envs: usize,
+    /// Steps per env per rollout (rollout batch = n_envs × n_steps).
+    pub n_steps: usize,
+    /// Minibatch size.
+    pub batch_size: usize,
+    /// Passes over each rollout.
+    pub n_epochs: usize,
+    /// Discount.
+    pub gamma: f64,
+    /// GAE λ.
+    pub gae_lambda: f64,
+    /// Surrogate clip range.
+    pub clip_range: f64,
+    /// Value clip range (SB3 `clip_range_vf`), none by default.
+    pub clip_range_vf: Option<f64>,
+    /// Entropy coefficient.
+    pub ent_coef: f64,
+    /// Value-loss coefficient.
+    pub vf_coef: f64,
+    /// Global gradient-norm bound.
+    pub max_grad_norm: f64,
+    /// Adam learning rate (start value when annealing).
+    pub learning_rate: f64,
+    /// Anneal the learning rate linearly to 0 over the run.
+    pub anneal_lr: bool,
+    /// Adam ε.
+    pub adam_eps: f64,
+    /// L2 coefficient (the paper uses 1e-3 for its policy; SB3 0).
+    pub weight_decay: f64,
+    /// Normalise advantages per minibatch.
+    pub normalize_advantage: bool,
+    /// Multiplies the reward the learner sees (the env's is reported unscaled).
+    pub reward_scale: f64,
+    /// Hidden widths of actor and critic.
+    pub hidden: Vec<usize>,
+    /// Hidden activation.
+    pub activation: Activation,
+    /// Initial log standard deviation.
+    pub log_std_init: f64,
+    /// Refit and freeze the observation normaliser every this many
+    /// iterations (0 = never: keep the one the model came with).
+    pub normalise_every: usize,
+    /// Env threads.
+    pub threads: usize,
+}
+
+impl Default for PpoConfig {
+    fn default() -> Self {
+        Self::sb3()
+    }
+}
+
+impl PpoConfig {
+    /// SB3 2.x PPO defaults with `MlpPolicy` (2×64 tanh actor and critic),
+    /// the rollout of 2048 steps spread over 16 envs.
+    pub fn sb3() -> Self {
+        PpoConfig {
+            n_envs: 16,
+            n_steps: 128,
+            batch_size: 64,
+            n_epochs: 10,
+            gamma: 0.99,
+            gae_lambda: 0.95,
+            clip_range: 0.2,
+            clip_range_vf: None,
+            ent_coef: 0.0,
+            vf_coef: 0.5,
+            max_grad_norm: 0.5,
+            learning_rate: 3e-4,
+            anneal_lr: false,
+            adam_eps: 1e-5,
+            weight_decay: 0.0,
+            normalize_advantage: true,
+            reward_scale: 1.0,
+            hidden: vec![64, 64],
+            activation: Activation::Tanh,
+            log_std_init: 0.0,
+            normalise_every: 0,
+            threads: 2,
+        }
+    }
+
+    /// The schedule used to train the shipped expert: larger rollouts and
+    /// minibatches (better kernel efficiency), scaled rewards, annealing.
+    pub fn fast() -> Self {
+        PpoConfig {
+            n_envs: 64,
+            n_steps: 64,
+            batch_size: 512,
+            n_epochs: 5,
+            gamma: 0.99,
+            gae_lambda: 0.95,
+            learning_rate: 1e-3,
+            anneal_lr: true,
+            reward_scale: 0.05,
+            log_std_init: -0.5,
+            normalise_every: 10,
+            ..Self::sb3()
+        }
+    }
+
+    /// Rollout batch size.
+    pub fn rollout_len(&self) -> usize {
+        self.n_envs * self.n_steps
+    }
+
+    /// Checks the values are usable.
+    pub fn validate(&self) -> Result<(), String> {
+        let pos = |v: f64, k: &str| {
+            if v > 0.0 && v.is_finite() {
+                Ok(())
+            } else {
+                Err(format!("{k} must be positive, got {v}"))
+            }
+        };
+        if self.n_envs == 0 || self.n_steps == 0 || self.batch_size == 0 || self.n_epochs == 0 {
+            return Err("n_envs, n_steps, batch_size and n_epochs must be positive".into());
+        }
+        if self.batch_size > self.rollout_len() {
+            return Err(format!(
+                "batch_size {} exceeds the rollout of {}",
+                self.batch_size,
+                self.rollout_len()
+            ));
+        }
+        if !(0.0..=1.0).contains(&self.gamma) || !(0.0..=1.0).contains(&self.gae_lambda) {
+            return Err("gamma and gae_lambda must lie in [0, 1]".into());
+        }
+        pos(self.clip_range, "clip_range")?;
+        pos(self.learning_rate, "learning_rate")?;
+        pos(self.max_grad_norm, "max_grad_norm")?;
+        pos(self.reward_scale, "reward_scale")?;
+        if self.hidden.is_empty() || self.hidden.contains(&0) {
+            return Err("hidden widths must be positive".into());
+        }
+        Ok(())
+    }
+
+    /// The actor-critic architecture of this configuration.
+    pub fn model(&self) -> ActorCritic {
+        let sizes = |out| {
+            let mut s = vec![OBS_DIM];
+            s.extend(&self.hidden);
+            s.push(out);
+            s
+        };
+        ActorCritic {
+            actor: Mlp::new(&sizes(ACT_DIM), self.activation).expect("validated widths"),
+            critic: Some(Mlp::new(&sizes(1), self.activation).expect("validated widths")),
+        }
+    }
+}
+
+/// Figures of one finished iteration, for progress bars and learning curves.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct IterStats {
+    /// Iterations done.
+    pub iteration: usize,
+    /// Env steps so far.
+    pub env_steps: u64,
+    /// Episodes finished so far.
+    pub episodes: u64,
+    /// Episodes finished in this iteration.
+    pub iter_episodes: usize,
+    /// Mean env return of those (NaN if none finished).
+    pub mean_return: f64,
+    /// Their mean length.
+    pub mean_length: f64,
+    /// Their failure fraction.
+    pub failure_rate: f64,
+    /// Mean surrogate loss over the update.
+    pub policy_loss: f64,
+    /// Mean value loss.
+    pub value_loss: f64,
+    /// Fraction of samples whose ratio was clipped.
+    pub clip_fraction: f64,
+    /// Approximate KL between old and new policy.
+    pub approx_kl: f64,
+    /// Mean pre-clip gradient norm.
+    pub grad_norm: f64,
+    /// Current learning rate.
+    pub learning_rate: f64,
+    /// Policy standard deviations.
+    pub std: [f64; ACT_DIM],
+}
+
+/// A PPO learner: model, optimiser, frozen normaliser and rollout buffers.
+pub struct Ppo {
+    /// Configuration.
+    pub cfg: PpoConfig,
+    /// Architecture.
+    pub model: ActorCritic,
+    /// Flat parameters `[actor | log_std | critic]`.
+    pub params: Vec<f32>,
+    /// The frozen normaliser applied to every network input.
+    pub normaliser: Normaliser,
+    adam: Adam<f32>,
+    rng: ChaCha8Rng,
+    head: DiagGaussian,
+    stats: RunningStats,
+    // Rollout buffer, time-major [t][env].
+    obs: Vec<f32>,
+    actions: Vec<f32>,
+    logp: Vec<f32>,
+    values: Vec<f32>,
+    env_rewards: Vec<f32>,
+    /// γ·V(terminal obs) at truncated steps, 0 elsewhere.
+    bootstrap: Vec<f32>,
+    dones: Vec<bool>,
+    last_values: Vec<f32>,
+    advantages: Vec<f32>,
+    returns: Vec<f32>,
+    finished: Vec<EpisodeStats>,
+    /// Env steps collected so far.
+    pub env_steps: u64,
+    /// Episodes finished so far.
+    pub episodes: u64,
+    /// Iterations done.
+    pub iteration: usize,
+    total_steps: u64,
+    work: Work,
+}
+
+/// Reused scratch buffers (no allocation in the hot loop).
+struct Work {
+    ws_actor: MlpWorkspace<f32>,
+    ws_critic: MlpWorkspace<f32>,
+    obs_batch: Vec<f32>,
+    act_flat: Vec<f32>,
+    grads: Vec<f32>,
+    mb_obs: Vec<f32>,
+    mb_act: Vec<f32>,
+    mb_logp_old: Vec<f32>,
+    mb_adv: Vec<f32>,
+    mb_ret: Vec<f32>,
+    mb_val_old: Vec<f32>,
+    logp_new: Vec<f32>,
+    d_logp: Vec<f32>,
+    d_means: Vec<f32>,
+    d_values: Vec<f32>,
+    perm: Vec<usize>,
+}
+
+impl Work {
+    fn new() -> Self {
+        Work {
+            ws_actor: MlpWorkspace::new(),
+            ws_critic: MlpWorkspace::new(),
+            obs_batch: Vec::new(),
+            act_flat: Vec::new(),
+            grads: Vec::new(),
+            mb_obs: Vec::new(),
+            mb_act: Vec::new(),
+            mb_logp_old: Vec::new(),
+            mb_adv: Vec::new(),
+            mb_ret: Vec::new(),
+            mb_val_old: Vec::new(),
+            logp_new: Vec::new(),
+            d_logp: Vec::new(),
+            d_means: Vec::new(),
+            d_values: Vec::new(),
+            perm: Vec::new(),
+        }
+    }
+}
+
+/// Re-parameterises the first layer of `mlp` (params `p`) so that, fed
+/// inputs normalised by `new`, it computes what it computed fed inputs
+/// normalised by `old`: with σ = √(var + ε),
+/// `W' = W·diag(σ_new/σ_old)` and `b' = b + W·((μ_new − μ_old)/σ_old)`.
+pub fn fold_normaliser(mlp: &Mlp, p: &mut [f32], old: &Normaliser, new: &Normaliser) {
+    let l = mlp.layer_mut(p, 0);
+    let (so, sn) = (old.std(), new.std());
+    let (mo, mn) = (old.mean(), new.mean());
+    for o in 0..l.outputs {
+        let row = &mut l.w[o * l.inputs..(o + 1) * l.inputs];
+        let mut shift = 0.0f64;
+        for i in 0..l.inputs {
+            shift += row[i] as f64 * (mn[i] - mo[i]) / so[i];
+            row[i] = (row[i] as f64 * sn[i] / so[i]) as f32;
+        }
+        l.b[o] = (l.b[o] as f64 + shift) as f32;
+    }
+}
+
+impl Ppo {
+    /// A fresh learner with orthogonally initialised networks and an
+    /// identity normaliser; `total_steps` sets the annealing horizon.
+    pub fn new(cfg: PpoConfig, seed: u64, total_steps: u64) -> Self {
+        let model = cfg.model();
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let params = model.init::<f32, _>(cfg.log_std_init, &mut rng);
+        Self::from_parts(
+            cfg,
+            model,
+            params,
+            Normaliser::identity(),
+            seed,
+            total_steps,
+        )
+    }
+
+    /// A learner continuing from given networks and normaliser (fine-tuning,
+    /// GAIL inner loops, Reptile tasks).
+    pub fn from_parts(
+        cfg: PpoConfig,
+        model: ActorCritic,
+        params: Vec<f32>,
+        normaliser: Normaliser,
+        seed: u64,
+        total_steps: u64,
+    ) -> Self {
+        assert_eq!(params.len(), model.n_params(), "parameter vector length");
+        assert!(model.critic.is_some(), "PPO needs a critic");
+        let adam = Adam::new(
+            params.len(),
+            AdamConfig {
+                lr: cfg.learning_rate,
+                eps: cfg.adam_eps,
+                weight_decay: cfg.weight_decay,
+                ..AdamConfig::default()
+            },
+        );
+        let n = cfg.rollout_len();
+        Ppo {
+            head: DiagGaussian::new(ACT_DIM),
+            stats: RunningStats::new(OBS_DIM),
+            obs: vec![0.0; n * OBS_DIM],
+            actions: vec![0.0; n * ACT_DIM],
+            logp: vec![0.0; n],
+            values: vec![0.0; n],
+            env_rewards: vec![0.0; n],
+            bootstrap: vec![0.0; n],
+            dones: vec![false; n],
+            last_values: vec![0.0; cfg.n_envs],
+            advantages: vec![0.0; n],
+            returns: vec![0.0; n],
+            finished: Vec::new(),
+            rng: ChaCha8Rng::seed_from_u64(seed ^ 0x7070_6f00),
+            adam,
+            cfg,
+            model,
+            params,
+            normaliser,
+            env_steps: 0,
+            episodes: 0,
+            iteration: 0,
+            total_steps,
+            work: Work::new(),
+        }
+    }
+
+    /// The stored (unclipped) actions of the last rollout, time-major.
+    pub fn rollout_actions(&self) -> &[f32] {
+        &self.actions
+    }
+
+    /// The stored normalised observations of the last rollout, time-major.
+    pub fn rollout_obs(&self) -> &[f32] {
+        &self.obs
+    }
+
+    /// Episode-end flags of the last rollout, time-major.
+    pub fn rollout_dones(&self) -> &[bool] {
+        &self.dones
+    }
+
+    /// Env rewards of the last rollout (unscaled), time-major.
+    pub fn rollout_env_rewards(&self) -> &[f32] {
+        &self.env_rewards
+    }
+
+    /// Episodes that finished during the last rollout.
+    pub fn finished(&self) -> &[EpisodeStats] {
+        &self.finished
+    }
+
+    fn normalise_batch(&self, raw: &[Obs], out: &mut Vec<f32>) {
+        out.resize(raw.len() * OBS_DIM, 0.0);
+        self.normaliser.apply_rows(raw, out);
+    }
+
+    /// Runs `n_steps` steps in every env with sampled actions and fills the
+    /// rollout buffer; gathers observation statistics for the next
+    /// normaliser refit.
+    pub fn collect(&mut self, venv: &mut VecEnv) {
+        let (n_envs, n_steps) = (self.cfg.n_envs, self.cfg.n_steps);
+        assert_eq!(venv.len(), n_envs, "VecEnv size must equal n_envs");
+        let gamma = self.cfg.gamma as f32;
+        self.finished.clear();
+        let mut w = std::mem::replace(&mut self.work, Work::new());
+        for t in 0..n_steps {
+            for o in venv.obs() {
+                self.stats.push(o);
+            }
+            self.normalise_batch(venv.obs(), &mut w.obs_batch);
+            let parts = self.model.split(&self.params);
+            let means = self
+                .model
+                .actor
+                .forward_batch(parts.actor, &w.obs_batch, &mut w.ws_actor);
+            let critic = self.model.critic.as_ref().expect("critic");
+            let values = critic.forward_batch(
+                parts.critic.expect("critic"),
+                &w.obs_batch,
+                &mut w.ws_critic,
+            );
+            let base = t * n_envs;
+            w.act_flat.clear();
+            for j in 0..n_envs {
+                let i = base + j;
+                let mean = &means[j * ACT_DIM..(j + 1) * ACT_DIM];
+                let a = &mut self.actions[i * ACT_DIM..(i + 1) * ACT_DIM];
+                self.head.sample(mean, parts.log_std, &mut self.rng, a);
+                self.logp[i] = self.head.log_prob(mean, parts.log_std, a);
+                self.values[i] = values[j];
+                w.act_flat.extend(a.iter().map(|v| v.clamp(-1.0, 1.0)));
+            }
+            self.obs[base * OBS_DIM..(base + n_envs) * OBS_DIM].copy_from_slice(&w.obs_batch);
+            venv.step_flat(&w.act_flat);
+            for j in 0..n_envs {
+                let i = base + j;
+                self.env_rewards[i] = venv.rewards()[j] as f32;
+                self.dones[i] = venv.done(j);
+                self.bootstrap[i] = 0.0;
+            }
+            // Time-limit truncation: bootstrap from the value of the
+            // terminal observation, as SB3 does.
+            for j in 0..n_envs {
+                if venv.truncated()[j] {
+                    if let Some(term) = venv.terminal_obs(j) {
+                        let x = self.normaliser.apply(term);
+                        let critic = self.model.critic.as_ref().expect("critic");
+                        let parts = self.model.split(&self.params);
+                        let v = critic.forward_batch(
+                            parts.critic.expect("critic"),
+                            &x[..],
+                            &mut w.ws_critic,
+                        )[0];
+                        self.bootstrap[base + j] = gamma * v;
+                    }
+                }
+            }
+            for s in venv.finished() {
+                self.finished.push(*s);
+            }
+        }
+        self.normalise_batch(venv.obs(), &mut w.obs_batch);
+        let parts = self.model.split(&self.params);
+        let critic = self.model.critic.as_ref().expect("critic");
+        let v = critic.forward_batch(
+            parts.critic.expect("critic"),
+            &w.obs_batch,
+            &mut w.ws_critic,
+        );
+        self.last_values.copy_from_slice(v);
+        self.work = w;
+        self.env_steps += (n_envs * n_steps) as u64;
+        self.episodes += self.finished.len() as u64;
+    }
+
+    /// GAE(γ, λ) over `rewards` (time-major, one per stored step; `None` =
+    /// the env reward), scaled by `reward_scale`.
+    pub fn compute_advantages(&mut self, rewards: Option<&[f32]>) {
+        let (n_envs, n_steps) = (self.cfg.n_envs, self.cfg.n_steps);
+        let rewards = rewards.unwrap_or(&self.env_rewards);
+        assert_eq!(
+            rewards.len(),
+            n_envs * n_steps,
+            "one reward per stored step"
+        );
+        gae(
+            rewards,
+            &self.bootstrap,
+            &self.values,
+            &self.dones,
+            &self.last_values,
+            n_envs,
+            self.cfg.gamma as f32,
+            self.cfg.gae_lambda as f32,
+            self.cfg.reward_scale as f32,
+            &mut self.advantages,
+        );
+        for ((r, a), v) in self
+            .returns
+            .iter_mut()
+            .zip(&self.advantages)
+            .zip(&self.values)
+        {
+            *r = a + v;
+        }
+    }
+
+    /// The epochs of minibatch updates over the last rollout.
+    pub fn update(&mut self) -> IterStats {
+        let n = self.cfg.rollout_len();
+        let bs = self.cfg.batch_size;
+        let lr = if self.cfg.anneal_lr && self.total_steps > 0 {
+            let frac =
+                1.0 - (self.env_steps.saturating_sub(n as u64)) as f64 / self.total_steps as f64;
+            self.cfg.learning_rate * frac.max(0.0)
+        } else {
+            self.cfg.learning_rate
+        };
+        self.adam.config.lr = lr;
+        let mut w = std::mem::replace(&mut self.work, Work::new());
+        w.perm.clear();
+        w.perm.extend(0..n);
+        w.grads.resize(self.params.len(), 0.0);
+        let (mut pl_sum, mut vl_sum, mut cf_sum, mut kl_sum, mut gn_sum, mut count) =
+            (0.0, 0.0, 0.0, 0.0, 0.0, 0usize);
+        for _ in 0..self.cfg.n_epochs {
+            w.perm.shuffle(&mut self.rng);
+            for start in (0..n).step_by(bs) {
+                // SB3 drops nothing: a short last minibatch is used as is.
+                let m = bs.min(n - start);
+                w.mb_obs.clear();
+                w.mb_act.clear();
+                w.mb_logp_old.clear();
+                w.mb_adv.clear();
+                w.mb_ret.clear();
+                w.mb_val_old.clear();
+                for k in start..start + m {
+                    let i = w.perm[k];
+                    w.mb_obs
+                        .extend_from_slice(&self.obs[i * OBS_DIM..(i + 1) * OBS_DIM]);
+                    w.mb_act
+                        .extend_from_slice(&self.actions[i * ACT_DIM..(i + 1) * ACT_DIM]);
+                    w.mb_logp_old.push(self.logp[i]);
+                    w.mb_adv.push(self.advantages[i]);
+                    w.mb_ret.push(self.returns[i]);
+                    w.mb_val_old.push(self.values[i]);
+                }
+                if self.cfg.normalize_advantage && m > 1 {
+                    normalise(&mut w.mb_adv);
+                }
+                let (pl, vl, cf, kl) = self.minibatch_grads(&mut w, m);
+                let gn = clip_grad_norm(&mut w.grads, self.cfg.max_grad_norm);
+                self.adam.step(&mut self.params, &w.grads);
+                pl_sum += pl;
+                vl_sum += vl;
+                cf_sum += cf;
+                kl_sum += kl;
+                gn_sum += gn;
+                count += 1;
+            }
+        }
+        self.work = w;
+        if self.cfg.normalise_every > 0 && (self.iteration + 1).is_multiple_of(self.cfg.normalise_every) {
+            self.refit_normaliser();
+        }
+        self.iteration += 1;
+        let c = count.max(1) as f64;
+        let f = &self.finished;
+        let k = f.len();
+        let kk = k.max(1) as f64;
+        let log_std = self.model.split(&self.params).log_std;
+        IterStats {
+            iteration: self.iteration,
+            env_steps: self.env_steps,
+            episodes: self.episodes,
+            iter_episodes: k,
+            mean_return: if k == 0 {
+                f64::NAN
+            } else {
+                f.iter().map(|e| e.ret).sum::<f64>() / kk
+            },
+            mean_length: if k == 0 {
+                f64::NAN
+            } else {
+                f.iter().map(|e| e.len as f64).sum::<f64>() / kk
+            },
+            failure_rate: if k == 0 {
+                f64::NAN
+            } else {
+                f.iter()
+                    .filter(|e| !matches!(e.end, EpisodeEnd::TimeLimit))
+                    .count() as f64
+                    / kk
+            },
+            policy_loss: pl_sum / c,
+            value_loss: vl_sum / c,
+            clip_fraction: cf_sum / c,
+            approx_kl: kl_sum / c,
+            grad_norm: gn_sum / c,
+            learning_rate: lr,
+            std: [(log_std[0] as f64).exp(), (log_std[1] as f64).exp()],
+        }
+    }
+
+    /// Gradients of the PPO loss on one minibatch into `w.grads`; returns
+    /// (policy loss, value loss, clip fraction, approx KL).
+    fn minibatch_grads(&mut self, w: &mut Work, m: usize) -> (f64, f64, f64, f64) {
+        let model = &self.model;
+        let params = &self.params;
+        let head = self.head;
+        let clip = self.cfg.clip_range as f32;
+        let ent_coef = self.cfg.ent_coef as f32;
+        let vf_coef = self.cfg.vf_coef as f32;
+        let clip_vf = self.cfg.clip_range_vf.map(|c| c as f32);
+        w.grads.iter_mut().for_each(|g| *g = 0.0);
+        let a_len = model.actor.n_params();
+        let ls_len = model.act_dim();
+        let (g_actor, rest) = w.grads.split_at_mut(a_len);
+        let (g_log_std, g_critic) = rest.split_at_mut(ls_len);
+        let parts = model.split(params);
+        let Work {
+            ws_actor,
+            ws_critic,
+            mb_obs,
+            mb_act,
+            mb_logp_old,
+            mb_adv,
+            mb_ret,
+            mb_val_old,
+            logp_new,
+            d_logp,
+            d_means,
+            d_values,
+            ..
+        } = w;
+        let actor_side = || {
+            let means = model.actor.forward_batch(parts.actor, mb_obs, ws_actor);
+            logp_new.resize(m, 0.0);
+            head.log_prob_batch(means, parts.log_std, mb_act, logp_new);
+            d_logp.resize(m, 0.0);
+            let (mut pl, mut cf, mut kl) = (0.0f64, 0.0f64, 0.0f64);
+            let inv_m = 1.0 / m as f32;
+            for i in 0..m {
+                let log_ratio = logp_new[i] - mb_logp_old[i];
+                let ratio = log_ratio.exp();
+                let adv = mb_adv[i];
+                let s1 = ratio * adv;
+                let s2 = ratio.clamp(1.0 - clip, 1.0 + clip) * adv;
+                // loss = -min(s1, s2); its gradient flows only through the
+                // unclipped branch when that branch is the minimum.
+                pl -= s1.min(s2) as f64;
+                d_logp[i] = if s1 <= s2 { -adv * ratio * inv_m } else { 0.0 };
+                if (ratio - 1.0).abs() > clip {
+                    cf += 1.0;
+                }
+                kl += ((ratio - 1.0) - log_ratio) as f64;
+            }
+            d_means.resize(m * ACT_DIM, 0.0);
+            head.log_prob_backward_batch(means, parts.log_std, mb_act, d_logp, d_means, g_log_std);
+            // Entropy bonus: loss -= ent_coef · H, ∂H/∂log σ = 1.
+            if ent_coef != 0.0 {
+                head.entropy_grad(-ent_coef, g_log_std);
+            }
+            model
+                .actor
+                .backward_batch(parts.actor, ws_actor, d_means, g_actor, None);
+            let mf = m as f64;
+            (pl / mf, cf / mf, kl / mf)
+        };
+        let critic_side = || {
+            let critic = model.critic.as_ref().expect("critic");
+            let values = critic.forward_batch(parts.critic.expect("critic"), mb_obs, ws_critic);
+            d_values.resize(m, 0.0);
+            let vl = match clip_vf {
+                None => crate::nn::value_loss(values, mb_ret, d_values),
+                Some(c) => crate::nn::clipped_value_loss(values, mb_val_old, mb_ret, c, d_values),
+            };
+            d_values.iter_mut().for_each(|d| *d *= vf_coef);
+            critic.backward_batch(
+                parts.critic.expect("critic"),
+                ws_critic,
+                d_values,
+                g_critic,
+                None,
+            );
+            vl as f64
+        };
+        let ((pl, cf, kl), vl) = rayon::join(actor_side, critic_side);
+        (pl, vl, cf, kl)
+    }
+
+    /// Freezes the statistics gathered since the last refit into a new
+    /// normaliser and folds the change into the first layers, so the
+    /// networks' function of the raw observation is unchanged.
+    pub fn refit_normaliser(&mut self) {
+        if self.stats.count() < 2 {
+            return;
+        }
+        let Ok(new) = Normaliser::from_stats(&self.stats) else {
+            return;
+        };
+        let old = std::mem::replace(&mut self.normaliser, new);
+        let a_len = self.model.actor.n_params();
+        let (actor, rest) = self.params.split_at_mut(a_len);
+        fold_normaliser(&self.model.actor, actor, &old, &self.normaliser);
+        if let Some(c) = &self.model.critic {
+            let critic = &mut rest[self.model.act_dim()..];
+            fold_normaliser(c, critic, &old, &self.normaliser);
+        }
+        // The first layers' moments refer to the old parameterisation.
+        self.adam.reset();
+        self.stats = RunningStats::new(OBS_DIM);
+    }
+
+    /// One full iteration on the env reward: collect, GAE, update.
+    pub fn iterate(&mut self, venv: &mut VecEnv) -> IterStats {
+        self.collect(venv);
+        self.compute_advantages(None);
+        self.update()
+    }
+}
+
+/// Generalised advantage estimation over a time-major buffer of `n_envs`
+/// columns. `bootstrap[i]` (γ·V of a truncated episode's terminal state) is
+/// added to the reward; `dones[i]` cuts the recursion after step `i`;
+/// `last_values` are V of the observations after the rollout.
+#[allow(clippy::too_many_arguments)]
+pub fn gae(
+    rewards: &[f32],
+    bootstrap: &[f32],
+    values: &[f32],
+    dones: &[bool],
+    last_values: &[f32],
+    n_envs: usize,
+    gamma: f32,
+    lambda: f32,
+    reward_scale: f32,
+    advantages: &mut [f32],
+) {
+    let n = rewards.len();
+    let n_steps = n / n_envs;
+    for (j, &last) in last_values.iter().enumerate().take(n_envs) {
+        let mut next_adv = 0.0f32;
+        let mut next_value = last;
+        for t in (0..n_steps).rev() {
+            let i = t * n_envs + j;
+            let not_done = if dones[i] { 0.0 } else { 1.0 };
+            // The bootstrap is a value, already in scaled-reward units.
+            let r = rewards[i] * reward_scale + bootstrap[i];
+            let delta = r + gamma * next_value * not_done - values[i];
+            next_adv = delta + gamma * lambda * not_done * next_adv;
+            advantages[i] = next_adv;
+            next_value = values[i];
+        }
+    }
+}
+
+fn normalise(x: &mut [f32]) {
+    let n = x.len() as f64;
+    let mean = x.iter().map(|&v| v as f64).sum::<f64>() / n;
+    // SB3 uses torch's unbiased std.
+    let var = x.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0);
+    let inv = 1.0 / (var.sqrt() + 1e-8);
+    for v in x {
+        *v = ((*v as f64 - mean) * inv) as f32;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn gae_matches_hand_computation() {
+        // One env, three steps, episode ends after step 1 (index 1).
+        let r = [1.0, 2.0, 3.0];
+        let v = [0.5, 0.25, 1.0];
+        let dones = [false, true, false];
+        let boot = [0.0, 0.0, 0.0];
+        let (g, l) = (0.9f32, 0.8f32);
+        let mut adv = [0.0; 3];
+        gae(&r, &boot, &v, &dones, &[2.0], 1, g, l, 1.0, &mut adv);
+        let d2 = 3.0 + g * 2.0 - 1.0;
+        let a2 = d2;
+        let d1 = 2.0 - 0.25; // done: no bootstrap from step 2
+        let a1 = d1;
+        let d0 = 1.0 + g * 0.25 - 0.5;
+        let a0 = d0 + g * l * a1;
+        for (x, y) in adv.iter().zip([a0, a1, a2]) {
+            assert!((x - y).abs() < 1e-6, "{adv:?}");
+        }
+    }
+
+    #[test]
+    fn gae_adds_truncation_bootstrap_and_scales_rewards() {
+        let mut adv = [0.0; 2];
+        // Two envs, one step each; env 1 was truncated with γV(term) = 5.
+        gae(
+            &[10.0, 10.0],
+            &[0.0, 5.0],
+            &[0.0, 0.0],
+            &[false, true],
+            &[1.0, 100.0],
+            2,
+            0.5,
+            1.0,
+            0.1,
+            &mut adv,
+        );
+        assert!((adv[0] - (1.0 + 0.5 * 1.0)).abs() < 1e-6);
+        assert!((adv[1] - (1.0 + 5.0)).abs() < 1e-6);
+    }
+
+    fn mean_return(stats: &[IterStats]) -> f64 {
+        let v: Vec<f64> = stats
+            .iter()
+            .map(|s| s.mean_return)
+            .filter(|r| r.is_finite())
+            .collect();
+        v.iter().sum::<f64>() / v.len() as f64
+    }
+
+    #[test]
+    fn short_run_learns_to_fly() {
+        let cfg = PpoConfig::fast();
+        let scenario = crate::sim::scenario::Scenario::shipped("default").unwrap();
+        let iters = 40;
+        let mut venv = VecEnv::new(scenario, cfg.n_envs, 1 << 40, 2);
+        let mut ppo = Ppo::new(cfg.clone(), 7, (iters * cfg.rollout_len()) as u64);
+        let stats: Vec<IterStats> = (0..iters).map(|_| ppo.iterate(&mut venv)).collect();
+        let first = mean_return(&stats[..3]);
+        let last = mean_return(&stats[iters - 5..]);
+        // Random-ish flight scores a few hundred; flying to the target scores thousands.
+        assert!(first < 1000.0, "first iterations already good? {first}");
+        assert!(
+            last > 3.0 * first && last > 2000.0,
+            "no learning: first {first:.0}, last {last:.0}"
+        );
+        assert!(ppo.params.iter().all(|p| p.is_finite()));
+        assert_eq!(ppo.env_steps, (iters * cfg.rollout_len()) as u64);
+    }
+
+    #[test]
+    fn folding_a_new_normaliser_keeps_the_function() {
+        let cfg = PpoConfig::sb3();
+        let model = cfg.model();
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let mut params = model.init::<f32, _>(0.0, &mut rng);
+        let old = Normaliser::identity();
+        let new = Normaliser::new(
+            [0.1, -0.2, 0.0, 0.3, -0.1, 0.2, 0.05, -0.05],
+            [0.04, 0.09, 0.01, 0.25, 0.3, 0.2, 0.1, 0.5],
+            100,
+        )
+        .unwrap();
+        let obs: Obs = [0.2, -0.1, 0.05, 0.3, -0.4, 0.5, 0.1, -0.2];
+        let before = {
+            let mut ws = MlpWorkspace::new();
+            model
+                .actor
+                .forward_batch(model.split(&params).actor, &old.apply(&obs)[..], &mut ws)
+                .to_vec()
+        };
+        let a_len = model.actor.n_params();
+        fold_normaliser(&model.actor, &mut params[..a_len], &old, &new);
+        let mut ws = MlpWorkspace::new();
+        let after = model
+            .actor
+            .forward_batch(model.split(&params).actor, &new.apply(&obs)[..], &mut ws)
+            .to_vec();
+        for (b, a) in before.iter().zip(&after) {
+            assert!((b - a).abs() < 1e-5, "{before:?} vs {after:?}");
+        }
+    }
+
+    #[test]
+    fn advantage_normalisation_is_zero_mean_unit_std() {
+        let mut x = [1.0f32, 2.0, 3.0, 4.0];
+        normalise(&mut x);
+        let mean: f32 = x.iter().sum::<f32>() / 4.0;
+        let var: f32 = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / 3.0;
+        assert!(mean.abs() < 1e-6 && (var - 1.0).abs() < 1e-5);
+    }
+}
