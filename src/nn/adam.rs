@@ -18,6 +18,8 @@
 use serde::{Deserialize, Serialize};
 
 use super::real::Real;
+#[cfg(target_arch = "x86_64")]
+use super::real::{as_f32, as_f32_mut};
 
 /// Adam hyper-parameters.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -109,20 +111,105 @@ impl<T: Real> Adam<T> {
         let (b1, b2) = (T::from_f64(c.beta1), T::from_f64(c.beta2));
         let (one_b1, one_b2) = (T::from_f64(1.0 - c.beta1), T::from_f64(1.0 - c.beta2));
         let (eps, wd) = (T::from_f64(c.eps), T::from_f64(c.weight_decay));
-        let decay = c.weight_decay != 0.0;
-        for (((p, &g), m), v) in params
-            .iter_mut()
-            .zip(grads)
-            .zip(&mut self.m)
-            .zip(&mut self.v)
-        {
-            let g = if decay { g + wd * *p } else { g };
-            *m = b1 * *m + one_b1 * g;
-            *v = b2 * *v + one_b2 * g * g;
-            let denom = v.sqrt() / bc2_sqrt + eps;
-            *p -= step_size * *m / denom;
+        let k = AdamScalars {
+            step_size,
+            bc2_sqrt,
+            b1,
+            b2,
+            one_b1,
+            one_b2,
+            eps,
+            wd,
+            decay: c.weight_decay != 0.0,
+        };
+        #[cfg(target_arch = "x86_64")]
+        if let (Some(p), Some(g), Some(k)) = (as_f32_mut(&mut *params), as_f32(grads), k.as_f32()) {
+            let (m, v) = (
+                as_f32_mut(&mut self.m).expect("same T"),
+                as_f32_mut(&mut self.v).expect("same T"),
+            );
+            // The same IEEE operations, only in wider vectors (no FMA
+            // contraction), so every backend gives bit-identical updates.
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                // SAFETY: the feature was just detected.
+                unsafe { adam_avx512(p, g, m, v, &k) };
+            } else if std::arch::is_x86_feature_detected!("avx2") {
+                // SAFETY: the feature was just detected.
+                unsafe { adam_avx2(p, g, m, v, &k) };
+            } else {
+                adam_update(p, g, m, v, &k);
+            }
+            return;
         }
+        adam_update(params, grads, &mut self.m, &mut self.v, &k);
     }
+}
+
+/// Per-step constants of the update, in the parameter type.
+#[derive(Clone, Copy)]
+struct AdamScalars<T> {
+    step_size: T,
+    bc2_sqrt: T,
+    b1: T,
+    b2: T,
+    one_b1: T,
+    one_b2: T,
+    eps: T,
+    wd: T,
+    decay: bool,
+}
+
+impl<T: Real> AdamScalars<T> {
+    #[cfg(target_arch = "x86_64")]
+    fn as_f32(&self) -> Option<AdamScalars<f32>> {
+        let f = |x: T| as_f32(std::slice::from_ref(&x)).map(|s| s[0]);
+        Some(AdamScalars {
+            step_size: f(self.step_size)?,
+            bc2_sqrt: f(self.bc2_sqrt)?,
+            b1: f(self.b1)?,
+            b2: f(self.b2)?,
+            one_b1: f(self.one_b1)?,
+            one_b2: f(self.one_b2)?,
+            eps: f(self.eps)?,
+            wd: f(self.wd)?,
+            decay: self.decay,
+        })
+    }
+}
+
+#[inline(always)]
+fn adam_update<T: Real>(
+    params: &mut [T],
+    grads: &[T],
+    m: &mut [T],
+    v: &mut [T],
+    k: &AdamScalars<T>,
+) {
+    for (((p, &g), m), v) in params.iter_mut().zip(grads).zip(m).zip(v) {
+        let g = if k.decay { g + k.wd * *p } else { g };
+        *m = k.b1 * *m + k.one_b1 * g;
+        *v = k.b2 * *v + k.one_b2 * g * g;
+        let denom = v.sqrt() / k.bc2_sqrt + k.eps;
+        *p -= k.step_size * *m / denom;
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn adam_avx2(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], k: &AdamScalars<f32>) {
+    adam_update(p, g, m, v, k)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn adam_avx512(
+    p: &mut [f32],
+    g: &[f32],
+    m: &mut [f32],
+    v: &mut [f32],
+    k: &AdamScalars<f32>,
+) {
+    adam_update(p, g, m, v, k)
 }
 
 /// Scales `grads` so that their global L2 norm is at most `max_norm`
@@ -224,6 +311,38 @@ mod tests {
             (p[0] - 1.0).abs() < 1e-3 && (p[1] + 0.5).abs() < 1e-3,
             "{p:?}"
         );
+    }
+
+    #[test]
+    fn simd_update_is_bit_identical_to_the_scalar_loop() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(12);
+        let n = 1037;
+        let cfg = AdamConfig {
+            weight_decay: 1e-3,
+            ..AdamConfig::default()
+        };
+        let mut opt = Adam::<f32>::new(n, cfg);
+        let mut p: Vec<f32> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let mut q = p.clone();
+        let (mut m, mut v) = (vec![0.0f32; n], vec![0.0f32; n]);
+        for t in 1..=3 {
+            let g: Vec<f32> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
+            opt.step(&mut p, &g);
+            let k = AdamScalars {
+                step_size: (cfg.lr / (1.0 - cfg.beta1.powi(t))) as f32,
+                bc2_sqrt: (1.0 - cfg.beta2.powi(t)).sqrt() as f32,
+                b1: cfg.beta1 as f32,
+                b2: cfg.beta2 as f32,
+                one_b1: (1.0 - cfg.beta1) as f32,
+                one_b2: (1.0 - cfg.beta2) as f32,
+                eps: cfg.eps as f32,
+                wd: cfg.weight_decay as f32,
+                decay: true,
+            };
+            adam_update(&mut q, &g, &mut m, &mut v, &k);
+        }
+        assert!(p.iter().zip(&q).all(|(a, b)| a.to_bits() == b.to_bits()));
     }
 
     #[test]

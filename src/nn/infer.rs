@@ -4,7 +4,9 @@
 //! Layers with at least 8 outputs are stored transposed (`inputs × outputs`,
 //! padded) and evaluated as broadcast-FMA over output lanes, 8 independent
 //! accumulator vectors per 64 outputs; narrower layers (the 2 action means)
-//! are evaluated as dot products. Hidden activations use the same fast tanh
+//! are evaluated as dot products. AVX2 + FMA is used on every CPU that has
+//! it: a 512-bit variant (4 zmm accumulators × 2 input halves) measured no
+//! faster at this size (≈ 170 ns either way), so there is none. Hidden activations use the same fast tanh
 //! as training (lane-wise identical to the batched kernels); the result
 //! agrees with [`Mlp::forward_batch`] to f32 rounding (the sums run in a
 //! different order, so not bit for bit).

@@ -27,7 +27,7 @@
 use serde::{Deserialize, Serialize};
 
 use super::buf::AlignedBuf;
-use super::kernels::{gemm, transpose, Backend, Epi, Init, COL_MULTIPLE, LANE_PAD};
+use super::kernels::{gemm, row_sums_acc, transpose, Backend, Epi, Init, COL_MULTIPLE, LANE_PAD};
 use super::real::Real;
 
 /// Hidden-layer nonlinearity.
@@ -324,7 +324,7 @@ impl Mlp {
             ws.forward_valid && ws.forward_sizes == self.sizes,
             "backward_batch without a forward pass of this architecture on the workspace"
         );
-        let (batch, ld, be, tp) = (ws.batch, ws.ld, ws.backend, ws.t_pad);
+        let (batch, ld, be) = (ws.batch, ws.ld, ws.backend);
         let n_out = self.outputs();
         assert_eq!(d_outputs.len(), batch * n_out, "d_outputs length");
         if let Some(d) = &d_inputs {
@@ -345,58 +345,48 @@ impl Mlp {
             let s = self.layers[l];
             let dz = cur.as_slice();
 
-            let db = &mut grads[s.b_offset..s.b_offset + s.outputs];
-            for (j, g) in db.iter_mut().enumerate() {
-                *g += sum_lanes(&dz[j * ld..j * ld + batch]);
-            }
+            row_sums_acc(
+                be,
+                (s.outputs, batch),
+                (dz, ld),
+                &mut grads[s.b_offset..s.b_offset + s.outputs],
+            );
 
-            // Right-hand operand of dW = dZ · Xᵀ: the layer input, one sample per row.
-            let (xt, ldx) = if l == 0 {
-                (ws.x_rows.as_slice(), ws.in_pad)
+            let dw = &mut grads[s.w_offset..s.b_offset];
+            if l == 0 {
+                // dW = dZ · Xᵀ with Xᵀ the padded row-major input copy.
+                weight_grad(
+                    be,
+                    &s,
+                    batch,
+                    (dz, ld),
+                    (ws.x_rows.as_slice(), ws.in_pad),
+                    dw,
+                    ws.dw.as_mut_slice(),
+                );
             } else {
+                let ip = round_up(s.inputs, COL_MULTIPLE);
                 let t = ws.t.as_mut_slice();
                 transpose(
                     be,
                     (s.inputs, batch),
                     (ws.acts[l - 1].as_slice(), ld),
-                    (t, tp),
+                    (&mut *t, ip),
                 );
-                if !s.inputs.is_multiple_of(COL_MULTIPLE) {
-                    for row in t[..batch * tp].chunks_exact_mut(tp) {
+                if ip != s.inputs {
+                    for row in t[..batch * ip].chunks_exact_mut(ip) {
                         row[s.inputs..].fill(T::ZERO);
                     }
                 }
-                (ws.t.as_slice(), tp)
-            };
-            let dw = &mut grads[s.w_offset..s.b_offset];
-            if s.inputs.is_multiple_of(COL_MULTIPLE) {
-                gemm(
+                weight_grad(
                     be,
-                    (s.outputs, s.inputs, batch),
-                    (dz, ld, 1),
-                    (xt, ldx),
-                    (dw, s.inputs),
-                    Init::Accumulate,
-                    Epi::Linear,
+                    &s,
+                    batch,
+                    (dz, ld),
+                    (ws.t.as_slice(), ip),
+                    dw,
+                    ws.dw.as_mut_slice(),
                 );
-            } else {
-                let wide = round_up(s.inputs, COL_MULTIPLE);
-                let scratch = ws.dw.as_mut_slice();
-                gemm(
-                    be,
-                    (s.outputs, wide, batch),
-                    (dz, ld, 1),
-                    (xt, ldx),
-                    (scratch, wide),
-                    Init::Zero,
-                    Epi::Linear,
-                );
-                for (g, sc) in dw
-                    .chunks_exact_mut(s.inputs)
-                    .zip(scratch.chunks_exact(wide))
-                {
-                    g.iter_mut().zip(sc).for_each(|(g, v)| *g += *v);
-                }
             }
 
             let w = &params[s.w_offset..s.b_offset];
@@ -433,22 +423,46 @@ impl Mlp {
     }
 }
 
-/// Sum with eight independent partial sums, which the compiler keeps in
-/// vector lanes (a single running sum would be one long dependency chain).
-fn sum_lanes<T: Real>(x: &[T]) -> T {
-    let mut acc = [T::ZERO; 8];
-    let chunks = x.chunks_exact(8);
-    let rest = chunks.remainder();
-    for c in chunks {
-        for (a, v) in acc.iter_mut().zip(c) {
-            *a += *v;
+/// `dW += dZ · Xᵀ` for one layer, with `Xᵀ` row-major (`batch × ldx`,
+/// columns beyond `inputs` zero); through `scratch` when the input width is
+/// not a multiple of the kernel's column multiple.
+fn weight_grad<T: Real>(
+    be: Backend,
+    s: &LayerShape,
+    batch: usize,
+    (dz, ld): (&[T], usize),
+    (xt, ldx): (&[T], usize),
+    dw: &mut [T],
+    scratch: &mut [T],
+) {
+    if s.inputs.is_multiple_of(COL_MULTIPLE) {
+        gemm(
+            be,
+            (s.outputs, s.inputs, batch),
+            (dz, ld, 1),
+            (xt, ldx),
+            (dw, s.inputs),
+            Init::Accumulate,
+            Epi::Linear,
+        );
+    } else {
+        let wide = round_up(s.inputs, COL_MULTIPLE);
+        gemm(
+            be,
+            (s.outputs, wide, batch),
+            (dz, ld, 1),
+            (xt, ldx),
+            (&mut *scratch, wide),
+            Init::Zero,
+            Epi::Linear,
+        );
+        for (g, sc) in dw
+            .chunks_exact_mut(s.inputs)
+            .zip(scratch.chunks_exact(wide))
+        {
+            g.iter_mut().zip(sc).for_each(|(g, v)| *g += *v);
         }
     }
-    let mut s = ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]));
-    for v in rest {
-        s += *v;
-    }
-    s
 }
 
 /// Scratch memory for one [`Mlp`]'s batched passes: the stored activations
@@ -459,7 +473,6 @@ pub struct MlpWorkspace<T: Real> {
     batch: usize,
     ld: usize,
     in_pad: usize,
-    t_pad: usize,
     forward_valid: bool,
     forward_sizes: Vec<usize>,
     x_in: AlignedBuf<T>,
@@ -492,7 +505,6 @@ impl<T: Real> MlpWorkspace<T> {
             batch: 0,
             ld: 0,
             in_pad: 0,
-            t_pad: 0,
             forward_valid: false,
             forward_sizes: Vec::new(),
             x_in: AlignedBuf::default(),
@@ -520,12 +532,11 @@ impl<T: Real> MlpWorkspace<T> {
     fn prepare(&mut self, mlp: &Mlp, batch: usize) {
         let ld = leading_dim(batch);
         let widest = *mlp.sizes.iter().max().expect("sizes");
-        let widest_in = mlp.layers.iter().map(|l| l.inputs).max().expect("layers");
-        let widest_out = mlp.layers.iter().map(|l| l.outputs).max().expect("layers");
         self.batch = batch;
         self.ld = ld;
         self.in_pad = round_up(mlp.inputs(), COL_MULTIPLE);
-        self.t_pad = round_up(widest_in, COL_MULTIPLE);
+        let widest_pad = round_up(widest, COL_MULTIPLE);
+        // t: transposed layer inputs; dw: weight-gradient scratch.
         self.forward_valid = false;
         self.x_in.ensure(mlp.inputs() * ld);
         self.x_rows.ensure(batch * self.in_pad);
@@ -539,8 +550,8 @@ impl<T: Real> MlpWorkspace<T> {
         for d in &mut self.dz {
             d.ensure(widest * ld);
         }
-        self.t.ensure(batch * self.t_pad);
-        self.dw.ensure(widest_out * self.t_pad);
+        self.t.ensure(batch * widest_pad);
+        self.dw.ensure(widest * widest_pad);
         self.dx.ensure(mlp.inputs() * ld);
     }
 }

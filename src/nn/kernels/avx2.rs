@@ -266,3 +266,33 @@ pub(super) unsafe fn transpose(
         }
     }
 }
+
+/// `out[i] += Σ_{j < n} a[i·lda + j]`.
+#[target_feature(enable = "avx2,fma")]
+pub(super) unsafe fn row_sums_acc(m: usize, n: usize, a: &[f32], lda: usize, out: &mut [f32]) {
+    let ap = a.as_ptr();
+    for (i, o) in out[..m].iter_mut().enumerate() {
+        let row = ap.add(i * lda);
+        let mut acc = [_mm256_setzero_ps(); 4];
+        let mut j = 0;
+        while j + 32 <= n {
+            for (v, x) in acc.iter_mut().enumerate() {
+                *x = _mm256_add_ps(*x, _mm256_loadu_ps(row.add(j + 8 * v)));
+            }
+            j += 32;
+        }
+        while j + 8 <= n {
+            acc[0] = _mm256_add_ps(acc[0], _mm256_loadu_ps(row.add(j)));
+            j += 8;
+        }
+        let v = _mm256_add_ps(_mm256_add_ps(acc[0], acc[1]), _mm256_add_ps(acc[2], acc[3]));
+        let h = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps::<1>(v));
+        let h = _mm_add_ps(h, _mm_movehl_ps(h, h));
+        let mut s = _mm_cvtss_f32(_mm_add_ss(h, _mm_movehdup_ps(h)));
+        while j < n {
+            s += *row.add(j);
+            j += 1;
+        }
+        *o += s;
+    }
+}

@@ -209,3 +209,30 @@ pub(super) unsafe fn gemm(
         j += nv * 16;
     }
 }
+
+/// `out[i] += Σ_{j < n} a[i·lda + j]`, the row tail by lane mask.
+#[target_feature(enable = "avx512f")]
+pub(super) unsafe fn row_sums_acc(m: usize, n: usize, a: &[f32], lda: usize, out: &mut [f32]) {
+    let ap = a.as_ptr();
+    for (i, o) in out[..m].iter_mut().enumerate() {
+        let row = ap.add(i * lda);
+        let mut acc = [_mm512_setzero_ps(); 4];
+        let mut j = 0;
+        while j + 64 <= n {
+            for (v, x) in acc.iter_mut().enumerate() {
+                *x = _mm512_add_ps(*x, _mm512_loadu_ps(row.add(j + 16 * v)));
+            }
+            j += 64;
+        }
+        while j + 16 <= n {
+            acc[0] = _mm512_add_ps(acc[0], _mm512_loadu_ps(row.add(j)));
+            j += 16;
+        }
+        if j < n {
+            let mask: __mmask16 = (1u16 << (n - j)) - 1;
+            acc[1] = _mm512_add_ps(acc[1], _mm512_maskz_loadu_ps(mask, row.add(j)));
+        }
+        let v = _mm512_add_ps(_mm512_add_ps(acc[0], acc[1]), _mm512_add_ps(acc[2], acc[3]));
+        *o += _mm512_reduce_add_ps(v);
+    }
+}

@@ -236,6 +236,64 @@ fn gemm_portable<T: Real>(
     }
 }
 
+/// `out[i] += Σ_{j < n} a[i·lda + j]` for `i < m` (bias gradients: sums
+/// of feature-major rows over the batch).
+pub(crate) fn row_sums_acc<T: Real>(
+    backend: Backend,
+    (m, n): (usize, usize),
+    (a, lda): (&[T], usize),
+    out: &mut [T],
+) {
+    if m == 0 {
+        return;
+    }
+    assert!(
+        lda >= n && (m - 1) * lda + n <= a.len(),
+        "row_sums: A too short"
+    );
+    assert!(out.len() >= m, "row_sums: out too short");
+    #[cfg(target_arch = "x86_64")]
+    {
+        let backend = backend.checked();
+        if backend != Backend::Portable {
+            if let Some(a) = as_f32(a) {
+                let out = as_f32_mut(out).expect("same T");
+                // SAFETY: backend available, bounds asserted above.
+                unsafe {
+                    match backend {
+                        Backend::Avx512 => avx512::row_sums_acc(m, n, a, lda, out),
+                        _ => avx2::row_sums_acc(m, n, a, lda, out),
+                    }
+                }
+                return;
+            }
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = backend;
+    for (i, o) in out[..m].iter_mut().enumerate() {
+        *o += sum_lanes(&a[i * lda..i * lda + n]);
+    }
+}
+
+/// Sum with eight independent partial sums (one long dependency chain
+/// would be several times slower).
+fn sum_lanes<T: Real>(x: &[T]) -> T {
+    let mut acc = [T::ZERO; 8];
+    let chunks = x.chunks_exact(8);
+    let rest = chunks.remainder();
+    for c in chunks {
+        for (a, v) in acc.iter_mut().zip(c) {
+            *a += *v;
+        }
+    }
+    let mut s = ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]));
+    for v in rest {
+        s += *v;
+    }
+    s
+}
+
 /// `dst[j·ldd + i] = src[i·lds + j]` for `i < rows`, `j < cols`.
 pub(crate) fn transpose<T: Real>(
     backend: Backend,
@@ -379,6 +437,34 @@ mod tests {
                         }
                     }
                 }
+            }
+        }
+    }
+
+    #[test]
+    fn row_sums_all_backends() {
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        for &(m, n) in &[(1, 1), (3, 7), (64, 64), (5, 100), (2, 2048), (7, 17)] {
+            let lda = n + 5;
+            let a = rand_vec(&mut rng, m * lda);
+            let want: Vec<f64> = (0..m)
+                .map(|i| {
+                    0.5 + a[i * lda..i * lda + n]
+                        .iter()
+                        .map(|&v| v as f64)
+                        .sum::<f64>()
+                })
+                .collect();
+            for be in Backend::all_available() {
+                let mut out = vec![0.5f32; m + 1];
+                row_sums_acc(be, (m, n), (&a, lda), &mut out);
+                for i in 0..m {
+                    assert!(
+                        (out[i] as f64 - want[i]).abs() < 1e-4,
+                        "{be:?} {m}x{n} row {i}"
+                    );
+                }
+                assert_eq!(out[m], 0.5, "wrote past m rows");
             }
         }
     }
