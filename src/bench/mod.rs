@@ -1,2 +1,4 @@
 //! `metafly bench`: throughput and latency measurements that print their
 //! figures. Timings live here and in criterion benches, never in tests.
+
+pub mod nn;
