@@ -110,6 +110,9 @@ pub struct Mlp {
     n_params: usize,
 }
 
+/// Samples per chunk of a batched pass (a multiple of [`LANE_PAD`]).
+const CHUNK: usize = 128;
+
 fn round_up(x: usize, m: usize) -> usize {
     x.div_ceil(m) * m
 }
@@ -265,30 +268,35 @@ impl Mlp {
             row[batch..].fill(T::ZERO);
         }
 
-        for (l, s) in self.layers.iter().enumerate() {
-            let (prev, cur) = ws.acts.split_at_mut(l);
-            let src = if l == 0 {
-                ws.x_in.as_slice()
-            } else {
-                prev[l - 1].as_slice()
-            };
-            let epi = if l + 1 == self.layers.len() {
-                Epi::Linear
-            } else {
-                match self.activation {
-                    Activation::Tanh => Epi::Tanh,
-                    Activation::Relu => Epi::Relu,
-                }
-            };
-            gemm(
-                be,
-                (s.outputs, ld, s.inputs),
-                (&params[s.w_offset..s.b_offset], s.inputs, 1),
-                (src, ld),
-                (cur[0].as_mut_slice(), ld),
-                Init::Bias(&params[s.b_offset..s.b_offset + s.outputs]),
-                epi,
-            );
+        // Sample chunks outermost: a chunk's activations stay in L1/L2
+        // through all layers.
+        for c0 in (0..ld).step_by(CHUNK) {
+            let w = CHUNK.min(ld - c0);
+            for (l, s) in self.layers.iter().enumerate() {
+                let (prev, cur) = ws.acts.split_at_mut(l);
+                let src = if l == 0 {
+                    ws.x_in.as_slice()
+                } else {
+                    prev[l - 1].as_slice()
+                };
+                let epi = if l + 1 == self.layers.len() {
+                    Epi::Linear
+                } else {
+                    match self.activation {
+                        Activation::Tanh => Epi::Tanh,
+                        Activation::Relu => Epi::Relu,
+                    }
+                };
+                gemm(
+                    be,
+                    (s.outputs, w, s.inputs),
+                    (&params[s.w_offset..s.b_offset], s.inputs, 1),
+                    (&src[c0..], ld),
+                    (&mut cur[0].as_mut_slice()[c0..], ld),
+                    Init::Bias(&params[s.b_offset..s.b_offset + s.outputs]),
+                    epi,
+                );
+            }
         }
         let n_out = self.outputs();
         let last = ws.acts.last().expect("at least one layer").as_slice();
@@ -331,94 +339,106 @@ impl Mlp {
             assert_eq!(d.len(), batch * self.inputs(), "d_inputs length");
         }
 
-        let [dz0, dz1] = &mut ws.dz;
-        let (mut cur, mut nxt) = (dz0, dz1);
         {
-            let d = cur.as_mut_slice();
+            let d = ws.dz[0].as_mut_slice();
             transpose(be, (batch, n_out), (d_outputs, n_out), (d, ld));
             for row in d[..n_out * ld].chunks_exact_mut(ld) {
                 row[batch..].fill(T::ZERO);
             }
         }
-        let mut d_inputs = d_inputs;
-        for l in (0..self.layers.len()).rev() {
-            let s = self.layers[l];
-            let dz = cur.as_slice();
-
-            row_sums_acc(
-                be,
-                (s.outputs, batch),
-                (dz, ld),
-                &mut grads[s.b_offset..s.b_offset + s.outputs],
-            );
-
-            let dw = &mut grads[s.w_offset..s.b_offset];
-            if l == 0 {
-                // dW = dZ · Xᵀ with Xᵀ the padded row-major input copy.
-                weight_grad(
+        let want_dx = d_inputs.is_some();
+        for c0 in (0..batch).step_by(CHUNK) {
+            // `real` samples in this chunk; products run over `w` columns
+            // (the lane-padded width).
+            let real = CHUNK.min(batch - c0);
+            let w = round_up(real, LANE_PAD).min(ld - c0);
+            let [dz0, dz1] = &mut ws.dz;
+            let (mut cur, mut nxt) = (dz0, dz1);
+            for l in (0..self.layers.len()).rev() {
+                let s = self.layers[l];
+                let dz = &cur.as_slice()[c0..];
+                row_sums_acc(
                     be,
-                    &s,
-                    batch,
+                    (s.outputs, real),
                     (dz, ld),
-                    (ws.x_rows.as_slice(), ws.in_pad),
-                    dw,
-                    ws.dw.as_mut_slice(),
+                    &mut grads[s.b_offset..s.b_offset + s.outputs],
                 );
-            } else {
-                let ip = round_up(s.inputs, COL_MULTIPLE);
-                let t = ws.t.as_mut_slice();
-                transpose(
-                    be,
-                    (s.inputs, batch),
-                    (ws.acts[l - 1].as_slice(), ld),
-                    (&mut *t, ip),
-                );
-                if ip != s.inputs {
-                    for row in t[..batch * ip].chunks_exact_mut(ip) {
-                        row[s.inputs..].fill(T::ZERO);
+
+                let dw = &mut grads[s.w_offset..s.b_offset];
+                if l == 0 {
+                    // dW = dZ · Xᵀ with Xᵀ the padded row-major input copy.
+                    let xr = &ws.x_rows.as_slice()[c0 * ws.in_pad..];
+                    weight_grad(
+                        be,
+                        &s,
+                        real,
+                        (dz, ld),
+                        (xr, ws.in_pad),
+                        dw,
+                        ws.dw.as_mut_slice(),
+                    );
+                } else {
+                    let ip = round_up(s.inputs, COL_MULTIPLE);
+                    let t = ws.t.as_mut_slice();
+                    transpose(
+                        be,
+                        (s.inputs, real),
+                        (&ws.acts[l - 1].as_slice()[c0..], ld),
+                        (&mut *t, ip),
+                    );
+                    if ip != s.inputs {
+                        for row in t[..real * ip].chunks_exact_mut(ip) {
+                            row[s.inputs..].fill(T::ZERO);
+                        }
                     }
+                    weight_grad(
+                        be,
+                        &s,
+                        real,
+                        (dz, ld),
+                        (ws.t.as_slice(), ip),
+                        dw,
+                        ws.dw.as_mut_slice(),
+                    );
                 }
-                weight_grad(
-                    be,
-                    &s,
-                    batch,
-                    (dz, ld),
-                    (ws.t.as_slice(), ip),
-                    dw,
-                    ws.dw.as_mut_slice(),
-                );
-            }
 
-            let w = &params[s.w_offset..s.b_offset];
-            if l > 0 {
-                let h = ws.acts[l - 1].as_slice();
-                let epi = match self.activation {
-                    Activation::Tanh => Epi::TanhGrad(h, ld),
-                    Activation::Relu => Epi::ReluGrad(h, ld),
-                };
-                gemm(
-                    be,
-                    (s.inputs, ld, s.outputs),
-                    (w, 1, s.inputs),
-                    (dz, ld),
-                    (nxt.as_mut_slice(), ld),
-                    Init::Zero,
-                    epi,
-                );
-                std::mem::swap(&mut cur, &mut nxt);
-            } else if let Some(dx) = d_inputs.take() {
-                let t = ws.dx.as_mut_slice();
-                gemm(
-                    be,
-                    (s.inputs, ld, s.outputs),
-                    (w, 1, s.inputs),
-                    (dz, ld),
-                    (&mut *t, ld),
-                    Init::Zero,
-                    Epi::Linear,
-                );
-                transpose(be, (s.inputs, batch), (t, ld), (dx, s.inputs));
+                let wp = &params[s.w_offset..s.b_offset];
+                if l > 0 {
+                    let h = &ws.acts[l - 1].as_slice()[c0..];
+                    let epi = match self.activation {
+                        Activation::Tanh => Epi::TanhGrad(h, ld),
+                        Activation::Relu => Epi::ReluGrad(h, ld),
+                    };
+                    gemm(
+                        be,
+                        (s.inputs, w, s.outputs),
+                        (wp, 1, s.inputs),
+                        (dz, ld),
+                        (&mut nxt.as_mut_slice()[c0..], ld),
+                        Init::Zero,
+                        epi,
+                    );
+                    std::mem::swap(&mut cur, &mut nxt);
+                } else if want_dx {
+                    gemm(
+                        be,
+                        (s.inputs, w, s.outputs),
+                        (wp, 1, s.inputs),
+                        (dz, ld),
+                        (&mut ws.dx.as_mut_slice()[c0..], ld),
+                        Init::Zero,
+                        Epi::Linear,
+                    );
+                }
             }
+        }
+        if let Some(dx) = d_inputs {
+            transpose(
+                be,
+                (self.inputs(), batch),
+                (ws.dx.as_slice(), ld),
+                (dx, self.inputs()),
+            );
         }
     }
 }
@@ -666,10 +686,19 @@ mod tests {
     fn gradients_match_central_differences() {
         let mut rng = ChaCha8Rng::seed_from_u64(2);
         for act in [Activation::Tanh, Activation::Relu] {
-            for sizes in [&[8usize, 16, 12, 2][..], &[10, 9, 1], &[8, 64, 64, 2]] {
+            // The last case spans several sample chunks of the passes (tanh
+            // only: among 300 samples a relu kink within the step is likely).
+            for (sizes, batch) in [
+                (&[8usize, 16, 12, 2][..], 5),
+                (&[10, 9, 1], 5),
+                (&[8, 64, 64, 2], 5),
+                (&[3, 7, 2], 300),
+            ] {
+                if batch > 5 && act == Activation::Relu {
+                    continue;
+                }
                 let mlp = Mlp::new(sizes, act).unwrap();
                 let params = random_params(&mlp, &mut rng, 0.6);
-                let batch = 5;
                 let x: Vec<f64> = (0..batch * sizes[0])
                     .map(|_| rng.random_range(-1.5..1.5))
                     .collect();
@@ -771,6 +800,47 @@ mod tests {
                         }
                     }
                 }
+            }
+        }
+    }
+
+    /// A batch spanning several chunks gives the sum of per-sample gradients.
+    #[test]
+    fn batched_gradient_is_the_sum_over_samples() {
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        for act in [Activation::Tanh, Activation::Relu] {
+            let mlp = Mlp::new(&[3, 20, 7, 2], act).unwrap();
+            let p = random_params(&mlp, &mut rng, 0.6);
+            let batch = 300;
+            let x: Vec<f64> = (0..batch * 3)
+                .map(|_| rng.random_range(-1.5..1.5))
+                .collect();
+            let c: Vec<f64> = (0..batch * 2)
+                .map(|_| rng.random_range(-1.0..1.0))
+                .collect();
+            let mut ws = MlpWorkspace::<f64>::new();
+            mlp.forward_batch(&p, &x, &mut ws);
+            let mut g = vec![0.0; mlp.n_params()];
+            let mut dx = vec![0.0; x.len()];
+            mlp.backward_batch(&p, &mut ws, &c, &mut g, Some(&mut dx));
+            let mut g1 = vec![0.0; mlp.n_params()];
+            let mut one = MlpWorkspace::<f64>::new();
+            for b in 0..batch {
+                mlp.forward_batch(&p, &x[b * 3..b * 3 + 3], &mut one);
+                let mut d1 = [0.0; 3];
+                mlp.backward_batch(&p, &mut one, &c[b * 2..b * 2 + 2], &mut g1, Some(&mut d1));
+                for i in 0..3 {
+                    assert!(
+                        (d1[i] - dx[b * 3 + i]).abs() < 1e-12,
+                        "{act:?} dx sample {b}"
+                    );
+                }
+            }
+            for (a, b) in g.iter().zip(&g1) {
+                assert!(
+                    (a - b).abs() < 1e-10 * (1.0 + b.abs()),
+                    "{act:?}: {a} vs {b}"
+                );
             }
         }
     }
