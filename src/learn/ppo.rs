@@ -84,6 +84,31 @@ pub struct PpoConfig {
     pub normalise_every: usize,
     /// Env threads.
     pub threads: usize,
+    /// Anneal an upper bound on the log standard deviation linearly from
+    /// `log_std_init` to this value over the run (none = SB3: log-std is
+    /// free). The learned log-std is clamped to the bound after each
+    /// minibatch step, so late training explores less and refines more.
+    pub log_std_final: Option<f64>,
+    /// Anneal the entropy coefficient linearly from `ent_coef` to this
+    /// value over the run (none = constant, as SB3).
+    pub ent_coef_final: Option<f64>,
+    /// SB3's `target_kl`: stop the epochs of an update once the approximate
+    /// KL of a minibatch exceeds 1.5 × this (none = never).
+    pub target_kl: Option<f64>,
+    /// Clip the actor's and the critic's gradient norms separately, each to
+    /// `max_grad_norm` (SB3 and CleanRL clip the joint vector, so a large
+    /// value-loss gradient also shrinks the policy's step).
+    pub separate_grad_clip: bool,
+    /// With `anneal_lr`, the learning rate ends at this fraction of the
+    /// start value instead of 0.
+    pub lr_final_frac: f64,
+    /// Coefficient of the action-bound loss `c·mean(Σ_k max(|μ_k| − b, 0)²)`
+    /// on the Gaussian means (0 = off, as SB3). Actions are clipped to
+    /// [-1, 1] for the env, so a mean far outside carries no signal and
+    /// stays there; keeping it near the bounds keeps the policy responsive.
+    pub bound_coef: f64,
+    /// The soft bound `b` of the action-bound loss.
+    pub bound: f64,
 }
 
 impl Default for PpoConfig {
@@ -119,6 +144,13 @@ impl PpoConfig {
             log_std_init: 0.0,
             normalise_every: 0,
             threads: 2,
+            log_std_final: None,
+            ent_coef_final: None,
+            target_kl: None,
+            separate_grad_clip: false,
+            lr_final_frac: 0.0,
+            bound_coef: 0.0,
+            bound: 1.0,
         }
     }
 
@@ -172,6 +204,32 @@ impl PpoConfig {
         pos(self.learning_rate, "learning_rate")?;
         pos(self.max_grad_norm, "max_grad_norm")?;
         pos(self.reward_scale, "reward_scale")?;
+        if !(self.bound_coef >= 0.0 && self.bound_coef.is_finite()) {
+            return Err(format!(
+                "bound_coef must be finite and >= 0, got {}",
+                self.bound_coef
+            ));
+        }
+        pos(self.bound, "bound")?;
+        if let Some(t) = self.target_kl {
+            pos(t, "target_kl")?;
+        }
+        if !(0.0..=1.0).contains(&self.lr_final_frac) {
+            return Err(format!(
+                "lr_final_frac must lie in [0, 1], got {}",
+                self.lr_final_frac
+            ));
+        }
+        for (k, v) in [
+            ("ent_coef", Some(self.ent_coef)),
+            ("ent_coef_final", self.ent_coef_final),
+            ("log_std_init", Some(self.log_std_init)),
+            ("log_std_final", self.log_std_final),
+        ] {
+            if v.is_some_and(|v| !v.is_finite()) {
+                return Err(format!("{k} must be finite"));
+            }
+        }
         if self.hidden.is_empty() || self.hidden.contains(&0) {
             return Err("hidden widths must be positive".into());
         }
@@ -533,25 +591,49 @@ impl Ppo {
         }
     }
 
+    /// Fraction of the run done before the last rollout, in [0, 1]: the
+    /// clock of the annealing schedules.
+    pub fn progress(&self) -> f64 {
+        if self.total_steps == 0 {
+            return 0.0;
+        }
+        let done = self.env_steps.saturating_sub(self.cfg.rollout_len() as u64);
+        (done as f64 / self.total_steps as f64).clamp(0.0, 1.0)
+    }
+
     /// The epochs of minibatch updates over the last rollout.
     pub fn update(&mut self) -> IterStats {
         let n = self.cfg.rollout_len();
         let bs = self.cfg.batch_size;
+        let progress = self.progress();
         let lr = if self.cfg.anneal_lr && self.total_steps > 0 {
-            let frac =
-                1.0 - (self.env_steps.saturating_sub(n as u64)) as f64 / self.total_steps as f64;
-            self.cfg.learning_rate * frac.max(0.0)
+            let f = self.cfg.lr_final_frac;
+            self.cfg.learning_rate * (f + (1.0 - f) * (1.0 - progress))
         } else {
             self.cfg.learning_rate
         };
         self.adam.config.lr = lr;
+        let ent_coef = match self.cfg.ent_coef_final {
+            Some(e) => self.cfg.ent_coef + (e - self.cfg.ent_coef) * progress,
+            None => self.cfg.ent_coef,
+        };
+        let log_std_cap = self
+            .cfg
+            .log_std_final
+            .map(|f| (self.cfg.log_std_init + (f - self.cfg.log_std_init) * progress) as f32);
+        let ls_range = self.model.log_std_range();
+        let a_len = ls_range.end;
         let mut w = std::mem::replace(&mut self.work, Work::new());
         w.perm.clear();
         w.perm.extend(0..n);
         w.grads.resize(self.params.len(), 0.0);
         let (mut pl_sum, mut vl_sum, mut cf_sum, mut kl_sum, mut gn_sum, mut count) =
             (0.0, 0.0, 0.0, 0.0, 0.0, 0usize);
+        let mut stop = false;
         for _ in 0..self.cfg.n_epochs {
+            if stop {
+                break;
+            }
             w.perm.shuffle(&mut self.rng);
             for start in (0..n).step_by(bs) {
                 // SB3 drops nothing: a short last minibatch is used as is.
@@ -576,9 +658,26 @@ impl Ppo {
                 if self.cfg.normalize_advantage && m > 1 {
                     normalise(&mut w.mb_adv);
                 }
-                let (pl, vl, cf, kl) = self.minibatch_grads(&mut w, m);
-                let gn = clip_grad_norm(&mut w.grads, self.cfg.max_grad_norm);
+                let (pl, vl, cf, kl) = self.minibatch_grads(&mut w, m, ent_coef);
+                if self.cfg.target_kl.is_some_and(|t| kl > 1.5 * t) {
+                    // SB3 skips this minibatch's step and ends the update.
+                    stop = true;
+                    break;
+                }
+                let gn = if self.cfg.separate_grad_clip {
+                    let (ga, gc) = w.grads.split_at_mut(a_len);
+                    let na = clip_grad_norm(ga, self.cfg.max_grad_norm);
+                    let nc = clip_grad_norm(gc, self.cfg.max_grad_norm);
+                    (na * na + nc * nc).sqrt()
+                } else {
+                    clip_grad_norm(&mut w.grads, self.cfg.max_grad_norm)
+                };
                 self.adam.step(&mut self.params, &w.grads);
+                if let Some(cap) = log_std_cap {
+                    for v in &mut self.params[ls_range.clone()] {
+                        *v = v.min(cap);
+                    }
+                }
                 pl_sum += pl;
                 vl_sum += vl;
                 cf_sum += cf;
@@ -588,7 +687,9 @@ impl Ppo {
             }
         }
         self.work = w;
-        if self.cfg.normalise_every > 0 && (self.iteration + 1).is_multiple_of(self.cfg.normalise_every) {
+        if self.cfg.normalise_every > 0
+            && (self.iteration + 1).is_multiple_of(self.cfg.normalise_every)
+        {
             self.refit_normaliser();
         }
         self.iteration += 1;
@@ -632,12 +733,14 @@ impl Ppo {
 
     /// Gradients of the PPO loss on one minibatch into `w.grads`; returns
     /// (policy loss, value loss, clip fraction, approx KL).
-    fn minibatch_grads(&mut self, w: &mut Work, m: usize) -> (f64, f64, f64, f64) {
+    fn minibatch_grads(&mut self, w: &mut Work, m: usize, ent_coef: f64) -> (f64, f64, f64, f64) {
         let model = &self.model;
         let params = &self.params;
         let head = self.head;
         let clip = self.cfg.clip_range as f32;
-        let ent_coef = self.cfg.ent_coef as f32;
+        let ent_coef = ent_coef as f32;
+        let bound_coef = self.cfg.bound_coef as f32;
+        let bound = self.cfg.bound as f32;
         let vf_coef = self.cfg.vf_coef as f32;
         let clip_vf = self.cfg.clip_range_vf.map(|c| c as f32);
         w.grads.iter_mut().for_each(|g| *g = 0.0);
@@ -685,6 +788,19 @@ impl Ppo {
             }
             d_means.resize(m * ACT_DIM, 0.0);
             head.log_prob_backward_batch(means, parts.log_std, mb_act, d_logp, d_means, g_log_std);
+            if bound_coef != 0.0 {
+                let scale = 2.0 * bound_coef * inv_m;
+                for (d, &mu) in d_means.iter_mut().zip(means.iter()) {
+                    let excess = if mu > bound {
+                        mu - bound
+                    } else if mu < -bound {
+                        mu + bound
+                    } else {
+                        0.0
+                    };
+                    *d += scale * excess;
+                }
+            }
             // Entropy bonus: loss -= ent_coef · H, ∂H/∂log σ = 1.
             if ent_coef != 0.0 {
                 head.entropy_grad(-ent_coef, g_log_std);
