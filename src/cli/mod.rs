@@ -7,6 +7,7 @@ use clap::{Parser, Subcommand};
 
 mod bench;
 mod common;
+mod demos;
 mod eval;
 mod sim;
 mod train;
@@ -32,6 +33,8 @@ enum Command {
     Train(train::TrainCommand),
     /// Evaluate a policy file deterministically over episode seeds.
     Eval(eval::EvalArgs),
+    /// Write expert demonstrations (state-action pairs) from a policy file.
+    Demos(demos::DemosArgs),
 }
 
 /// Parses the command line and runs it; prints the error chain on failure.
@@ -42,6 +45,7 @@ pub fn main() -> ExitCode {
         Command::Bench(c) => bench::run(c),
         Command::Train(c) => train::run(c),
         Command::Eval(a) => eval::run(a),
+        Command::Demos(a) => demos::run(a),
     };
     match result {
         Ok(code) => code,

@@ -18,14 +18,38 @@
 //!
 //! The reader also takes the reference `drone2d-expert-demo/1` files, whose
 //! steps carry `obs_in` (the observation acted on) and `a`.
+//!
+//! # Generation
+//!
+//! [`generate`] flies a deterministic policy over consecutive episodes with
+//! seeds `S, S+1, …` of a scenario (the same episodes `metafly eval --seed S`
+//! scores) and streams one pair per step until `N` pairs are written; the
+//! last episode may be cut short, and then its last pair has `done: false`.
+//! For the paper's low-quality study two degradations act on the action
+//! that is both executed and recorded (so the pairs stay consistent with the
+//! states they lead to):
+//!
+//! * `epsilon` P: with probability P the action is replaced by one drawn
+//!   uniformly from [-1, 1]²;
+//! * `action_noise` σ: otherwise Gaussian noise N(0, σ²) is added to each
+//!   component and the result is clipped to [-1, 1].
+//!
+//! Both draw from a ChaCha8 stream keyed by the first episode seed, so a
+//! demo file is reproducible from its command line.
 
 use std::io::{BufRead, BufWriter, Write};
 use std::path::{Path, PathBuf};
 
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
 use crate::frames::ACTION_MAPPING;
+use crate::policy::Policy;
+use crate::sim::env::Env;
 use crate::sim::reference;
+use crate::sim::scenario::Scenario;
 use crate::sim::{Action, Obs, OBS_LAYOUT};
 
 /// Format tag of the demo files this module writes.
@@ -364,6 +388,136 @@ impl DemoWriter {
     }
 }
 
+/// Salt of the degradation stream, apart from the env's own streams.
+const DEGRADE_STREAM: u64 = 0x6465_6d6f_0000_0000;
+
+/// What [`generate`] records and how it degrades the expert.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct DemoGenConfig {
+    /// Pairs to write.
+    pub pairs: usize,
+    /// Seed of the first episode; episode `k` uses `seed + k`.
+    pub seed: u64,
+    /// Standard deviation of the Gaussian noise added to each action
+    /// component (action units; 0 = none).
+    pub action_noise: f64,
+    /// Probability of replacing an action by a uniform random one.
+    pub epsilon: f64,
+}
+
+impl DemoGenConfig {
+    /// Clean demonstrations: `pairs` pairs from episode `seed` on.
+    pub fn clean(pairs: usize, seed: u64) -> Self {
+        DemoGenConfig {
+            pairs,
+            seed,
+            action_noise: 0.0,
+            epsilon: 0.0,
+        }
+    }
+
+    /// Checks the values are usable.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.pairs == 0 {
+            return Err("pairs must be positive".into());
+        }
+        if !(self.action_noise.is_finite() && self.action_noise >= 0.0) {
+            return Err(format!(
+                "action_noise must be finite and >= 0, got {}",
+                self.action_noise
+            ));
+        }
+        if !(0.0..=1.0).contains(&self.epsilon) {
+            return Err(format!("epsilon must lie in [0, 1], got {}", self.epsilon));
+        }
+        Ok(())
+    }
+}
+
+/// What a generation run flew.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct DemoGenSummary {
+    /// Pairs written.
+    pub pairs: usize,
+    /// Episodes started.
+    pub episodes: usize,
+    /// Episodes flown to their end (failure or time limit).
+    pub complete_episodes: usize,
+    /// Mean env return of the complete episodes (of the executed, degraded
+    /// actions; NaN if none completed).
+    pub mean_return: f64,
+    /// Failed fraction of the complete episodes.
+    pub failure_rate: f64,
+    /// Pairs whose action was replaced by a random one.
+    pub random_actions: usize,
+}
+
+/// Flies `policy` on `scenario` as [`DemoGenConfig`] says and hands every
+/// pair to `sink` (e.g. [`DemoWriter::push`]); stops at the first sink error.
+pub fn generate<E>(
+    policy: &mut dyn Policy,
+    scenario: &Scenario,
+    cfg: &DemoGenConfig,
+    mut sink: impl FnMut(&DemoPair) -> Result<(), E>,
+) -> Result<DemoGenSummary, E> {
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ DEGRADE_STREAM);
+    let mut env = Env::new(scenario.params);
+    let mut summary = DemoGenSummary::default();
+    let (mut ret_sum, mut failures) = (0.0, 0usize);
+    let mut written = 0;
+    let mut episode = 0u32;
+    while written < cfg.pairs {
+        let seed = cfg.seed.wrapping_add(episode as u64);
+        let mut obs = scenario.reset(&mut env, seed);
+        summary.episodes += 1;
+        let mut ret = 0.0;
+        let mut t = 0u32;
+        loop {
+            let mut a = policy.act(&obs);
+            if cfg.epsilon > 0.0 && rng.random::<f64>() < cfg.epsilon {
+                a = [rng.random_range(-1.0..=1.0), rng.random_range(-1.0..=1.0)];
+                summary.random_actions += 1;
+            } else if cfg.action_noise > 0.0 {
+                for v in &mut a {
+                    let z: f64 = rng.sample(StandardNormal);
+                    *v = (*v as f64 + cfg.action_noise * z).clamp(-1.0, 1.0) as f32;
+                }
+            }
+            let r = env.step(a);
+            ret += r.reward;
+            sink(&DemoPair {
+                episode,
+                t,
+                obs,
+                a,
+                done: r.done,
+            })?;
+            written += 1;
+            t += 1;
+            obs = r.obs;
+            if r.done {
+                summary.complete_episodes += 1;
+                ret_sum += ret;
+                failures += usize::from(r.failure.is_some());
+                break;
+            }
+            if written == cfg.pairs {
+                break;
+            }
+        }
+        episode += 1;
+    }
+    summary.pairs = written;
+    let n = summary.complete_episodes;
+    summary.mean_return = if n == 0 { f64::NAN } else { ret_sum / n as f64 };
+    summary.failure_rate = if n == 0 {
+        f64::NAN
+    } else {
+        failures as f64 / n as f64
+    };
+    Ok(summary)
+}
+
 /// A hidden temporary name in the same directory (so rename is atomic).
 pub fn temp_path(path: &Path) -> PathBuf {
     let file = path
@@ -404,6 +558,97 @@ mod tests {
         assert_eq!(d.episodes(), 2);
         assert_eq!(d.pairs[4], pair(1, 1));
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
+    }
+
+    fn expert() -> crate::policy::MlpPolicy {
+        let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("policies/expert.json");
+        crate::policy::PolicyFile::load(p).unwrap().policy()
+    }
+
+    #[test]
+    fn generated_demos_round_trip_and_replay_the_episodes() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("g.jsonl");
+        let scenario = Scenario::default();
+        let cfg = DemoGenConfig::clean(1200, 1000);
+        let mut w = DemoWriter::create(&path, &DemoHeader::new("expert", "test")).unwrap();
+        let mut kept = Vec::new();
+        let s = generate(&mut expert(), &scenario, &cfg, |p| {
+            kept.push(*p);
+            w.push(p)
+        })
+        .unwrap();
+        w.finish().unwrap();
+        assert_eq!(s.pairs, 1200);
+        let d = read(&path).unwrap();
+        assert_eq!(d.pairs, kept, "reader returns exactly what was written");
+        assert_eq!(d.episodes(), s.episodes);
+        assert_eq!(
+            d.pairs.iter().filter(|p| p.done).count(),
+            s.complete_episodes
+        );
+        // Every pair is the expert's deterministic action on its observation,
+        // and each episode starts at the reset observation of seed 1000 + k.
+        let mut pol = expert();
+        for p in &d.pairs {
+            assert_eq!(pol.act(&p.obs), p.a);
+            if p.t == 0 {
+                let (_, o) = scenario.make_env(1000 + p.episode as u64);
+                assert_eq!(p.obs, o);
+            }
+        }
+        // Consecutive pairs of an episode chain through the env.
+        let (mut env, _) = scenario.make_env(1000);
+        for w in d.pairs.windows(2).take_while(|w| w[1].episode == 0) {
+            assert_eq!(env.step(w[0].a).obs, w[1].obs);
+        }
+        assert!(s.random_actions == 0);
+    }
+
+    #[test]
+    fn degraded_demos_score_lower() {
+        let scenario = Scenario::default();
+        let run = |noise: f64, eps: f64| {
+            let cfg = DemoGenConfig {
+                action_noise: noise,
+                epsilon: eps,
+                ..DemoGenConfig::clean(20 * 500, 1000)
+            };
+            let mut pairs = Vec::new();
+            let s = generate(&mut expert(), &scenario, &cfg, |p| {
+                pairs.push(*p);
+                Ok::<(), DemoError>(())
+            })
+            .unwrap();
+            (s, pairs)
+        };
+        let (clean, clean_pairs) = run(0.0, 0.0);
+        let (noisy, noisy_pairs) = run(0.5, 0.0);
+        let (random, _) = run(0.0, 0.5);
+        assert!(clean.mean_return > 7000.0, "{clean:?}");
+        assert!(noisy.mean_return < clean.mean_return - 500.0, "{noisy:?}");
+        assert!(random.mean_return < clean.mean_return - 500.0, "{random:?}");
+        let frac = random.random_actions as f64 / random.pairs as f64;
+        assert!((frac - 0.5).abs() < 0.05, "{frac}");
+        // Degraded actions stay in the bounds and differ from the expert's.
+        assert!(noisy_pairs
+            .iter()
+            .all(|p| p.a.iter().all(|v| v.abs() <= 1.0)));
+        assert_ne!(clean_pairs[5].a, noisy_pairs[5].a);
+        // Same command, same file.
+        assert_eq!(run(0.5, 0.0).1, noisy_pairs);
+        assert!(DemoGenConfig {
+            epsilon: 1.5,
+            ..DemoGenConfig::clean(1, 0)
+        }
+        .validate()
+        .is_err());
+        assert!(DemoGenConfig {
+            action_noise: f64::NAN,
+            ..DemoGenConfig::clean(1, 0)
+        }
+        .validate()
+        .is_err());
     }
 
     #[test]

@@ -1,0 +1,79 @@
+//! `metafly demos`: expert demonstrations in the `metafly-demos/1` format
+//! (see [`metafly::learn::demos`]), optionally degraded for the paper's
+//! low-quality study.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::{Context, Result};
+use clap::Args;
+
+use metafly::learn::demos::{generate, DemoGenConfig, DemoHeader, DemoWriter};
+use metafly::policy::PolicyFile;
+
+use super::bench::scenario_arg;
+
+#[derive(Args, Debug)]
+pub struct DemosArgs {
+    /// Policy file of the expert (flown deterministically).
+    #[arg(long)]
+    pub expert: PathBuf,
+    /// Scenario: a shipped name or a path to a .toml file.
+    #[arg(long, default_value = "sitl/scenarios/default.toml")]
+    pub scenario: String,
+    /// State-action pairs to write (the paper uses 1000 per task).
+    #[arg(long, default_value_t = 1000)]
+    pub pairs: usize,
+    /// Seed of the first episode; episode k uses seed + k (the episodes `metafly eval --seed` scores).
+    #[arg(long, default_value_t = 1000)]
+    pub seed: u64,
+    /// Output file (.jsonl), written atomically.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Gaussian noise std added to every executed and recorded action, then clipped to [-1, 1].
+    #[arg(long, default_value_t = 0.0)]
+    pub action_noise: f64,
+    /// Probability of replacing an action by a uniformly random one in [-1, 1]².
+    #[arg(long, default_value_t = 0.0)]
+    pub epsilon: f64,
+}
+
+pub fn run(a: DemosArgs) -> Result<ExitCode> {
+    let cfg = DemoGenConfig {
+        pairs: a.pairs,
+        seed: a.seed,
+        action_noise: a.action_noise,
+        epsilon: a.epsilon,
+    };
+    cfg.validate().map_err(anyhow::Error::msg)?;
+    let file = PolicyFile::load(&a.expert)?;
+    let scenario = scenario_arg(&a.scenario).context("loading the scenario")?;
+    let mut source = format!("{} on scenario {}", a.expert.display(), scenario.name);
+    if cfg.action_noise > 0.0 || cfg.epsilon > 0.0 {
+        source.push_str(&format!(
+            ", degraded: action_noise {}, epsilon {}",
+            cfg.action_noise, cfg.epsilon
+        ));
+    }
+    let command = std::env::args().collect::<Vec<_>>().join(" ");
+    if let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let mut w = DemoWriter::create(&a.out, &DemoHeader::new(source, command))?;
+    let mut policy = file.policy();
+    let s = generate(&mut policy, &scenario, &cfg, |p| w.push(p))?;
+    let path = w.finish()?;
+    eprintln!(
+        "wrote {} pairs from {} episodes (seeds {}..{}) to {}; {} complete episodes: mean return {:.1}, failures {:.1}%, {} random actions",
+        s.pairs,
+        s.episodes,
+        a.seed,
+        a.seed + s.episodes as u64 - 1,
+        path.display(),
+        s.complete_episodes,
+        s.mean_return,
+        100.0 * s.failure_rate,
+        s.random_actions
+    );
+    Ok(ExitCode::SUCCESS)
+}
