@@ -2,4 +2,5 @@
 //! figures. Timings live here and in criterion benches, never in tests.
 
 pub mod nn;
+pub mod ppo;
 pub mod sim;

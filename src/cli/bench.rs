@@ -6,6 +6,7 @@ use std::process::ExitCode;
 use anyhow::Result;
 use clap::Subcommand;
 
+use metafly::bench::ppo::{self as bench_ppo, PpoBenchConfig};
 use metafly::bench::sim::{self as bench_sim, SimBenchConfig};
 use metafly::sim::scenario::Scenario;
 
@@ -32,6 +33,23 @@ pub enum BenchCommand {
         #[arg(long)]
         json: bool,
     },
+    /// PPO training throughput including the updates: SB3's schedule and the fast one.
+    Ppo {
+        /// Timed seconds per schedule.
+        #[arg(long, default_value_t = 5.0)]
+        seconds: f64,
+        /// Env threads (2 = both cores).
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        /// Scenario: a shipped name or a path to a .toml file.
+        #[arg(long, default_value = "default")]
+        scenario: String,
+        /// Print the report as JSON instead of text.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Network kernels: single-observation inference latency, batched GFLOP/s, a PPO minibatch.
+    Nn,
 }
 
 /// A shipped scenario name, or a file path (anything with a `/` or `.toml`).
@@ -80,6 +98,35 @@ pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
             } else {
                 print!("{report}");
             }
+            Ok(ExitCode::SUCCESS)
+        }
+        BenchCommand::Ppo {
+            seconds,
+            threads,
+            scenario,
+            json,
+        } => {
+            anyhow::ensure!(
+                seconds.is_finite() && (0.0..=600.0).contains(&seconds),
+                "--seconds must be in [0, 600], got {seconds}"
+            );
+            anyhow::ensure!((1..=256).contains(&threads), "--threads must be in 1..=256");
+            let cfg = PpoBenchConfig {
+                seconds,
+                threads,
+                scenario: scenario_arg(&scenario)?,
+                ..PpoBenchConfig::default()
+            };
+            let report = bench_ppo::run(&cfg);
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                print!("{report}");
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        BenchCommand::Nn => {
+            print!("{}", metafly::bench::nn::run());
             Ok(ExitCode::SUCCESS)
         }
     }
