@@ -63,6 +63,11 @@ pub struct PpoArgs {
     /// Env threads.
     #[arg(long, default_value_t = 2)]
     pub threads: usize,
+    /// More training scenarios (a curriculum): iterations cycle through
+    /// `--scenario` and these in order, each with its own envs and episode
+    /// seeds. Repeat one to give it more weight.
+    #[arg(long)]
+    pub mix: Vec<String>,
     /// Scenario of checkpoint selection and of the final evaluation (default:
     /// the training scenario), e.g. to train on a curriculum and judge on
     /// the default task.
@@ -195,12 +200,19 @@ fn ppo(a: PpoArgs) -> Result<ExitCode> {
          std0,std1,approx_kl,clip_fraction,value_loss,grad_norm,learning_rate,\
          val_mean_return,val_failure_rate",
     )?;
-    let mut venv = VecEnv::new(
+    let mut venvs = vec![VecEnv::new(
         scenario.clone(),
         cfg.n_envs,
         training_seed_base(a.seed),
         cfg.threads,
-    );
+    )];
+    for (k, m) in a.mix.iter().enumerate() {
+        let sc = scenario_arg(m).with_context(|| format!("loading the --mix scenario {m}"))?;
+        // 2^20 episode seeds per scenario, inside this seed's 2^24 block.
+        let base = training_seed_base(a.seed) + ((k as u64 + 1) << 20);
+        venvs.push(VecEnv::new(sc, cfg.n_envs, base, cfg.threads));
+    }
+    anyhow::ensure!(venvs.len() <= 16, "at most 15 --mix scenarios");
     let bar = steps_bar(a.steps);
     let t0 = Instant::now();
     let snapshot = |ppo: &Ppo, wall: f64| {
@@ -215,7 +227,8 @@ fn ppo(a: PpoArgs) -> Result<ExitCode> {
     let mut best: Option<(usize, f64, PolicyFile)> = None;
     let mut next_select = a.select_every.max(a.select_after);
     while ppo.env_steps < a.steps {
-        let s = ppo.iterate(&mut venv);
+        let k = ppo.iteration % venvs.len();
+        let s = ppo.iterate(&mut venvs[k]);
         let last = ppo.env_steps >= a.steps;
         let mut val = (String::new(), String::new());
         if a.select_every > 0 && (ppo.env_steps >= next_select || last) {
@@ -268,7 +281,7 @@ fn ppo(a: PpoArgs) -> Result<ExitCode> {
     }
     let wall = t0.elapsed().as_secs_f64();
     bar.finish_and_clear();
-    drop(venv);
+    drop(venvs);
     let file = match best {
         Some((fails, mean, file)) => {
             eprintln!(
@@ -314,4 +327,20 @@ fn ppo(a: PpoArgs) -> Result<ExitCode> {
         );
     }
     Ok(ExitCode::SUCCESS)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn overlay_sets_optional_keys_and_refuses_unknown_ones() {
+        let base = PpoConfig::fast();
+        let c = overlay_config(&base, "log_std_final = -2.0\ngamma = 0.995\n").unwrap();
+        assert_eq!(c.log_std_final, Some(-2.0));
+        assert_eq!(c.gamma, 0.995);
+        assert_eq!(c.n_envs, base.n_envs);
+        let e = overlay_config(&base, "gama = 0.9\n").unwrap_err();
+        assert!(format!("{e:#}").contains("gama"), "{e:#}");
+    }
 }

@@ -282,6 +282,9 @@ pub struct IterStats {
     pub learning_rate: f64,
     /// Policy standard deviations.
     pub std: [f64; ACT_DIM],
+    /// Minibatch steps taken (fewer than `n_epochs × ⌈n / batch_size⌉`
+    /// when `target_kl` stopped the update).
+    pub minibatches: usize,
 }
 
 /// A PPO learner: model, optimiser, frozen normaliser and rollout buffers.
@@ -728,6 +731,7 @@ impl Ppo {
             grad_norm: gn_sum / c,
             learning_rate: lr,
             std: [(log_std[0] as f64).exp(), (log_std[1] as f64).exp()],
+            minibatches: count,
         }
     }
 
@@ -913,6 +917,7 @@ fn normalise(x: &mut [f32]) {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::policy::MlpPolicy;
 
     #[test]
     fn gae_matches_hand_computation() {
@@ -1015,6 +1020,104 @@ mod tests {
         for (b, a) in before.iter().zip(&after) {
             assert!((b - a).abs() < 1e-5, "{before:?} vs {after:?}");
         }
+    }
+
+    fn small(cfg: PpoConfig) -> PpoConfig {
+        PpoConfig {
+            n_envs: 8,
+            n_steps: 32,
+            batch_size: 64,
+            threads: 1,
+            ..cfg
+        }
+    }
+
+    fn venv(cfg: &PpoConfig) -> VecEnv {
+        let scenario = crate::sim::scenario::Scenario::shipped("default").unwrap();
+        VecEnv::new(scenario, cfg.n_envs, 1 << 40, cfg.threads)
+    }
+
+    #[test]
+    fn log_std_bound_anneals_to_its_final_value() {
+        let run = |log_std_final| {
+            let cfg = small(PpoConfig {
+                log_std_init: -0.5,
+                log_std_final,
+                ..PpoConfig::fast()
+            });
+            let iters = 8;
+            let mut v = venv(&cfg);
+            let mut ppo = Ppo::new(cfg.clone(), 3, (iters * cfg.rollout_len()) as u64);
+            let stats: Vec<IterStats> = (0..iters).map(|_| ppo.iterate(&mut v)).collect();
+            stats.last().unwrap().std
+        };
+        // Free, the std barely moves from e^-0.5 in 8 iterations.
+        let free = run(None);
+        assert!(free.iter().all(|s| (s.ln() + 0.5).abs() < 0.1), "{free:?}");
+        // Bounded, the last update ran at progress 7/8: bound −0.5 + (−2.5 + 0.5)·7/8.
+        let cap = (-0.5f64 + (-2.5 + 0.5) * 7.0 / 8.0).exp();
+        let bounded = run(Some(-2.5));
+        assert!(
+            bounded
+                .iter()
+                .all(|s| *s <= cap * (1.0 + 1e-6) && *s > 0.9 * cap),
+            "{bounded:?} vs cap {cap}"
+        );
+    }
+
+    #[test]
+    fn target_kl_ends_the_update_early() {
+        let run = |target_kl| {
+            let cfg = small(PpoConfig {
+                learning_rate: 1e-2,
+                anneal_lr: false,
+                target_kl,
+                ..PpoConfig::fast()
+            });
+            let mut v = venv(&cfg);
+            let mut ppo = Ppo::new(cfg, 5, 0);
+            ppo.iterate(&mut v)
+        };
+        let full = run(None);
+        assert_eq!(full.minibatches, 5 * 4);
+        let stopped = run(Some(1e-4));
+        assert!(
+            (1..full.minibatches).contains(&stopped.minibatches),
+            "{} minibatches",
+            stopped.minibatches
+        );
+    }
+
+    #[test]
+    fn action_bound_loss_pulls_saturated_means_back() {
+        // Actor output biases at +3: every mean far beyond the bound.
+        let mean_after = |bound_coef| {
+            let cfg = small(PpoConfig {
+                bound_coef,
+                ..PpoConfig::fast()
+            });
+            let mut ppo = Ppo::new(cfg.clone(), 9, 0);
+            let last = ppo.model.actor.layers().len() - 1;
+            let a_len = ppo.model.actor.n_params();
+            let actor = &mut ppo.params[..a_len];
+            ppo.model.actor.layer_mut(actor, last).b.fill(3.0);
+            let mut v = venv(&cfg);
+            for _ in 0..3 {
+                ppo.iterate(&mut v);
+            }
+            let mut p = MlpPolicy::new(
+                &ppo.model.actor,
+                ppo.model.split(&ppo.params).actor,
+                ppo.normaliser.clone(),
+            );
+            p.mean(&[0.0; OBS_DIM])
+        };
+        let free = mean_after(0.0);
+        let bounded = mean_after(10.0);
+        assert!(
+            bounded.iter().zip(&free).all(|(b, f)| *b < f - 0.5),
+            "bounded {bounded:?}, free {free:?}"
+        );
     }
 
     #[test]
