@@ -27,7 +27,7 @@ pub enum TrainCommand {
 pub enum Schedule {
     /// Stable-Baselines3's defaults (2048-step rollouts, minibatch 64, 10 epochs).
     Sb3,
-    /// This crate's fastest measured schedule (used for the shipped expert).
+    /// This crate's fast schedule (the base of the shipped expert's, see policies/README.md).
     Fast,
 }
 

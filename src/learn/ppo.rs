@@ -154,8 +154,10 @@ impl PpoConfig {
         }
     }
 
-    /// The schedule used to train the shipped expert: larger rollouts and
-    /// minibatches (better kernel efficiency), scaled rewards, annealing.
+    /// This crate's fast schedule: larger rollouts and minibatches (better
+    /// kernel efficiency), scaled rewards, annealing, staged normaliser
+    /// refits. The shipped expert is trained with it plus overrides
+    /// (`policies/recipes/`).
     pub fn fast() -> Self {
         PpoConfig {
             n_envs: 64,
