@@ -145,6 +145,8 @@ pub enum CompanionMsg {
     },
     /// SET_POSITION_TARGET_LOCAL_NED (position-only).
     SetTarget {
+        /// target_system (the vehicle; 0 = broadcast).
+        target_system: u8,
         /// North [m].
         x: f32,
         /// Down [m].
