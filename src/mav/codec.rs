@@ -589,6 +589,17 @@ impl Encoder {
         self.compid = compid;
     }
 
+    /// Changes the protocol version of the frames that follow (the sequence
+    /// counter is shared, as MAVLink requires of one sender).
+    pub fn set_version(&mut self, version: Version) {
+        self.version = version;
+    }
+
+    /// The protocol version of the frames written.
+    pub fn version(&self) -> Version {
+        self.version
+    }
+
     /// (system id, component id) written into frames.
     pub fn identity(&self) -> (u8, u8) {
         (self.sysid, self.compid)
