@@ -19,8 +19,8 @@
 //!   answered once with HIL_ACTUATOR_CONTROLS (time_usec = 1000·time_boot_ms):
 //!   estimate → [`crate::frames::NedState::to_env`] →
 //!   [`crate::sim::obs::observe`] → policy → [`crate::frames::action_to_thrust`].
-//!   Duplicates and anything older than the newest answered state are
-//!   counted and dropped. The one exception: a state re-sent at least
+//!   Duplicates and anything older than the newest complete state are
+//!   counted and dropped, so answers never go back in time. The one exception: a state re-sent at least
 //!   [`CompanionConfig::reanswer_after`] after it was answered gets the same
 //!   answer again, because a lockstep vehicle re-sends its current state
 //!   exactly when our answer was lost.
@@ -86,7 +86,8 @@ pub struct CompanionConfig {
     pub shutdown_grace: Duration,
     /// Flight box of the observation [px] (800 × 800 in the reference env).
     pub box_size_px: [f64; 2],
-    /// Emit an [`Event::Step`] per answered state (for recording and adaptation).
+    /// Emit an [`Event::Step`] per answered state and an [`Event::Servo`] per
+    /// SERVO_OUTPUT_RAW (for recording and adaptation).
     pub step_events: bool,
 }
 
@@ -119,13 +120,19 @@ pub enum ConfigError {
     /// A period that must be positive is zero.
     #[error("{0} must be longer than zero")]
     ZeroPeriod(&'static str),
-    /// The fixed target is not finite.
-    #[error("target ({x}, {z}) is not finite")]
+    /// The fixed target is not finite or not strictly inside the flight box.
+    #[error(
+        "target x {x} m, z {z} m is not inside the flight box (0 < x < {w} m, 0 < -z < {h} m)"
+    )]
     Target {
         /// North [m].
         x: f32,
         /// Down [m].
         z: f32,
+        /// Box width [m].
+        w: f64,
+        /// Box height [m].
+        h: f64,
     },
     /// The box size is not a positive finite number.
     #[error("box size {0:?} px must be positive and finite")]
@@ -148,13 +155,16 @@ impl CompanionConfig {
                 return Err(ConfigError::ZeroPeriod(name));
             }
         }
-        if let Some([x, z]) = self.target {
-            if !x.is_finite() || !z.is_finite() {
-                return Err(ConfigError::Target { x, z });
-            }
-        }
         if !self.box_size_px.iter().all(|v| v.is_finite() && *v > 0.0) {
             return Err(ConfigError::BoxSize(self.box_size_px));
+        }
+        if let Some([x, z]) = self.target {
+            let [w, h] = self.box_size_px.map(|v| v / crate::frames::PX_PER_M);
+            let (x64, alt) = (f64::from(x), -f64::from(z));
+            // NaN fails every comparison, so it is refused here too.
+            if !(x64 > 0.0 && x64 < w && alt > 0.0 && alt < h) {
+                return Err(ConfigError::Target { x, z, w, h });
+            }
         }
         Ok(())
     }
@@ -382,6 +392,14 @@ pub enum Event {
     Status(Status),
     /// A state was answered (only with [`CompanionConfig::step_events`]).
     Step(Box<Step>),
+    /// SERVO_OUTPUT_RAW of the vehicle: the thrust commanded during the step
+    /// that ended at `time_usec` (only with [`CompanionConfig::step_events`]).
+    Servo {
+        /// 1000 × time_boot_ms of the state it belongs to [µs] (wraps after 71 min).
+        time_usec: u32,
+        /// servo1_raw (rear), servo2_raw (front) [µs PWM].
+        servo_raw: [u16; 2],
+    },
     /// Finished; nothing more will be requested from the vehicle.
     Done(DoneReason),
 }
@@ -397,12 +415,14 @@ struct Pending {
     position: Option<(f32, f32, f32, f32)>,
 }
 
-/// The newest answered state.
+/// The newest complete state.
 #[derive(Clone, Debug)]
-struct Answered {
+struct Newest {
     time_boot_ms: u32,
+    /// When it was last completed or answered.
     at: Instant,
-    setpoint: CompanionMsg,
+    /// Its answer, if it got one.
+    setpoint: Option<CompanionMsg>,
 }
 
 #[derive(Clone, Copy, Debug)]
@@ -426,7 +446,7 @@ pub struct Companion {
     custom_mode: u32,
     vehicle_target: Option<[f32; 2]>,
     pending: Option<Pending>,
-    answered: Option<Answered>,
+    newest: Option<Newest>,
     have_state: bool,
     last_state_rx: Option<Instant>,
     stale: bool,
@@ -461,7 +481,7 @@ impl Companion {
             custom_mode: 0,
             vehicle_target: None,
             pending: None,
-            answered: None,
+            newest: None,
             have_state: false,
             last_state_rx: None,
             stale: false,
@@ -575,7 +595,18 @@ impl Companion {
                     self.stats.nonfinite_states += 1;
                 }
             }
-            VehicleMsg::ServoOutput { servo_raw, .. } => self.servo = Some(servo_raw),
+            VehicleMsg::ServoOutput {
+                time_usec,
+                servo_raw,
+            } => {
+                self.servo = Some(servo_raw);
+                if self.cfg.step_events {
+                    self.events.push_back(Event::Servo {
+                        time_usec,
+                        servo_raw,
+                    });
+                }
+            }
             VehicleMsg::Target { x, z, .. } => {
                 if x.is_finite() && z.is_finite() {
                     self.on_target([x, z]);
@@ -825,23 +856,28 @@ impl Companion {
         att: Option<(f32, f32)>,
         pos: Option<(f32, f32, f32, f32)>,
     ) {
-        if let Some(a) = &mut self.answered {
-            if t < a.time_boot_ms {
+        let active = self.active();
+        let reassembling = self.pending.is_some_and(|p| p.time_boot_ms == t);
+        if let Some(n) = &mut self.newest {
+            if t < n.time_boot_ms {
                 self.stats.reordered += 1;
                 return;
             }
-            if t == a.time_boot_ms {
-                let resent = now.saturating_duration_since(a.at) >= self.cfg.reanswer_after;
-                if resent && self.done.is_none() && self.shutdown.is_none() {
-                    a.at = now;
-                    let again = a.setpoint.clone();
+            if t == n.time_boot_ms && !reassembling {
+                let resent = now.saturating_duration_since(n.at) >= self.cfg.reanswer_after;
+                if !resent || !active {
+                    self.stats.duplicates += 1;
+                    return;
+                }
+                if let Some(again) = n.setpoint.clone() {
+                    n.at = now;
                     self.stats.reanswered += 1;
                     self.send(again);
                     self.fresh(now);
-                } else {
-                    self.stats.duplicates += 1;
+                    return;
                 }
-                return;
+                // Re-sent but never answered (e.g. it arrived stale, or
+                // before a target was known): assemble it afresh below.
             }
         }
         match &mut self.pending {
@@ -897,6 +933,11 @@ impl Companion {
         pos: (f32, f32, f32, f32),
     ) {
         self.stats.states += 1;
+        self.newest = Some(Newest {
+            time_boot_ms: t,
+            at: now,
+            setpoint: None,
+        });
         let state = NedState {
             x: f64::from(pos.0),
             z: f64::from(pos.1),
@@ -954,11 +995,9 @@ impl Companion {
             lockstep: self.cfg.lockstep,
         };
         self.send(setpoint.clone());
-        self.answered = Some(Answered {
-            time_boot_ms: t,
-            at: now,
-            setpoint,
-        });
+        if let Some(n) = &mut self.newest {
+            n.setpoint = Some(setpoint);
+        }
         if self.cfg.step_events {
             self.events.push_back(Event::Step(Box::new(Step {
                 time_boot_ms: t,

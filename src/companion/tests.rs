@@ -490,9 +490,24 @@ fn parts_arriving_too_far_apart_are_not_answered() {
     r.recv(pos);
     assert!(setpoint_times(&r.take()).is_empty());
     assert_eq!(r.c.stats().stale_states, 1);
-    r.at(232);
-    r.state(232);
-    assert_eq!(setpoint_times(&r.take()), vec![232_000]);
+    // A lockstep vehicle re-sends it 100 ms later; now it is fresh and gets its answer.
+    r.at(316);
+    r.state(116);
+    assert_eq!(setpoint_times(&r.take()), vec![116_000]);
+    // Nothing older than the newest state is answered, answered or not.
+    r.at(330);
+    let [_, pos, _] = state_msgs(248);
+    r.recv(pos);
+    r.at(500);
+    let [att, _, _] = state_msgs(248);
+    r.recv(att); // 160 ms after its position: stale, unanswered
+    for m in state_msgs(232) {
+        r.recv(m);
+    }
+    assert!(setpoint_times(&r.take()).is_empty());
+    r.at(516);
+    r.state(264);
+    assert_eq!(setpoint_times(&r.take()), vec![264_000]);
 }
 
 #[test]
@@ -890,6 +905,15 @@ fn step_events_carry_the_transition() {
     assert_eq!(steps[0].time_boot_ms, 116);
     assert_eq!(steps[0].thrust_setpoint, [0.5, 0.5]);
     assert_eq!(steps[0].target, [4.0, -4.0]);
+    let [_, _, servo] = state_msgs(132);
+    r.recv(servo);
+    assert_eq!(
+        r.take_events(),
+        vec![Event::Servo {
+            time_usec: 132_000,
+            servo_raw: [1500, 1500]
+        }]
+    );
 }
 
 #[test]
@@ -917,6 +941,32 @@ fn invalid_configs_are_refused() {
             ConfigError::Target {
                 x: f32::NAN,
                 z: 1.0,
+                w: 8.0,
+                h: 8.0,
+            },
+        ),
+        (
+            CompanionConfig {
+                target: Some([4.0, 1.0]),
+                ..CompanionConfig::default()
+            },
+            ConfigError::Target {
+                x: 4.0,
+                z: 1.0,
+                w: 8.0,
+                h: 8.0,
+            },
+        ),
+        (
+            CompanionConfig {
+                target: Some([8.0, -4.0]),
+                ..CompanionConfig::default()
+            },
+            ConfigError::Target {
+                x: 8.0,
+                z: -4.0,
+                w: 8.0,
+                h: 8.0,
             },
         ),
         (

@@ -19,10 +19,10 @@
 //! truncated frame is never lost.
 //!
 //! MAVLink 2 signing is not verified yet: signed frames are accepted and
-//! counted in [`LinkStats::signed_frames`]. The place to add it is
-//! [`Decoder::accept`] (verify with `mavlink::SigningData::verify_signature`
-//! on the raw frame) and [`Encoder::encode_inner`]
-//! (`serialize_message_for_signing` + `SigningData::sign_message`).
+//! counted in [`LinkStats::signed_frames`]. The places to add it are the
+//! decoder's CRC-valid path (`mavlink::SigningData::verify_signature` on the
+//! raw MAVLink 2 frame it already holds) and the encoder's MAVLink 2 path
+//! (`WireMessage::serialize_v2_for_signing` + `SigningData::sign_message`).
 
 use std::collections::{HashMap, VecDeque};
 use std::marker::PhantomData;
