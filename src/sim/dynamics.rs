@@ -428,25 +428,28 @@ impl<const L: usize> DroneLanes<L> {
         } else {
             -(1.0 - 0.0f64.powf(dt)) / dt
         };
-        let joints: [JointLanes<L>; 6] = std::array::from_fn(|ji| self.pre_step(ji, bias_factor));
+        let joints = [
+            self.pre_step(0, bias_factor),
+            self.pre_step(1, bias_factor),
+            self.pre_step(2, bias_factor),
+            self.pre_step(3, bias_factor),
+            self.pre_step(4, bias_factor),
+            self.pre_step(5, bias_factor),
+        ];
 
         // 3. Velocities; forces are consumed. The motors' force is 0.
-        let mut vel: [Vel<L>; 3] = std::array::from_fn(|b| Vel {
-            x: self.vx[b],
-            y: self.vy[b],
-            w: self.w[b],
-        });
+        let mut frame = self.velocity(FRAME);
+        let mut left = self.velocity(LEFT);
+        let mut right = self.velocity(RIGHT);
         for k in 0..L {
             let (m_inv, i_inv) = (self.m_inv[FRAME][k], self.i_inv[FRAME][k]);
-            let v = &mut vel[FRAME];
-            v.x[k] = v.x[k] * 1.0 + (0.0 + self.fx[k] * m_inv) * dt;
-            v.y[k] = v.y[k] * 1.0 + (GRAVITY + self.fy[k] * m_inv) * dt;
-            v.w[k] = v.w[k] * 1.0 + self.t[k] * i_inv * dt;
+            frame.x[k] = frame.x[k] * 1.0 + (0.0 + self.fx[k] * m_inv) * dt;
+            frame.y[k] = frame.y[k] * 1.0 + (GRAVITY + self.fy[k] * m_inv) * dt;
+            frame.w[k] = frame.w[k] * 1.0 + self.t[k] * i_inv * dt;
         }
-        for b in [LEFT, RIGHT] {
+        for (b, v) in [(LEFT, &mut left), (RIGHT, &mut right)] {
             for k in 0..L {
                 let (m_inv, i_inv) = (self.m_inv[b][k], self.i_inv[b][k]);
-                let v = &mut vel[b];
                 v.x[k] = v.x[k] * 1.0 + (0.0 + 0.0 * m_inv) * dt;
                 v.y[k] = v.y[k] * 1.0 + (GRAVITY + 0.0 * m_inv) * dt;
                 v.w[k] = v.w[k] * 1.0 + 0.0 * i_inv * dt;
@@ -456,7 +459,6 @@ impl<const L: usize> DroneLanes<L> {
         self.fy = [0.0; L];
         self.t = [0.0; L];
 
-        let [mut frame, mut left, mut right] = vel;
         let m_inv = self.m_inv;
         let i_inv = self.i_inv;
         let mut jx = self.jx;
@@ -529,6 +531,15 @@ impl<const L: usize> DroneLanes<L> {
 
         // 6.
         self.prev_dt = [dt; L];
+    }
+
+    #[inline(always)]
+    fn velocity(&self, b: usize) -> Vel<L> {
+        Vel {
+            x: self.vx[b],
+            y: self.vy[b],
+            w: self.w[b],
+        }
     }
 
     /// Joint `ji`'s arms, inverse effective mass and bias, from the angles

@@ -96,6 +96,15 @@ pub struct StepResult {
 }
 
 impl StepResult {
+    /// Placeholder for result arrays before they are filled.
+    const PENDING: StepResult = StepResult {
+        obs: [0.0; 8],
+        reward: 0.0,
+        done: false,
+        failure: None,
+        forces: [0.0, 0.0],
+    };
+
     /// True when the episode ended at the time limit without failing.
     pub fn time_limit(&self) -> bool {
         self.done && self.failure.is_none()
@@ -353,7 +362,11 @@ impl<const L: usize> EnvLanes<L> {
             forces[k] = lane.begin_substep(&mut self.drone, k, actions[k]).forces;
         }
         self.drone.step(DT);
-        std::array::from_fn(|k| self.lanes[k].finish_step(&self.drone, k, forces[k]))
+        let mut out = [StepResult::PENDING; L];
+        for (k, lane) in self.lanes.iter_mut().enumerate() {
+            out[k] = lane.finish_step(&self.drone, k, forces[k]);
+        }
+        out
     }
 
     /// The parameters of `lane`'s episode.
