@@ -20,8 +20,9 @@
 //! lane is bit-identical to a lone world. `cos`/`sin` stay per-lane libm
 //! calls. [`Drone`] is the one-lane case; there is no other implementation.
 //!
-//! On x86-64 the step is compiled a second and third time with AVX2 and
-//! AVX-512 enabled and picked at run time: wider registers, same arithmetic.
+//! On x86-64 the same kernel is also compiled with AVX2 and with AVX-512
+//! enabled and picked at run time by CPU and lane count: wider registers,
+//! same arithmetic (a test checks every build against the portable one).
 
 // Lane loops index several arrays by the same lane.
 #![allow(clippy::needless_range_loop)]
@@ -339,7 +340,7 @@ impl<const L: usize> DroneLanes<L> {
     }
 
     /// [`Self::step`] for the baseline target (no run-time dispatch).
-    pub fn step_portable(&mut self, dt: f64) {
+    fn step_portable(&mut self, dt: f64) {
         self.step_kernel(dt)
     }
 

@@ -5,6 +5,10 @@
 //! With `TaskParams::default()` this is the reference env bit for bit; the
 //! extensions (mass and inertia scale, motor gains and lag, wind, noise)
 //! touch no arithmetic while they are at their neutral values.
+//!
+//! [`EnvLanes<L>`] runs `L` such environments on one [`DroneLanes<L>`] so a
+//! core steps several worlds at once; [`Env`] is its one-lane case, so both
+//! share every line of episode logic and physics.
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
