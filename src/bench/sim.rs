@@ -173,7 +173,7 @@ pub fn bench_physics(rounds: usize, round_s: f64) -> Rate {
     drone.place(400.0, 400.0, 0.1);
     best_of(rounds, round_s, || {
         for _ in 0..10_000 {
-            let f = drone.frame_mut();
+            let mut f = drone.frame_mut();
             f.apply_force_at_local_point([0.0, 500.0], [-ARM, 0.0]);
             f.apply_force_at_local_point([0.0, 500.0], [ARM, 0.0]);
             drone.step(DT);

@@ -54,7 +54,12 @@ pub fn default_policy() -> Result<PathBuf> {
         .context("no shipped policy found (policies/meta.json or policies/expert.json); pass --policy FILE")
 }
 
-fn sim_run(policy: Option<PathBuf>, scenario: &str, seed: u64, episodes: usize) -> Result<ExitCode> {
+fn sim_run(
+    policy: Option<PathBuf>,
+    scenario: &str,
+    seed: u64,
+    episodes: usize,
+) -> Result<ExitCode> {
     anyhow::ensure!(episodes > 0, "--episodes must be positive");
     let path = match policy {
         Some(p) => p,
@@ -64,11 +69,20 @@ fn sim_run(policy: Option<PathBuf>, scenario: &str, seed: u64, episodes: usize) 
     let scenario = super::bench::scenario_arg(scenario).context("loading the scenario")?;
     let mut policy = file.policy();
     println!("policy {} on scenario {}", path.display(), scenario.name);
-    println!("{:>6} {:>9} {:>7} {:>11} {:>10}", "seed", "return", "steps", "end", "final m");
-    let (summary, outcomes) = metafly::learn::eval::evaluate(&mut policy, |s| scenario.episode_params(s), seed, episodes);
+    println!(
+        "{:>6} {:>9} {:>7} {:>11} {:>10}",
+        "seed", "return", "steps", "end", "final m"
+    );
+    let (summary, outcomes) =
+        metafly::learn::eval::evaluate(&mut policy, |s| scenario.episode_params(s), seed, episodes);
     for o in &outcomes {
-        let end = o.failure.map_or("time_limit".to_string(), |f| format!("{f:?}").to_lowercase());
-        println!("{:>6} {:>9.1} {:>7} {:>11} {:>10.3}", o.seed, o.ret, o.length, end, o.final_distance_m);
+        let end = o.failure.map_or("time_limit".to_string(), |f| {
+            format!("{f:?}").to_lowercase()
+        });
+        println!(
+            "{:>6} {:>9.1} {:>7} {:>11} {:>10.3}",
+            o.seed, o.ret, o.length, end, o.final_distance_m
+        );
     }
     println!(
         "mean return {:.1}, failures {:.0}%, arrivals {:.0}%, mean final distance {:.3} m",

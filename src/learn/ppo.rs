@@ -588,7 +588,9 @@ impl Ppo {
             }
         }
         self.work = w;
-        if self.cfg.normalise_every > 0 && (self.iteration + 1).is_multiple_of(self.cfg.normalise_every) {
+        if self.cfg.normalise_every > 0
+            && (self.iteration + 1).is_multiple_of(self.cfg.normalise_every)
+        {
             self.refit_normaliser();
         }
         self.iteration += 1;
