@@ -42,7 +42,7 @@ impl DiagGaussian {
         self.check(mean, log_std, action);
         let mut lp = T::ZERO;
         for i in 0..self.dim {
-            let z = (action[i] - mean[i]) / log_std[i].exp();
+            let z = (action[i] - mean[i]) * (-log_std[i]).exp();
             lp -= T::from_f64(0.5) * z * z + log_std[i] + T::from_f64(HALF_LN_2PI);
         }
         lp

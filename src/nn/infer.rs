@@ -121,8 +121,8 @@ impl InferenceMlp {
             match self.backend {
                 #[cfg(target_arch = "x86_64")]
                 Backend::Avx2Fma | Backend::Avx512 => {
-                    // SAFETY: the backend was checked available (AVX-512F
-                    // CPUs have AVX2 + FMA), buffers hold `in_pad`/`out_pad`.
+                    // SAFETY: both SIMD backends were checked available and
+                    // require AVX2 + FMA; buffers hold `in_pad` / `out_pad`.
                     unsafe { avx2::layer(layer, self.activation, src, dst) }
                 }
                 _ => portable_layer(layer, self.activation, src, dst),

@@ -14,7 +14,22 @@
 //!
 //! Everything is generic over [`Real`] (`f32` for work, `f64` for the
 //! gradient checks in the tests); hidden tanh in `f32` is the fast
-//! approximation of [`tanh`].
+//! approximation of [`tanh`] (max abs error 3.3·10⁻⁷), in training and in
+//! flight alike.
+//!
+//! # Why hand-written kernels
+//!
+//! Decided by measurement (`metafly bench nn`, Xeon with AVX-512, one core):
+//! forward + backward of the 8-64-64-2 actor at batch 64 runs at ≈ 100
+//! GFLOP/s with the AVX-512 kernels and ≈ 70 GFLOP/s with AVX2 + FMA; the
+//! same matrix products through `matrixmultiply` 0.3 (`sgemm` with strides,
+//! so no transposes) took 77 GFLOP/s at batch 64 and 72 at 2048 *before*
+//! the bias, activation and derivative passes it would still need. At these
+//! sizes packing and separate passes dominate, while the fused epilogues and
+//! the feature-major layout (every product vectorises over samples, even
+//! the 1- and 2-wide output layers) keep everything in registers and L1.
+//! A full PPO minibatch (actor and critic forward + backward at 64, Adam over
+//! all 9669 parameters) takes ≈ 41 µs of CPU time.
 
 mod actor_critic;
 mod adam;

@@ -224,6 +224,12 @@ impl PolicyFile {
                 found: params.len(),
             });
         }
+        if !(provenance.wall_time_s.is_finite() && provenance.wall_time_s >= 0.0) {
+            return Err(PolicyFileError::NonFinite {
+                what: "provenance wall_time_s (must be finite and >= 0)".into(),
+                value: provenance.wall_time_s,
+            });
+        }
         if let Some((i, v)) = params.iter().enumerate().find(|(_, v)| !v.is_finite()) {
             return Err(PolicyFileError::NonFinite {
                 what: format!("parameter {i}"),
@@ -420,14 +426,18 @@ fn check_finite(v: &[f32], what: impl Fn() -> String) -> Result<(), PolicyFileEr
 
 fn json_error(e: serde_json::Error) -> PolicyFileError {
     use serde_json::error::Category;
+    let (line, column) = (e.line(), e.column());
+    // serde_json's message ends with the position, which is reported apart.
+    let text = e.to_string();
+    let suffix = format!(" at line {line} column {column}");
     PolicyFileError::Json {
         kind: match e.classify() {
             Category::Data => "policy JSON",
             Category::Io | Category::Syntax | Category::Eof => "JSON",
         },
-        line: e.line(),
-        column: e.column(),
-        message: e.to_string(),
+        line,
+        column,
+        message: text.strip_suffix(&suffix).unwrap_or(&text).to_string(),
     }
 }
 
@@ -995,6 +1005,18 @@ mod tests {
             matches!(&e, PolicyFileError::NonFinite { what, .. } if what == "parameter 7"),
             "{e}"
         );
+        let prov = Provenance {
+            wall_time_s: f64::NAN,
+            ..Provenance::default()
+        };
+        let e = PolicyFile::new(
+            f.model().clone(),
+            f.params().to_vec(),
+            Normaliser::identity(),
+            prov,
+        )
+        .unwrap_err();
+        assert!(matches!(e, PolicyFileError::NonFinite { .. }), "{e}");
     }
 
     #[test]
@@ -1022,6 +1044,8 @@ mod tests {
             "{e}"
         );
         assert!(e.to_string().contains("line"), "{e}");
+        // The position is stated once, not repeated inside the message.
+        assert_eq!(e.to_string().matches("line").count(), 1, "{e}");
         let e = PolicyFile::from_json(b"").unwrap_err();
         assert!(matches!(e, PolicyFileError::Json { .. }), "{e}");
         let e = load_edited(|v| v["normaliser"]["extra"] = json!(1));

@@ -1,6 +1,6 @@
 //! Dense kernels behind the networks: one broadcast-FMA matrix product with
 //! fused bias and activation (forward) or activation-derivative (backward)
-//! epilogues, and a transpose.
+//! epilogues, a transpose, and row sums (bias gradients).
 //!
 //! The networks keep activations feature-major (one row per unit, samples
 //! along the row, rows padded to [`LANE_PAD`]), so every product vectorises
@@ -34,7 +34,9 @@ pub enum Backend {
     Portable,
     /// x86-64 AVX2 + FMA, 256-bit.
     Avx2Fma,
-    /// x86-64 AVX-512F, 512-bit.
+    /// x86-64 AVX-512F, 512-bit (for the products; the transposes and
+    /// single-sample inference use the AVX2 code, so AVX2 + FMA are required
+    /// too, as every AVX-512 CPU has them).
     Avx512,
 }
 
@@ -57,7 +59,11 @@ impl Backend {
                     && std::arch::is_x86_feature_detected!("fma")
             }
             #[cfg(target_arch = "x86_64")]
-            Backend::Avx512 => std::arch::is_x86_feature_detected!("avx512f"),
+            Backend::Avx512 => {
+                std::arch::is_x86_feature_detected!("avx512f")
+                    && std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+            }
             #[cfg(not(target_arch = "x86_64"))]
             _ => false,
         }
@@ -316,8 +322,8 @@ pub(crate) fn transpose<T: Real>(
     if backend.checked() != Backend::Portable {
         if let Some(s) = as_f32(src) {
             let d = as_f32_mut(dst).expect("same T");
-            // SAFETY: AVX2 is implied by both SIMD backends' availability
-            // (AVX-512F CPUs have AVX2), bounds asserted above.
+            // SAFETY: both SIMD backends require AVX2 + FMA (see
+            // `Backend::available`), bounds asserted above.
             unsafe { avx2::transpose(rows, cols, s, lds, d, ldd) };
             return;
         }
