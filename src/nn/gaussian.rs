@@ -157,6 +157,26 @@ impl DiagGaussian {
         }
     }
 
+    /// [`DiagGaussian::sample`] for every row of `means` (`batch × dim`)
+    /// into `actions` (same shape), rows in order (so the draws are the same
+    /// as sampling row by row from the same `rng`).
+    pub fn sample_batch<T: Real, R: Rng + ?Sized>(
+        &self,
+        means: &[T],
+        log_std: &[T],
+        rng: &mut R,
+        actions: &mut [T],
+    ) {
+        assert_eq!(means.len(), actions.len(), "actions length");
+        assert_eq!(means.len() % self.dim.max(1), 0, "means length");
+        for (m, a) in means
+            .chunks_exact(self.dim)
+            .zip(actions.chunks_exact_mut(self.dim))
+        {
+            self.sample(m, log_std, rng, a);
+        }
+    }
+
     /// The deterministic action: `clip(μ, −1, 1)` per dimension (NaN → 0,
     /// so a flight path never emits NaN).
     pub fn deterministic<T: Real>(&self, mean: &[T], action: &mut [T]) {
@@ -314,6 +334,16 @@ mod tests {
             let sd = (s2[i] / n as f64 - mu * mu).sqrt();
             assert!((mu - mean[i] as f64).abs() < 0.01, "mean {mu}");
             assert!((sd - (ls32[i] as f64).exp()).abs() < 0.01, "std {sd}");
+        }
+        // Batched sampling is row-by-row sampling.
+        let (mut r1, mut r2) = (ChaCha8Rng::seed_from_u64(4), ChaCha8Rng::seed_from_u64(4));
+        let means = [0.1f32, 0.2, -0.3, 0.4, 0.5, -0.6];
+        let mut batch = [0.0f32; 6];
+        g.sample_batch(&means, &ls32, &mut r1, &mut batch);
+        for (m, a) in means.chunks(2).zip(batch.chunks(2)) {
+            let mut one = [0.0f32; 2];
+            g.sample(m, &ls32, &mut r2, &mut one);
+            assert_eq!(one, a);
         }
         // Same seed, same draws.
         let (mut r1, mut r2) = (ChaCha8Rng::seed_from_u64(4), ChaCha8Rng::seed_from_u64(4));
