@@ -5,7 +5,13 @@
 //! FLOP counts follow the GEMM convention (2 per multiply-add) over the
 //! useful work only: forward `2·B·Σ in·out`; backward the weight gradients
 //! of every layer plus the input gradients of every layer but the first.
-//! Each figure is the best of several timed repetitions.
+//! Each figure is the best of several timed repetitions, timed with the
+//! thread's CPU-time clock where there is one (64-bit Linux), so that other
+//! processes on a shared machine do not inflate the figures (on an idle
+//! machine it equals wall-clock time for these single-threaded loops), and
+//! with the wall clock elsewhere; the report names the clock.
+//!
+//! Use: `println!("{}", metafly::bench::nn::run())`.
 
 use std::fmt;
 use std::hint::black_box;
@@ -41,6 +47,8 @@ pub struct BatchFigures {
 pub struct NnReport {
     /// Backend the library picks on this CPU.
     pub best: Backend,
+    /// The clock the figures were timed with.
+    pub clock: &'static str,
     /// `(activation, backend, ns per InferenceMlp::forward)` for 8-64-64-2.
     pub inference_ns: Vec<(Activation, Backend, f64)>,
     /// `(activation, ns per MlpPolicy::act)`: normalise + forward + clip.
@@ -60,28 +68,70 @@ pub struct NnReport {
     pub ppo_minibatch_us: f64,
 }
 
+/// The calling thread's CPU time (`CLOCK_THREAD_CPUTIME_ID`).
+#[cfg(all(target_os = "linux", target_pointer_width = "64"))]
+fn thread_cpu_time() -> Option<Duration> {
+    #[repr(C)]
+    struct Timespec {
+        tv_sec: i64,
+        tv_nsec: i64,
+    }
+    extern "C" {
+        fn clock_gettime(clock: i32, ts: *mut Timespec) -> i32;
+    }
+    const CLOCK_THREAD_CPUTIME_ID: i32 = 3;
+    let mut ts = Timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: libc's clock_gettime writes one timespec (two 64-bit fields
+    // on 64-bit Linux) through the pointer, which is valid for writes.
+    let rc = unsafe { clock_gettime(CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    (rc == 0).then(|| Duration::new(ts.tv_sec as u64, ts.tv_nsec as u32))
+}
+
+#[cfg(not(all(target_os = "linux", target_pointer_width = "64")))]
+fn thread_cpu_time() -> Option<Duration> {
+    None
+}
+
+/// Thread CPU time where available, else time since the first call.
+fn clock() -> Duration {
+    static START: std::sync::OnceLock<Instant> = std::sync::OnceLock::new();
+    thread_cpu_time().unwrap_or_else(|| START.get_or_init(Instant::now).elapsed())
+}
+
+/// Name of the clock [`clock`] reads.
+fn clock_name() -> &'static str {
+    if thread_cpu_time().is_some() {
+        "thread CPU time"
+    } else {
+        "wall clock"
+    }
+}
+
 /// Calls `f` in growing batches until one batch takes `min`, repeats that
 /// `reps` times and returns the best time per call [ns] (the best, because
-/// other processes on a shared machine only ever add time).
+/// interference only ever adds time).
 fn time_ns(min: Duration, reps: usize, mut f: impl FnMut()) -> f64 {
     let mut n = 1u64;
     loop {
-        let t = Instant::now();
+        let t = clock();
         for _ in 0..n {
             f();
         }
-        if t.elapsed() >= min {
+        if clock() - t >= min {
             break;
         }
         n *= 2;
     }
     (0..reps)
         .map(|_| {
-            let t = Instant::now();
+            let t = clock();
             for _ in 0..n {
                 f();
             }
-            t.elapsed().as_nanos() as f64 / n as f64
+            (clock() - t).as_nanos() as f64 / n as f64
         })
         .fold(f64::INFINITY, f64::min)
 }
@@ -134,6 +184,7 @@ pub fn run() -> NnReport {
     let obs = random_obs(&mut rng, 256);
     let mut report = NnReport {
         best: Backend::best(),
+        clock: clock_name(),
         inference_ns: Vec::new(),
         policy_act_ns: Vec::new(),
         nalgebra_tanh_ns: 0.0,
@@ -255,8 +306,8 @@ impl fmt::Display for NnReport {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         writeln!(
             f,
-            "metafly bench nn (best backend on this CPU: {:?})",
-            self.best
+            "metafly bench nn (best backend on this CPU: {:?}; timed with the {}, best of 9)",
+            self.best, self.clock
         )?;
         writeln!(f, "single-observation inference, 8-64-64-2 actor:")?;
         for (act, be, ns) in &self.inference_ns {
