@@ -359,7 +359,17 @@ impl Vehicle {
                 thrust_setpoint,
                 ..
             } => self.handle_controls(now, time_usec, thrust_setpoint),
-            CompanionMsg::SetTarget { x, z } => self.handle_target(x, z),
+            CompanionMsg::SetTarget {
+                target_system,
+                x,
+                z,
+            } => {
+                if target_system != 0 && target_system != self.cfg.sysid {
+                    self.stats.commands_other_system += 1;
+                    return;
+                }
+                self.handle_target(x, z)
+            }
             CompanionMsg::Command {
                 target_system,
                 command,
