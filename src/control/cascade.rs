@@ -1,5 +1,5 @@
-//! Cascaded position → attitude controller with model feed-forward: the
-//! SITL's AUTO mode.
+//! Cascaded position → attitude controller with model feed-forward: what
+//! flies the SITL's AUTO mode whenever the recovery planner is not needed.
 //!
 //! Position errors become a velocity setpoint through a square-root shaper
 //! (linear near the target, constant-deceleration far away, so the drone
@@ -10,6 +10,8 @@
 //! solves the two motor forces for collective and torque with the motor
 //! gains, keeping the torque when a motor saturates. A first-order motor lag
 //! is inverted one step ahead from an internal copy of the env's motor filter.
+//! The acceleration limits are scheduled by the task's thrust margin, so a
+//! heavy drone or a weak motor plans gentler manoeuvres.
 //!
 //! Units: env px, s, rad, y up; forces where 1000 is the nominal weight.
 
@@ -45,19 +47,21 @@ pub struct CascadeGains {
     pub thrust_frac: f64,
 }
 
+/// Tuned by random search on the mean return of [`super::Auto`] over
+/// seeds 0–59 of the five benchmark tasks (validated on seeds 1000–1199).
 impl Default for CascadeGains {
     fn default() -> Self {
         CascadeGains {
-            pos_kp: 2.37,
-            pos_acc: 262.0,
-            vel_max: 685.0,
-            vel_kp: 5.9,
-            acc_max: 826.0,
-            tilt_max: 0.65,
-            att_kp: 10.4,
-            att_acc: 10.4,
-            rate_kp: 21.7,
-            thrust_frac: 0.9,
+            pos_kp: 2.08,
+            pos_acc: 278.0,
+            vel_max: 552.0,
+            vel_kp: 5.53,
+            acc_max: 973.0,
+            tilt_max: 0.80,
+            att_kp: 8.92,
+            att_acc: 8.26,
+            rate_kp: 27.1,
+            thrust_frac: 0.98,
         }
     }
 }

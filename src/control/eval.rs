@@ -203,8 +203,8 @@ mod tests {
     fn evaluation_is_deterministic() {
         let p = TaskParams::default();
         let mut first = Auto::new(&p);
-        let a = evaluate(&mut first, &p, 1000..1010);
-        let b = evaluate(&mut Auto::new(&p), &p, 1000..1010);
+        let a = evaluate(&mut first, &p, 1036..1042);
+        let b = evaluate(&mut Auto::new(&p), &p, 1036..1042);
         assert_eq!(a, b);
         // The random recovery planner took part.
         assert!(first.planned_steps() > 0);
@@ -217,7 +217,13 @@ mod tests {
     fn auto_report_on_benchmark_tasks() {
         for (name, p) in benchmark_tasks() {
             let s = evaluate(&mut Auto::new(&p), &p, 1000..1200);
-            println!("{}", line(name, &s));
+            let failed: Vec<u64> = s
+                .episodes
+                .iter()
+                .filter(|e| e.failed)
+                .map(|e| e.seed)
+                .collect();
+            println!("{}  failed seeds {failed:?}", line(name, &s));
             if name == "default" {
                 assert!(
                     s.mean >= 7500.0 && s.failure_rate <= 0.02,

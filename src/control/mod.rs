@@ -10,7 +10,25 @@
 //!
 //! Controllers see the true frame state in env units (px, px/s, rad, y up),
 //! not an observation: the vehicle has it, and the observation's clipping
-//! (|v| ≤ 1330 px/s, |ω| ≤ 11.7 rad/s) would hide it.
+//! (|v| ≤ 1330 px/s, |ω| ≤ 11.7 rad/s) would hide it. They keep a copy of
+//! the env's motor filter, so [`Controller::applied`] must hear every step
+//! someone else commanded, and [`Controller::reset`] every episode start.
+//!
+//! Measured on seeds 1000–1199 ([`eval::benchmark_tasks`]; `cargo test
+//! --release --lib control::eval::tests::auto_report_on_benchmark_tasks --
+//! --nocapture` prints it), mean return / failures:
+//!
+//! | task | [`Auto`] | [`Cascade`] alone | [`ObsPilot`] via `Env::step` |
+//! | --- | --- | --- | --- |
+//! | default | 8565 / 2.0 % | 8371 / 4.5 % | 8536 / 2.0 % |
+//! | mass × 1.3 | 8003 / 4.0 % | 7715 / 8.0 % | 7942 / 4.5 % |
+//! | rear gain 0.75 | 7959 / 5.5 % | 7520 / 11.5 % | 7825 / 7.0 % |
+//! | wind (150, 0) | 8480 / 2.5 % | 8246 / 5.5 % | 8412 / 3.0 % |
+//! | motor lag 80 ms | 8029 / 5.5 % | 7211 / 16.0 % | 7953 / 6.0 % |
+//!
+//! (Reference: the SB3 PPO agent scores 7082 / 5.0 % on the default task.)
+//! The four default-task failures are throws that a search with 8× the
+//! planner's budget on the exact simulator does not recover either.
 
 pub mod auto;
 pub mod cascade;
