@@ -57,6 +57,12 @@ impl Controller for Auto {
     }
 
     fn act(&mut self, s: &FrameState, target: [f64; 2]) -> Action {
+        if !s.is_finite() || !target.iter().all(|v| v.is_finite()) {
+            // Nothing sane to plan on: hold level hover thrust.
+            let a = self.model.hover_action();
+            self.cascade.applied(a);
+            return a;
+        }
         let start = ModelState {
             s: *s,
             motor: self.cascade.motor(),

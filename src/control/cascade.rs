@@ -244,3 +244,88 @@ fn mix(collective: f64, diff: f64, max: [f64; 2]) -> [f64; 2] {
         ((c + diff) / 2.0).clamp(0.0, max[1]),
     ]
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shaper_is_continuous_and_odd() {
+        let (kp, acc) = (2.0, 300.0);
+        let edge = acc / (kp * kp);
+        let below = sqrt_shaper(edge - 1e-9, kp, acc);
+        let above = sqrt_shaper(edge + 1e-9, kp, acc);
+        assert!((below - above).abs() < 1e-6);
+        for e in [0.0, 1.0, 50.0, 500.0] {
+            assert_eq!(sqrt_shaper(-e, kp, acc), -sqrt_shaper(e, kp, acc));
+        }
+        // Far out it is the constant-deceleration braking speed.
+        let e = 10_000.0;
+        assert!((sqrt_shaper(e, kp, acc) - (2.0 * acc * (e - edge / 2.0)).sqrt()).abs() < 1e-9);
+    }
+
+    #[test]
+    fn mixer_keeps_the_torque_and_the_bounds() {
+        let max = [750.0, 1000.0];
+        for (c, d) in [
+            (1500.0, 0.0),
+            (2000.0, 600.0),
+            (100.0, -700.0),
+            (0.0, 0.0),
+            (1750.0, 900.0),
+        ] {
+            let f = mix(c, d, max);
+            assert!(
+                f[0] >= 0.0 && f[0] <= max[0] && f[1] >= 0.0 && f[1] <= max[1],
+                "{f:?}"
+            );
+            let d_feasible = d.clamp(-max[0], max[1]);
+            assert!((f[1] - f[0] - d_feasible).abs() < 1e-9, "{c} {d} {f:?}");
+        }
+        assert_eq!(mix(1000.0, 0.0, [1000.0, 1000.0]), [500.0, 500.0]);
+    }
+
+    #[test]
+    fn holds_a_level_hover_at_the_target() {
+        let mut p = TaskParams::default();
+        p.dynamics.mass_scale = 1.3;
+        p.dynamics.wind = [150.0, 0.0];
+        let mut c = Cascade::new(&p);
+        let m = *c.model();
+        let mut st = super::super::ModelState {
+            s: FrameState {
+                x: 380.0,
+                y: 420.0,
+                ..Default::default()
+            },
+            motor: [0.0, 0.0],
+        };
+        for _ in 0..600 {
+            let a = c.act(&st.s, [400.0, 400.0]);
+            m.step(&mut st, a);
+        }
+        assert!(
+            (st.s.x - 400.0).abs() < 0.1 && (st.s.y - 400.0).abs() < 0.1,
+            "{st:?}"
+        );
+        // Leaning into the wind: thrust's x part cancels 150 units.
+        let expect = (150.0f64 / (1.3 * 1000.0)).atan();
+        assert!(
+            (st.s.theta - expect).abs() < 1e-3,
+            "{} vs {expect}",
+            st.s.theta
+        );
+    }
+
+    #[test]
+    fn non_finite_input_gives_finite_hover() {
+        let p = TaskParams::default();
+        let mut a = crate::control::Auto::new(&p);
+        let s = FrameState {
+            x: f64::NAN,
+            ..Default::default()
+        };
+        let out = crate::control::Controller::act(&mut a, &s, [400.0, 400.0]);
+        assert_eq!(out, [0.0, 0.0]);
+    }
+}

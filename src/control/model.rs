@@ -103,3 +103,93 @@ impl Model {
         s.w += aw * DT;
     }
 }
+
+impl Model {
+    /// The action that holds the model still when level: each motor carries
+    /// half the weight (less any upward wind) through its own gain.
+    pub fn hover_action(&self) -> crate::sim::Action {
+        let half = ((self.mass * self.g - self.wind[1]) / 2.0).max(0.0);
+        let mut a = [0.0f32; 2];
+        for (ai, &gain) in a.iter_mut().zip(self.gain.iter()) {
+            let u = if gain > 0.0 {
+                (half / gain / MOTOR_MAX).clamp(0.0, 1.0)
+            } else {
+                1.0
+            };
+            *ai = ((u - 0.5) * 2.0) as f32;
+        }
+        a
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::control::{Cascade, Controller};
+    use crate::sim::env::{Env, Phase};
+
+    #[test]
+    fn nominal_model_is_the_reference_drone() {
+        let m = Model::new(&TaskParams::default());
+        assert_eq!(m.mass, 1.0);
+        assert!((m.inertia - 1501.6666666666667).abs() < 1e-9);
+        assert_eq!((m.alpha, m.g, m.wind), (1.0, 1000.0, [0.0, 0.0]));
+        assert_eq!(m.hover_action(), [0.0, 0.0]);
+    }
+
+    #[test]
+    fn rigid_model_predicts_the_three_body_drone_over_half_a_second() {
+        let mut lagged = TaskParams::default();
+        lagged.dynamics.motor_lag_s = 0.08;
+        lagged.dynamics.motor_gain = [0.8, 1.1];
+        lagged.dynamics.wind = [120.0, -40.0];
+        for p in [TaskParams::default(), lagged] {
+            let model = Model::new(&p);
+            let mut env = Env::new(p);
+            env.reset_seeded(3);
+            while env.phase() != Phase::Active {
+                env.substep([0.0, 0.0]);
+            }
+            let mut c = Cascade::new(&p);
+            Controller::reset(&mut c, &p);
+            let mut st = ModelState {
+                s: env.frame_state(),
+                motor: [0.0, 0.0],
+            };
+            for _ in 0..30 {
+                let a = c.act(&env.frame_state(), env.target());
+                model.step(&mut st, a);
+                env.step(a);
+            }
+            let t = env.frame_state();
+            assert!(
+                (st.s.x - t.x).abs() < 1.0 && (st.s.y - t.y).abs() < 1.0,
+                "{st:?} {t:?}"
+            );
+            assert!((st.s.theta - t.theta).abs() < 0.02);
+            assert_eq!(st.motor, c.motor());
+        }
+    }
+
+    #[test]
+    fn hover_action_balances_weak_motors_and_weight() {
+        let mut p = TaskParams::default();
+        p.dynamics.mass_scale = 1.3;
+        p.dynamics.motor_gain = [0.75, 1.0];
+        let m = Model::new(&p);
+        let a = m.hover_action();
+        let mut st = ModelState {
+            s: crate::sim::obs::FrameState {
+                x: 400.0,
+                y: 400.0,
+                ..Default::default()
+            },
+            motor: [0.0, 0.0],
+        };
+        for _ in 0..60 {
+            m.step(&mut st, a);
+        }
+        // f32 rounding of the action leaves a tiny drift only.
+        assert!(st.s.vy.abs() < 0.5 && st.s.w.abs() < 0.01, "{st:?}");
+    }
+}
