@@ -52,6 +52,38 @@
 //!   (0 < x < 8 m, 0 < −z < 8 m) and finite moves the target of the current
 //!   (or, while waiting, the upcoming) episode; otherwise it is refused with
 //!   a STATUSTEXT. Each new episode starts from its [`TargetSource`].
+//!
+//! # Readings of the contract where it leaves room
+//!
+//! 1. `time_boot_ms` counts 60 Hz ticks, not wall time: in real time the
+//!    two agree; in lockstep it is the physics clock. Re-sent states keep
+//!    their stamp.
+//! 2. States are sent while disarmed and frozen (60 Hz), so a companion that
+//!    waits for a state before its first command can start.
+//! 3. Arming in IDLE switches to AUTO; DO_SET_MODE OFFBOARD/AUTO is accepted
+//!    while disarmed and decides how the next episode flies.
+//! 4. IDLE requested during an episode is DENIED (it would freeze the drone
+//!    in mid-air); disarming is the way to cut the motors.
+//! 5. Disarming in flight keeps the physics running with the motors off;
+//!    re-arming in flight resumes the mode without a new episode.
+//! 6. Lockstep clocks the fall steps only in OFFBOARD; in AUTO the fall runs
+//!    at wall-clock pace like the rest of AUTO (nobody may be answering).
+//! 7. Entering lockstep pacing (arming or OFFBOARD) re-sends the current
+//!    state at once, as its answer may already have been consumed.
+//! 8. Controls answering fall states are the "last valid controls" for the
+//!    first motor step; arming starts a fresh OFFBOARD period.
+//! 9. The OFFBOARD timer runs only during an episode; it starts at the
+//!    OFFBOARD request or arming, whichever is later.
+//! 10. Between episodes the vehicle shows the next episode's start state
+//!     (pre-throw, frozen) and target; a target set then applies to it.
+//! 11. A control "matches" when |time_usec − 1000·time_boot_ms| ≤ 8333 µs;
+//!     real-time mode takes any valid control, newest arrival wins.
+//! 12. ARM_DISARM param1 must be exactly 1 or 0; DO_SET_MODE param1 must be
+//!     a non-negative number with bit 0 set and param2 an integer 0–2;
+//!     anything else is DENIED. The ACK precedes the messages the command
+//!     causes (HEARTBEAT, STATUSTEXT, state).
+//! 13. Wall-clock ticks more than 3 periods late are skipped, not replayed
+//!     in a burst.
 
 pub mod config;
 pub mod machine;
