@@ -17,41 +17,64 @@ pub trait DrawSource {
 const N: usize = 624;
 const M: usize = 397;
 
+/// Outputs the env's draws can use: one episode takes at most eight
+/// `random()` calls of two words each.
+pub const EPISODE_WORDS: usize = 16;
+
+/// `init_genrand(s)`: MT19937's linear-congruential fill of the state.
+const fn init_genrand(s: u32) -> [u32; N] {
+    let mut mt = [0u32; N];
+    mt[0] = s;
+    let mut i = 1;
+    while i < N {
+        mt[i] = 1_812_433_253u32
+            .wrapping_mul(mt[i - 1] ^ (mt[i - 1] >> 30))
+            .wrapping_add(i as u32);
+        i += 1;
+    }
+    mt
+}
+
+/// The state `init_by_array` starts from, the same for every key: computed
+/// once by the compiler instead of on every seeding.
+static INIT_19650218: [u32; N] = init_genrand(19_650_218);
+
 /// The Mersenne Twister MT19937 with CPython's seeding and `random()`.
+///
+/// The state is twisted lazily: seeding twists only the first
+/// [`EPISODE_WORDS`] words (an episode's draws need no more) and the rest
+/// follow when the stream gets there. Twisting word `k` in place reads only
+/// words `k`, `k + 1` and `k + 397` (mod 624), so finishing the pass later in
+/// the same order computes exactly the words a full pass would.
 #[derive(Clone)]
 pub struct Mt19937 {
     mt: [u32; N],
+    /// Next word to temper.
     idx: usize,
+    /// Words `0..twisted` hold the current generation, `twisted..` the
+    /// previous one (still to be twisted).
+    twisted: usize,
 }
 
 impl Mt19937 {
-    fn init_genrand(s: u32) -> Self {
-        let mut mt = [0u32; N];
-        mt[0] = s;
-        for i in 1..N {
-            mt[i] = 1_812_433_253u32
-                .wrapping_mul(mt[i - 1] ^ (mt[i - 1] >> 30))
-                .wrapping_add(i as u32);
-        }
-        Mt19937 { mt, idx: N }
-    }
-
     /// MT19937's `init_by_array`, which CPython uses for integer seeds.
     pub fn from_key(key: &[u32]) -> Self {
-        let mut g = Self::init_genrand(19_650_218);
-        let mt = &mut g.mt;
+        let mut mt = INIT_19650218;
+        let klen = key.len().max(1);
+        // The previous word is carried in a register: the loops are one long
+        // dependency chain, and reloading it from memory would lengthen
+        // every link by a store-to-load forwarding.
+        let mut prev = mt[0];
         let mut i = 1usize;
         let mut j = 0usize;
-        let klen = key.len().max(1);
         for _ in 0..N.max(klen) {
-            let prev = mt[i - 1] ^ (mt[i - 1] >> 30);
-            mt[i] = (mt[i] ^ prev.wrapping_mul(1_664_525))
-                .wrapping_add(*key.get(j).unwrap_or(&0))
-                .wrapping_add(j as u32);
+            let add = key.get(j).copied().unwrap_or(0).wrapping_add(j as u32);
+            prev = (mt[i] ^ (prev ^ (prev >> 30)).wrapping_mul(1_664_525)).wrapping_add(add);
+            mt[i] = prev;
             i += 1;
             j += 1;
             if i >= N {
-                mt[0] = mt[N - 1];
+                mt[0] = prev;
                 i = 1;
             }
             if j >= klen {
@@ -59,15 +82,22 @@ impl Mt19937 {
             }
         }
         for _ in 0..N - 1 {
-            let prev = mt[i - 1] ^ (mt[i - 1] >> 30);
-            mt[i] = (mt[i] ^ prev.wrapping_mul(1_566_083_941)).wrapping_sub(i as u32);
+            prev =
+                (mt[i] ^ (prev ^ (prev >> 30)).wrapping_mul(1_566_083_941)).wrapping_sub(i as u32);
+            mt[i] = prev;
             i += 1;
             if i >= N {
-                mt[0] = mt[N - 1];
+                mt[0] = prev;
                 i = 1;
             }
         }
         mt[0] = 0x8000_0000;
+        let mut g = Mt19937 {
+            mt,
+            idx: 0,
+            twisted: 0,
+        };
+        g.twist_to(EPISODE_WORDS);
         g
     }
 
@@ -83,31 +113,46 @@ impl Mt19937 {
         }
     }
 
-    fn twist(&mut self) {
+    /// Twists words `twisted..end` of the current pass, in order.
+    fn twist_to(&mut self, end: usize) {
         const UPPER: u32 = 0x8000_0000;
         const LOWER: u32 = 0x7fff_ffff;
         const MATRIX_A: u32 = 0x9908_b0df;
-        for k in 0..N {
-            let y = (self.mt[k] & UPPER) | (self.mt[(k + 1) % N] & LOWER);
+        for k in self.twisted..end {
+            let next = if k + 1 == N { 0 } else { k + 1 };
+            let far = if k + M >= N { k + M - N } else { k + M };
+            let y = (self.mt[k] & UPPER) | (self.mt[next] & LOWER);
             let mag = if y & 1 == 1 { MATRIX_A } else { 0 };
-            self.mt[k] = self.mt[(k + M) % N] ^ (y >> 1) ^ mag;
+            self.mt[k] = self.mt[far] ^ (y >> 1) ^ mag;
         }
-        self.idx = 0;
+        self.twisted = self.twisted.max(end);
     }
 
     /// The next tempered 32-bit output.
+    #[inline]
     pub fn next_u32(&mut self) -> u32 {
-        if self.idx >= N {
-            self.twist();
+        if self.idx >= self.twisted {
+            if self.idx >= N {
+                // A new pass over the whole state.
+                self.idx = 0;
+                self.twisted = 0;
+            }
+            self.twist_to(N);
         }
-        let mut y = self.mt[self.idx];
+        let y = self.mt[self.idx];
         self.idx += 1;
-        y ^= y >> 11;
-        y ^= (y << 7) & 0x9d2c_5680;
-        y ^= (y << 15) & 0xefc6_0000;
-        y ^= y >> 18;
-        y
+        temper(y)
     }
+}
+
+/// MT19937's output tempering.
+#[inline(always)]
+fn temper(mut y: u32) -> u32 {
+    y ^= y >> 11;
+    y ^= (y << 7) & 0x9d2c_5680;
+    y ^= (y << 15) & 0xefc6_0000;
+    y ^= y >> 18;
+    y
 }
 
 impl DrawSource for Mt19937 {
@@ -158,6 +203,156 @@ mod tests {
         let mut a = Mt19937::python_seed(5);
         let mut b = Mt19937::python_seed((1u64 << 32) + 5);
         assert_ne!(a.random(), b.random());
+    }
+
+    /// MT19937 as its reference code writes it: `init_genrand`, then
+    /// `init_by_array` and full twists of all 624 words, nothing cached.
+    struct Straight {
+        mt: [u32; N],
+        idx: usize,
+    }
+
+    impl Straight {
+        fn from_key(key: &[u32]) -> Self {
+            let mut mt = [0u32; N];
+            mt[0] = 19_650_218;
+            for i in 1..N {
+                mt[i] = 1_812_433_253u32
+                    .wrapping_mul(mt[i - 1] ^ (mt[i - 1] >> 30))
+                    .wrapping_add(i as u32);
+            }
+            let (mut i, mut j) = (1usize, 0usize);
+            let klen = key.len().max(1);
+            for _ in 0..N.max(klen) {
+                let prev = mt[i - 1] ^ (mt[i - 1] >> 30);
+                mt[i] = (mt[i] ^ prev.wrapping_mul(1_664_525))
+                    .wrapping_add(*key.get(j).unwrap_or(&0))
+                    .wrapping_add(j as u32);
+                i += 1;
+                j += 1;
+                if i >= N {
+                    mt[0] = mt[N - 1];
+                    i = 1;
+                }
+                if j >= klen {
+                    j = 0;
+                }
+            }
+            for _ in 0..N - 1 {
+                let prev = mt[i - 1] ^ (mt[i - 1] >> 30);
+                mt[i] = (mt[i] ^ prev.wrapping_mul(1_566_083_941)).wrapping_sub(i as u32);
+                i += 1;
+                if i >= N {
+                    mt[0] = mt[N - 1];
+                    i = 1;
+                }
+            }
+            mt[0] = 0x8000_0000;
+            Straight { mt, idx: N }
+        }
+
+        fn next_u32(&mut self) -> u32 {
+            if self.idx >= N {
+                for k in 0..N {
+                    let y = (self.mt[k] & 0x8000_0000) | (self.mt[(k + 1) % N] & 0x7fff_ffff);
+                    let mag = if y & 1 == 1 { 0x9908_b0df } else { 0 };
+                    self.mt[k] = self.mt[(k + M) % N] ^ (y >> 1) ^ mag;
+                }
+                self.idx = 0;
+            }
+            let mut y = self.mt[self.idx];
+            self.idx += 1;
+            y ^= y >> 11;
+            y ^= (y << 7) & 0x9d2c_5680;
+            y ^= (y << 15) & 0xefc6_0000;
+            y ^= y >> 18;
+            y
+        }
+    }
+
+    fn python_key(k: u64) -> Vec<u32> {
+        let (lo, hi) = (k as u32, (k >> 32) as u32);
+        if hi == 0 {
+            vec![lo]
+        } else {
+            vec![lo, hi]
+        }
+    }
+
+    #[test]
+    fn the_init_state_constant_is_init_genrand() {
+        let mut mt = [0u32; N];
+        mt[0] = 19_650_218;
+        for i in 1..N {
+            mt[i] = 1_812_433_253u32
+                .wrapping_mul(mt[i - 1] ^ (mt[i - 1] >> 30))
+                .wrapping_add(i as u32);
+        }
+        assert_eq!(INIT_19650218, mt);
+    }
+
+    #[test]
+    fn fast_seeding_equals_the_straightforward_path() {
+        let large = [
+            1u64 << 32,
+            (1 << 32) + 5,
+            u32::MAX as u64,
+            u32::MAX as u64 + 1,
+            0x0123_4567_89ab_cdef,
+            1 << 40,
+            (1 << 40) + 123_456,
+            u64::MAX,
+            u64::MAX - 1,
+            0x8000_0000_0000_0000,
+        ];
+        for k in (0..10_000u64).chain(large) {
+            let mut fast = Mt19937::python_seed(k);
+            let mut slow = Straight::from_key(&python_key(k));
+            // The episode draws, then across the lazily finished first pass.
+            let n = if k % 97 == 0 || k >= 1 << 32 {
+                2 * N + 7
+            } else {
+                40
+            };
+            for t in 0..n {
+                assert_eq!(fast.next_u32(), slow.next_u32(), "seed {k}, output {t}");
+            }
+        }
+    }
+
+    #[test]
+    fn fast_seeding_equals_the_straightforward_path_for_any_key_length() {
+        for len in [0usize, 1, 2, 3, 7, 623, 624, 625, 1000] {
+            let key: Vec<u32> = (0..len as u32)
+                .map(|i| i.wrapping_mul(2_654_435_761) ^ 0x5bd1_e995)
+                .collect();
+            let mut fast = Mt19937::from_key(&key);
+            let mut slow = Straight::from_key(&key);
+            for t in 0..3 * N {
+                assert_eq!(
+                    fast.next_u32(),
+                    slow.next_u32(),
+                    "key length {len}, output {t}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn a_clone_taken_mid_pass_continues_the_stream() {
+        let mut g = Mt19937::python_seed(77);
+        for _ in 0..5 {
+            g.next_u32();
+        }
+        let mut h = g.clone();
+        let mut slow = Straight::from_key(&[77]);
+        for _ in 0..5 {
+            slow.next_u32();
+        }
+        for _ in 0..N {
+            let s = slow.next_u32();
+            assert_eq!((g.next_u32(), h.next_u32()), (s, s));
+        }
     }
 
     #[test]

@@ -17,7 +17,14 @@
 //! sequence depends only on `(base_seed, n, j)`, so results are bit-identical
 //! for every thread count.
 //!
-//! **Threads.** Envs are split into contiguous chunks (a few per thread).
+//! **Lanes.** Envs are stepped in groups of [`LANES`] = 8 on one
+//! [`EnvLanes<8>`] each (one core advances eight worlds at once; the
+//! remainder of `n` uses groups of 4, 2 and 1). A lane equals its scalar
+//! [`Env`] bit for bit, and each lane is reset with its own episode's
+//! parameters, so the grouping changes no result.
+//!
+//! **Threads.** Envs are split into contiguous chunks of whole lane groups
+//! (a few chunks per thread).
 //! Each step, the calling thread and persistent workers claim chunks from a
 //! shared counter until none are left, so a worker the OS has not scheduled
 //! yet delays nothing: the caller steps its chunks too. Workers spin for a
@@ -31,8 +38,9 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use std::thread::{self, JoinHandle};
 use std::time::{Duration, Instant};
 
-use super::env::Env;
+use super::env::{python_draws, Env, EnvLanes};
 use super::obs::Failure;
+use super::params::TaskParams;
 use super::scenario::Scenario;
 use super::{Action, Obs, ACT_DIM, OBS_DIM};
 use crate::frames::PX_PER_M;
@@ -64,20 +72,99 @@ pub struct EpisodeStats {
     pub final_distance_m: f64,
 }
 
-/// One env and its running episode.
+/// Bookkeeping of one env's running episode.
 #[derive(Clone, Debug)]
 struct Slot {
-    env: Env,
     /// Episodes finished so far (`k` of the seed rule).
     episode: u64,
     seed: u64,
     ret: f64,
     len: u32,
+    /// The episode's actions so far: [`VecEnv::env`] rebuilds a scalar
+    /// [`Env`] by replaying them (a lane equals its scalar env bit for bit).
+    log: Vec<Action>,
 }
 
-/// The envs one thread steps, with its share of the per-step buffers.
-struct Chunk {
-    /// Index of the first env of this chunk.
+/// Envs one core steps together: groups of [`LANES`], and narrower groups
+/// for the remainder of `n`.
+#[derive(Clone, Debug)]
+#[allow(clippy::large_enum_variant)] // at most three narrow groups per VecEnv
+enum Group {
+    W8(EnvLanes<8>),
+    W4(EnvLanes<4>),
+    W2(EnvLanes<2>),
+    W1(EnvLanes<1>),
+}
+
+/// Runs `$body` with `$l` bound to the group's `EnvLanes<L>`, whatever `L`.
+macro_rules! on_group {
+    ($g:expr, $l:ident => $body:expr) => {
+        match $g {
+            Group::W8($l) => $body,
+            Group::W4($l) => $body,
+            Group::W2($l) => $body,
+            Group::W1($l) => $body,
+        }
+    };
+}
+
+/// The lane width of the full groups.
+pub const LANES: usize = 8;
+
+impl Group {
+    fn new(width: usize, params: TaskParams) -> Self {
+        match width {
+            8 => Group::W8(EnvLanes::new(params)),
+            4 => Group::W4(EnvLanes::new(params)),
+            2 => Group::W2(EnvLanes::new(params)),
+            1 => Group::W1(EnvLanes::new(params)),
+            _ => unreachable!("group widths are 8, 4, 2 or 1"),
+        }
+    }
+
+    fn width(&self) -> usize {
+        on_group!(self, l => lane_count(l))
+    }
+}
+
+fn lane_count<const L: usize>(_: &EnvLanes<L>) -> usize {
+    L
+}
+
+/// The group widths for `n` envs: full groups of [`LANES`], then the
+/// remainder as 4 + 2 + 1 lanes. Measured (`metafly bench sim`): a narrow
+/// group costs less per call than a padded full one, except for 7 envs
+/// where the two are within a few per cent.
+fn group_widths(n: usize) -> Vec<usize> {
+    let mut w = vec![LANES; n / LANES];
+    for bit in [4, 2, 1] {
+        if (n % LANES) & bit != 0 {
+            w.push(bit);
+        }
+    }
+    w
+}
+
+/// Starts episode `seed` of `scenario` in `lane`, as [`Scenario::reset`]
+/// does for a scalar env.
+fn reset_lane<const L: usize>(
+    lanes: &mut EnvLanes<L>,
+    lane: usize,
+    scenario: &Scenario,
+    seed: u64,
+) -> Obs {
+    let p = scenario.episode_params(seed);
+    lanes.reset_lane(lane, p, python_draws(seed, &p.mdp), seed)
+}
+
+/// Room for a whole default episode's actions, reserved up front so that
+/// stepping never allocates; longer episodes grow the log once.
+const LOG_RESERVE: usize = 1024;
+
+/// A chunk's per-env state and per-step buffers (indexed from the chunk's
+/// first env).
+struct Bufs {
+    /// Index of the chunk's first env.
     start: usize,
     slots: Vec<Slot>,
     actions: Vec<Action>,
@@ -89,81 +176,143 @@ struct Chunk {
     finished: Vec<EpisodeStats>,
 }
 
+/// The envs one thread steps at a time, with its share of the buffers.
+struct Chunk {
+    groups: Vec<Group>,
+    b: Bufs,
+}
+
 /// `base + k·n + j`, wrapping.
 fn episode_seed(base: u64, n: usize, j: usize, k: u64) -> u64 {
     base.wrapping_add(k.wrapping_mul(n as u64))
         .wrapping_add(j as u64)
 }
 
+/// Steps one group whose first env is `off` in the chunk and handles its
+/// episode ends: statistics, the next seed, the reset.
+fn step_group<const L: usize>(
+    lanes: &mut EnvLanes<L>,
+    b: &mut Bufs,
+    off: usize,
+    scenario: &Scenario,
+    base: u64,
+    n: usize,
+) {
+    let actions: [Action; L] = std::array::from_fn(|k| b.actions[off + k]);
+    let results = lanes.step(&actions);
+    for (k, r) in results.iter().enumerate() {
+        let i = off + k;
+        let slot = &mut b.slots[i];
+        slot.ret += r.reward;
+        slot.len += 1;
+        b.rewards[i] = r.reward;
+        b.terminated[i] = r.failure.is_some();
+        b.truncated[i] = r.time_limit();
+        if r.done {
+            b.terminal_obs[i] = r.obs;
+            let s = lanes.frame_state(k);
+            let t = lanes.target(k);
+            b.finished.push(EpisodeStats {
+                env: b.start + i,
+                seed: slot.seed,
+                ret: slot.ret,
+                len: slot.len,
+                end: r.failure.map_or(EpisodeEnd::TimeLimit, EpisodeEnd::Failure),
+                final_distance_m: (s.x - t[0]).hypot(s.y - t[1]) / PX_PER_M,
+            });
+            slot.episode += 1;
+            slot.seed = episode_seed(base, n, b.start + i, slot.episode);
+            slot.ret = 0.0;
+            slot.len = 0;
+            slot.log.clear();
+            b.obs[i] = reset_lane(lanes, k, scenario, slot.seed);
+        } else {
+            slot.log.push(actions[k]);
+            b.obs[i] = r.obs;
+        }
+    }
+}
+
 impl Chunk {
-    fn new(scenario: &Scenario, start: usize, len: usize) -> Self {
+    fn new(scenario: &Scenario, start: usize, widths: &[usize]) -> Self {
+        let len: usize = widths.iter().sum();
+        let reserve = (scenario.params.mdp.max_steps as usize).min(LOG_RESERVE);
         let slots = (0..len)
             .map(|_| Slot {
-                env: Env::new(scenario.params),
                 episode: 0,
                 seed: 0,
                 ret: 0.0,
                 len: 0,
+                log: Vec::with_capacity(reserve),
             })
             .collect();
         Chunk {
-            start,
-            slots,
-            actions: vec![[0.0; ACT_DIM]; len],
-            obs: vec![[0.0; OBS_DIM]; len],
-            rewards: vec![0.0; len],
-            terminated: vec![false; len],
-            truncated: vec![false; len],
-            terminal_obs: vec![[0.0; OBS_DIM]; len],
-            // At most one episode per env ends per step: never reallocates.
-            finished: Vec::with_capacity(len),
+            groups: widths
+                .iter()
+                .map(|&w| Group::new(w, scenario.params))
+                .collect(),
+            b: Bufs {
+                start,
+                slots,
+                actions: vec![[0.0; ACT_DIM]; len],
+                obs: vec![[0.0; OBS_DIM]; len],
+                rewards: vec![0.0; len],
+                terminated: vec![false; len],
+                truncated: vec![false; len],
+                terminal_obs: vec![[0.0; OBS_DIM]; len],
+                // At most one episode per env ends per step: never reallocates.
+                finished: Vec::with_capacity(len),
+            },
         }
     }
 
+    fn len(&self) -> usize {
+        self.b.slots.len()
+    }
+
     fn reset(&mut self, scenario: &Scenario, base: u64, n: usize) {
-        self.finished.clear();
-        for (i, slot) in self.slots.iter_mut().enumerate() {
-            slot.episode = 0;
-            slot.seed = episode_seed(base, n, self.start + i, 0);
-            slot.ret = 0.0;
-            slot.len = 0;
-            self.obs[i] = scenario.reset(&mut slot.env, slot.seed);
-            self.rewards[i] = 0.0;
-            self.terminated[i] = false;
-            self.truncated[i] = false;
+        let b = &mut self.b;
+        b.finished.clear();
+        let mut off = 0;
+        for g in &mut self.groups {
+            on_group!(g, l => {
+                for k in 0..lane_count(l) {
+                    let i = off + k;
+                    let slot = &mut b.slots[i];
+                    slot.episode = 0;
+                    slot.seed = episode_seed(base, n, b.start + i, 0);
+                    slot.ret = 0.0;
+                    slot.len = 0;
+                    slot.log.clear();
+                    b.obs[i] = reset_lane(l, k, scenario, slot.seed);
+                    b.rewards[i] = 0.0;
+                    b.terminated[i] = false;
+                    b.truncated[i] = false;
+                }
+                off += lane_count(l);
+            });
         }
     }
 
     fn step(&mut self, scenario: &Scenario, base: u64, n: usize) {
-        self.finished.clear();
-        for (i, slot) in self.slots.iter_mut().enumerate() {
-            let r = slot.env.step(self.actions[i]);
-            slot.ret += r.reward;
-            slot.len += 1;
-            self.rewards[i] = r.reward;
-            self.terminated[i] = r.failure.is_some();
-            self.truncated[i] = r.time_limit();
-            if r.done {
-                self.terminal_obs[i] = r.obs;
-                let s = slot.env.frame_state();
-                let t = slot.env.target();
-                self.finished.push(EpisodeStats {
-                    env: self.start + i,
-                    seed: slot.seed,
-                    ret: slot.ret,
-                    len: slot.len,
-                    end: r.failure.map_or(EpisodeEnd::TimeLimit, EpisodeEnd::Failure),
-                    final_distance_m: (s.x - t[0]).hypot(s.y - t[1]) / PX_PER_M,
-                });
-                slot.episode += 1;
-                slot.seed = episode_seed(base, n, self.start + i, slot.episode);
-                slot.ret = 0.0;
-                slot.len = 0;
-                self.obs[i] = scenario.reset(&mut slot.env, slot.seed);
-            } else {
-                self.obs[i] = r.obs;
-            }
+        self.b.finished.clear();
+        let mut off = 0;
+        for g in &mut self.groups {
+            on_group!(g, l => step_group(l, &mut self.b, off, scenario, base, n));
+            off += g.width();
         }
+    }
+
+    /// The group holding the chunk's env `i`, and its lane there.
+    fn lane_of(&self, i: usize) -> (&Group, usize) {
+        let mut off = 0;
+        for g in &self.groups {
+            if i < off + g.width() {
+                return (g, i - off);
+            }
+            off += g.width();
+        }
+        unreachable!("groups cover every env of the chunk")
     }
 }
 
@@ -306,17 +455,21 @@ impl VecEnv {
         .min(n);
         // One chunk per thread would leave the caller waiting for a worker
         // the OS has not scheduled; a few per thread let it take over.
+        // Chunks hold whole lane groups, so a group is never split.
+        let widths = group_widths(n);
         let n_chunks = if threads == 1 {
             1
         } else {
-            (CHUNKS_PER_THREAD * threads).min(n)
+            (CHUNKS_PER_THREAD * threads).min(widths.len())
         };
         let mut chunks = Vec::with_capacity(n_chunks);
-        let mut start = 0;
+        let (mut start, mut g) = (0, 0);
         for c in 0..n_chunks {
-            let len = n / n_chunks + usize::from(c < n % n_chunks);
-            chunks.push(Padded(Mutex::new(Chunk::new(&scenario, start, len))));
-            start += len;
+            let count = widths.len() / n_chunks + usize::from(c < widths.len() % n_chunks);
+            let w = &widths[g..g + count];
+            chunks.push(Padded(Mutex::new(Chunk::new(&scenario, start, w))));
+            start += w.iter().sum::<usize>();
+            g += count;
         }
         let shared = Arc::new(Shared {
             scenario,
@@ -401,8 +554,8 @@ impl VecEnv {
         assert_eq!(actions.len(), self.shared.n, "one action per env");
         for c in 0..self.shared.chunks.len() {
             let mut ch = self.shared.lock(c);
-            let (s, l) = (ch.start, ch.slots.len());
-            ch.actions.copy_from_slice(&actions[s..s + l]);
+            let (s, l) = (ch.b.start, ch.len());
+            ch.b.actions.copy_from_slice(&actions[s..s + l]);
         }
         self.step_prepared();
     }
@@ -417,8 +570,8 @@ impl VecEnv {
         let shared = &*self.shared;
         for c in 0..shared.chunks.len() {
             let mut ch = shared.lock(c);
-            let s = ch.start;
-            for (i, a) in ch.actions.iter_mut().enumerate() {
+            let s = ch.b.start;
+            for (i, a) in ch.b.actions.iter_mut().enumerate() {
                 let k = (s + i) * ACT_DIM;
                 *a = [actions[k], actions[k + 1]];
             }
@@ -458,13 +611,14 @@ impl VecEnv {
         self.finished.clear();
         for c in 0..self.shared.chunks.len() {
             let ch = self.shared.lock(c);
-            let r = ch.start..ch.start + ch.slots.len();
-            self.obs[r.clone()].copy_from_slice(&ch.obs);
-            self.rewards[r.clone()].copy_from_slice(&ch.rewards);
-            self.terminated[r.clone()].copy_from_slice(&ch.terminated);
-            self.truncated[r.clone()].copy_from_slice(&ch.truncated);
-            self.terminal_obs[r].copy_from_slice(&ch.terminal_obs);
-            self.finished.extend_from_slice(&ch.finished);
+            let b = &ch.b;
+            let r = b.start..b.start + b.slots.len();
+            self.obs[r.clone()].copy_from_slice(&b.obs);
+            self.rewards[r.clone()].copy_from_slice(&b.rewards);
+            self.terminated[r.clone()].copy_from_slice(&b.terminated);
+            self.truncated[r.clone()].copy_from_slice(&b.truncated);
+            self.terminal_obs[r].copy_from_slice(&b.terminal_obs);
+            self.finished.extend_from_slice(&b.finished);
         }
     }
 
@@ -524,21 +678,32 @@ impl VecEnv {
     /// The seed of env `j`'s running episode.
     pub fn episode_seed(&self, j: usize) -> u64 {
         let (c, i) = self.locate(j);
-        self.shared.lock(c).slots[i].seed
+        self.shared.lock(c).b.slots[i].seed
     }
 
-    /// A copy of env `j` (for inspection, rendering or replay).
+    /// A copy of env `j` as a scalar [`Env`] (for inspection, rendering or
+    /// replay): it is rebuilt by replaying the running episode's actions,
+    /// so it costs one `Env::step` per step taken so far.
     pub fn env(&self, j: usize) -> Env {
         let (c, i) = self.locate(j);
-        self.shared.lock(c).slots[i].env.clone()
+        let ch = self.shared.lock(c);
+        let (g, lane) = ch.lane_of(i);
+        let (params, draws) = on_group!(g, l => (*l.params(lane), *l.draws(lane)));
+        let slot = &ch.b.slots[i];
+        let mut env = Env::new(params);
+        env.reset_with(params, draws, slot.seed);
+        for &a in &slot.log {
+            env.step(a);
+        }
+        env
     }
 
     fn locate(&self, j: usize) -> (usize, usize) {
         assert!(j < self.shared.n, "env index {j} out of range");
         for c in 0..self.shared.chunks.len() {
             let ch = self.shared.lock(c);
-            if j < ch.start + ch.slots.len() {
-                return (c, j - ch.start);
+            if j < ch.b.start + ch.len() {
+                return (c, j - ch.b.start);
             }
         }
         unreachable!("chunks cover every env index")
@@ -643,6 +808,75 @@ mod tests {
             }
         }
         assert!(finished > n, "random actions end episodes quickly");
+    }
+
+    /// Every env of a lane-batched `VecEnv` (full groups of 8 and the
+    /// 4 + 2 + 1 remainder) runs exactly the scalar `Env` episode of its
+    /// seed, with per-episode randomised parameters; `env(j)` rebuilds it.
+    #[test]
+    fn lanes_equal_scalar_envs_for_a_randomized_scenario() {
+        let s = Scenario::shipped("randomized").unwrap();
+        assert!(s.is_randomized());
+        let n = 23;
+        assert_eq!(group_widths(n), vec![8, 8, 4, 2, 1]);
+        let base = 5000;
+        let mut v = VecEnv::new(s.clone(), n, base, 2);
+        let mut singles: Vec<(Env, u64)> = (0..n)
+            .map(|j| {
+                let (e, o) = s.make_env(base + j as u64);
+                assert_eq!(v.obs()[j], o);
+                (e, 0)
+            })
+            .collect();
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let (mut finished, mut params_seen) = (0, std::collections::HashSet::new());
+        for step in 0..700 {
+            let a = actions(&mut rng, n);
+            v.step(&a);
+            let mut ended = v.finished().iter();
+            for (j, (env, k)) in singles.iter_mut().enumerate() {
+                let r = env.step(a[j]);
+                let what = format!("env {j} step {step}");
+                assert_eq!(v.rewards()[j].to_bits(), r.reward.to_bits(), "{what}");
+                assert_eq!(v.terminated()[j], r.failure.is_some(), "{what}");
+                assert_eq!(v.truncated()[j], r.time_limit(), "{what}");
+                if r.done {
+                    assert_eq!(v.terminal_obs(j), Some(&r.obs), "{what}");
+                    let e = ended.next().expect("an EpisodeStats per end");
+                    assert_eq!((e.env, e.seed), (j, base + *k * n as u64 + j as u64));
+                    params_seen.insert(env.params().dynamics.mass_scale.to_bits());
+                    *k += 1;
+                    let o = s.reset(env, base + *k * n as u64 + j as u64);
+                    assert_eq!(v.obs()[j], o, "{what}: reset obs");
+                    finished += 1;
+                } else {
+                    assert_eq!(v.obs()[j], r.obs, "{what}");
+                }
+            }
+            assert!(ended.next().is_none());
+            if step % 97 == 13 {
+                for j in [0, 9, 17, 20, 22] {
+                    let e = v.env(j);
+                    let (want, _) = &singles[j];
+                    assert_eq!(e.frame_state(), want.frame_state(), "env({j})");
+                    assert_eq!((e.steps(), e.phase()), (want.steps(), want.phase()));
+                    assert_eq!(e.params(), want.params());
+                    assert_eq!(e.true_obs(), want.true_obs());
+                }
+            }
+        }
+        assert!(finished > 3 * n, "{finished} episodes");
+        assert!(params_seen.len() > n, "parameters are drawn per episode");
+    }
+
+    #[test]
+    fn group_widths_cover_n() {
+        for n in 1..70 {
+            let w = group_widths(n);
+            assert_eq!(w.iter().sum::<usize>(), n);
+            assert!(w.iter().filter(|&&x| x != LANES).count() <= 3);
+            assert!(w.windows(2).all(|p| p[0] >= p[1]));
+        }
     }
 
     #[test]
