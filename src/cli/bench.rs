@@ -11,7 +11,8 @@ use metafly::sim::scenario::Scenario;
 
 #[derive(Subcommand, Debug)]
 pub enum BenchCommand {
-    /// Simulator throughput: raw physics, one env on one core, batched VecEnv.
+    /// Simulator throughput: raw physics, seeding, one env and EnvLanes<L> on
+    /// one core, batched VecEnv.
     Sim {
         /// Scenario: a shipped name (default, heavy, ...) or a path to a .toml file.
         #[arg(long, default_value = "default")]
@@ -22,6 +23,9 @@ pub enum BenchCommand {
         /// Timed rounds per figure.
         #[arg(long, default_value_t = 3)]
         rounds: usize,
+        /// Lane widths of the EnvLanes figures (each 1, 2, 4, 8 or 16).
+        #[arg(long, value_delimiter = ',', default_value = "1,4,8,16")]
+        lanes: Vec<usize>,
         /// Batch sizes of the VecEnv figures.
         #[arg(long, value_delimiter = ',', default_value = "16,64,256")]
         envs: Vec<usize>,
@@ -50,6 +54,7 @@ pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
             scenario,
             round_s,
             rounds,
+            lanes,
             envs,
             threads,
             json,
@@ -59,6 +64,11 @@ pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
                 "--round-s must be in (0, 60], got {round_s}"
             );
             anyhow::ensure!((1..=100).contains(&rounds), "--rounds must be in 1..=100");
+            anyhow::ensure!(
+                lanes.iter().all(|l| bench_sim::LANE_WIDTHS.contains(l)),
+                "--lanes values must be among {:?}, got {lanes:?}",
+                bench_sim::LANE_WIDTHS
+            );
             anyhow::ensure!(
                 envs.iter().all(|&n| (1..=100_000).contains(&n)),
                 "--envs values must be in 1..=100000"
@@ -71,6 +81,7 @@ pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
                 scenario: scenario_arg(&scenario)?,
                 round_s,
                 rounds,
+                lane_widths: lanes,
                 batch_sizes: envs,
                 thread_counts: threads,
             };

@@ -19,9 +19,15 @@
 //!
 //! **Lanes.** Envs are stepped in groups of [`LANES`] = 8 on one
 //! [`EnvLanes<8>`] each (one core advances eight worlds at once; the
-//! remainder of `n` uses groups of 4, 2 and 1). A lane equals its scalar
-//! [`Env`] bit for bit, and each lane is reset with its own episode's
-//! parameters, so the grouping changes no result.
+//! remainder of `n` takes a narrower group or a group padded with parked
+//! lanes, whichever measured faster). A lane equals its scalar [`Env`] bit
+//! for bit, and each lane is reset with its own episode's parameters, so
+//! the grouping changes no result.
+//!
+//! **Seeding.** Each env's next episode seed is known in advance, so its
+//! MT19937 seeding runs ahead of the reset, batched with other envs' in
+//! [`SeedPrefix::for_each_batched`] (7× faster per seed than one at a
+//! time), bit-exact.
 //!
 //! **Threads.** Envs are split into contiguous chunks of whole lane groups
 //! (a few chunks per thread).
@@ -38,9 +44,10 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use std::thread::{self, JoinHandle};
 use std::time::{Duration, Instant};
 
-use super::env::{python_draws, Env, EnvLanes};
+use super::env::{draw_episode, python_draws, Env, EnvLanes};
 use super::obs::Failure;
 use super::params::TaskParams;
+use super::rng::{EpisodeDraws, SeedPrefix, SEED_BATCH};
 use super::scenario::Scenario;
 use super::{Action, Obs, ACT_DIM, OBS_DIM};
 use crate::frames::PX_PER_M;
@@ -83,27 +90,30 @@ struct Slot {
     /// The episode's actions so far: [`VecEnv::env`] rebuilds a scalar
     /// [`Env`] by replaying them (a lane equals its scalar env bit for bit).
     log: Vec<Action>,
+    /// The MT19937 prefix of the next episode's seed, computed ahead in a
+    /// batch with other envs' (`None` until the chunk's next batch).
+    next: Option<SeedPrefix>,
 }
 
-/// Envs one core steps together: groups of [`LANES`], and narrower groups
-/// for the remainder of `n`.
+/// `L` lanes of one core.
 #[derive(Clone, Debug)]
-#[allow(clippy::large_enum_variant)] // at most three narrow groups per VecEnv
-enum Group {
+#[allow(clippy::large_enum_variant)] // at most two narrow groups per VecEnv
+enum Lanes {
     W8(EnvLanes<8>),
     W4(EnvLanes<4>),
     W2(EnvLanes<2>),
     W1(EnvLanes<1>),
 }
 
-/// Runs `$body` with `$l` bound to the group's `EnvLanes<L>`, whatever `L`.
-macro_rules! on_group {
+/// Runs `$body` with `$l` bound to the `EnvLanes<L>` inside a [`Lanes`],
+/// whatever `L`.
+macro_rules! on_lanes {
     ($g:expr, $l:ident => $body:expr) => {
         match $g {
-            Group::W8($l) => $body,
-            Group::W4($l) => $body,
-            Group::W2($l) => $body,
-            Group::W1($l) => $body,
+            Lanes::W8($l) => $body,
+            Lanes::W4($l) => $body,
+            Lanes::W2($l) => $body,
+            Lanes::W1($l) => $body,
         }
     };
 }
@@ -111,50 +121,83 @@ macro_rules! on_group {
 /// The lane width of the full groups.
 pub const LANES: usize = 8;
 
-impl Group {
+impl Lanes {
     fn new(width: usize, params: TaskParams) -> Self {
         match width {
-            8 => Group::W8(EnvLanes::new(params)),
-            4 => Group::W4(EnvLanes::new(params)),
-            2 => Group::W2(EnvLanes::new(params)),
-            1 => Group::W1(EnvLanes::new(params)),
-            _ => unreachable!("group widths are 8, 4, 2 or 1"),
+            8 => Lanes::W8(EnvLanes::new(params)),
+            4 => Lanes::W4(EnvLanes::new(params)),
+            2 => Lanes::W2(EnvLanes::new(params)),
+            1 => Lanes::W1(EnvLanes::new(params)),
+            _ => unreachable!("lane widths are 8, 4, 2 or 1"),
         }
-    }
-
-    fn width(&self) -> usize {
-        on_group!(self, l => lane_count(l))
     }
 }
 
-fn lane_count<const L: usize>(_: &EnvLanes<L>) -> usize {
-    L
+/// Envs one core steps together: the first `real` lanes are envs, the rest
+/// (if any) padding that hovers in a parked episode.
+#[derive(Clone, Debug)]
+struct Group {
+    lanes: Lanes,
+    real: usize,
 }
 
-/// The group widths for `n` envs: full groups of [`LANES`], then the
-/// remainder as 4 + 2 + 1 lanes. Measured (`metafly bench sim`): a narrow
-/// group costs less per call than a padded full one, except for 7 envs
-/// where the two are within a few per cent.
-fn group_widths(n: usize) -> Vec<usize> {
-    let mut w = vec![LANES; n / LANES];
-    for bit in [4, 2, 1] {
-        if (n % LANES) & bit != 0 {
-            w.push(bit);
-        }
+/// `(width, real envs)` of the groups for `n` envs: full groups of
+/// [`LANES`], then the remainder. Per call on one core (`metafly bench sim
+/// --lanes 1,2,4,8`, with auto-reset), 8 lanes cost about 3× one lane,
+/// 4 lanes 1.8–2× and 2 lanes 1.3–1.5×: so 3 envs take a padded group of
+/// 4, 6 and 7 a padded group of 8, and 5 a group of 4 and one of 1.
+fn group_widths(n: usize) -> Vec<(usize, usize)> {
+    let mut w = vec![(LANES, LANES); n / LANES];
+    match n % LANES {
+        0 => {}
+        5 => w.extend([(4, 4), (1, 1)]),
+        r @ (1 | 2 | 4) => w.push((r, r)),
+        3 => w.push((4, 3)),
+        r => w.push((LANES, r)),
     }
     w
 }
 
+/// The episode padding lanes run: level at the box centre with the target
+/// there, no throw or fall (so no opening sub-steps), hover thrust. It
+/// restarts whenever it ends, costing no seeding.
+fn park<const L: usize>(lanes: &mut EnvLanes<L>, lane: usize) {
+    let mut p = TaskParams::default();
+    p.mdp.initial_throw = false;
+    p.mdp.fall_steps = 0;
+    let [w, h] = p.mdp.box_size;
+    let draws = EpisodeDraws {
+        drone_x0: w / 2.0,
+        drone_y0: h / 2.0,
+        angle0: 0.0,
+        target_x: w / 2.0,
+        target_y: h / 2.0,
+        throw_angle: 0.0,
+        throw_force: 0.0,
+        throw_rotation: 0.0,
+    };
+    lanes.reset_lane(lane, p, draws, 0);
+}
+
+/// Hover thrust (u = 0.5 on both motors) for the parked padding lanes.
+const PARK_ACTION: Action = [0.0, 0.0];
+
 /// Starts episode `seed` of `scenario` in `lane`, as [`Scenario::reset`]
-/// does for a scalar env.
+/// does for a scalar env, with the draws from `prefix` when it is that
+/// seed's.
 fn reset_lane<const L: usize>(
     lanes: &mut EnvLanes<L>,
     lane: usize,
     scenario: &Scenario,
     seed: u64,
+    prefix: Option<SeedPrefix>,
 ) -> Obs {
     let p = scenario.episode_params(seed);
-    lanes.reset_lane(lane, p, python_draws(seed, &p.mdp), seed)
+    let draws = match prefix {
+        Some(pre) if pre.seed() == seed => draw_episode(&mut pre.draws(), &p.mdp),
+        _ => python_draws(seed, &p.mdp),
+    };
+    lanes.reset_lane(lane, p, draws, seed)
 }
 
 /// Room for a whole default episode's actions, reserved up front so that
@@ -174,6 +217,8 @@ struct Bufs {
     truncated: Vec<bool>,
     terminal_obs: Vec<Obs>,
     finished: Vec<EpisodeStats>,
+    /// Slots whose `next` prefix is `None`.
+    missing: usize,
 }
 
 /// The envs one thread steps at a time, with its share of the buffers.
@@ -192,15 +237,28 @@ fn episode_seed(base: u64, n: usize, j: usize, k: u64) -> u64 {
 /// episode ends: statistics, the next seed, the reset.
 fn step_group<const L: usize>(
     lanes: &mut EnvLanes<L>,
+    real: usize,
     b: &mut Bufs,
     off: usize,
     scenario: &Scenario,
     base: u64,
     n: usize,
 ) {
-    let actions: [Action; L] = std::array::from_fn(|k| b.actions[off + k]);
+    let actions: [Action; L] = std::array::from_fn(|k| {
+        if k < real {
+            b.actions[off + k]
+        } else {
+            PARK_ACTION
+        }
+    });
     let results = lanes.step(&actions);
     for (k, r) in results.iter().enumerate() {
+        if k >= real {
+            if r.done {
+                park(lanes, k);
+            }
+            continue;
+        }
         let i = off + k;
         let slot = &mut b.slots[i];
         slot.ret += r.reward;
@@ -225,7 +283,9 @@ fn step_group<const L: usize>(
             slot.ret = 0.0;
             slot.len = 0;
             slot.log.clear();
-            b.obs[i] = reset_lane(lanes, k, scenario, slot.seed);
+            let prefix = slot.next.take();
+            b.missing += usize::from(prefix.is_some());
+            b.obs[i] = reset_lane(lanes, k, scenario, slot.seed, prefix);
         } else {
             slot.log.push(actions[k]);
             b.obs[i] = r.obs;
@@ -234,8 +294,8 @@ fn step_group<const L: usize>(
 }
 
 impl Chunk {
-    fn new(scenario: &Scenario, start: usize, widths: &[usize]) -> Self {
-        let len: usize = widths.iter().sum();
+    fn new(scenario: &Scenario, start: usize, widths: &[(usize, usize)]) -> Self {
+        let len: usize = widths.iter().map(|w| w.1).sum();
         let reserve = (scenario.params.mdp.max_steps as usize).min(LOG_RESERVE);
         let slots = (0..len)
             .map(|_| Slot {
@@ -244,13 +304,19 @@ impl Chunk {
                 ret: 0.0,
                 len: 0,
                 log: Vec::with_capacity(reserve),
+                next: None,
+            })
+            .collect();
+        let groups = widths
+            .iter()
+            .map(|&(w, real)| {
+                let mut lanes = Lanes::new(w, scenario.params);
+                on_lanes!(&mut lanes, l => (real..w).for_each(|k| park(l, k)));
+                Group { lanes, real }
             })
             .collect();
         Chunk {
-            groups: widths
-                .iter()
-                .map(|&w| Group::new(w, scenario.params))
-                .collect(),
+            groups,
             b: Bufs {
                 start,
                 slots,
@@ -262,6 +328,7 @@ impl Chunk {
                 terminal_obs: vec![[0.0; OBS_DIM]; len],
                 // At most one episode per env ends per step: never reallocates.
                 finished: Vec::with_capacity(len),
+                missing: len,
             },
         }
     }
@@ -273,24 +340,64 @@ impl Chunk {
     fn reset(&mut self, scenario: &Scenario, base: u64, n: usize) {
         let b = &mut self.b;
         b.finished.clear();
+        for (i, slot) in b.slots.iter_mut().enumerate() {
+            slot.episode = 0;
+            slot.seed = episode_seed(base, n, b.start + i, 0);
+            slot.ret = 0.0;
+            slot.len = 0;
+            slot.log.clear();
+            slot.next = None;
+        }
+        b.missing = b.slots.len();
+        // The first episodes' prefixes, batched, then the second ones'.
+        let seeds: Vec<u64> = b.slots.iter().map(|s| s.seed).collect();
+        let mut first = Vec::with_capacity(seeds.len());
+        SeedPrefix::for_each_batched(&seeds, |_, p| first.push(p));
         let mut off = 0;
         for g in &mut self.groups {
-            on_group!(g, l => {
-                for k in 0..lane_count(l) {
+            on_lanes!(&mut g.lanes, l => {
+                for k in 0..g.real {
                     let i = off + k;
-                    let slot = &mut b.slots[i];
-                    slot.episode = 0;
-                    slot.seed = episode_seed(base, n, b.start + i, 0);
-                    slot.ret = 0.0;
-                    slot.len = 0;
-                    slot.log.clear();
-                    b.obs[i] = reset_lane(l, k, scenario, slot.seed);
+                    let seed = b.slots[i].seed;
+                    b.obs[i] = reset_lane(l, k, scenario, seed, Some(first[i]));
                     b.rewards[i] = 0.0;
                     b.terminated[i] = false;
                     b.truncated[i] = false;
                 }
-                off += lane_count(l);
             });
+            off += g.real;
+        }
+        Self::prefetch(b, base, n, 1);
+    }
+
+    /// Computes the missing next-episode prefixes, batched, once enough are
+    /// missing to fill a batch (or all of a small chunk's are): an env that
+    /// ends again before that seeds on its own at the reset.
+    fn prefetch(b: &mut Bufs, base: u64, n: usize, min_missing: usize) {
+        if b.missing == 0 || b.missing < min_missing {
+            return;
+        }
+        b.missing = 0;
+        let mut seeds = [0u64; SEED_BATCH];
+        let mut at = [0usize; SEED_BATCH];
+        let mut m = 0;
+        fn flush(slots: &mut [Slot], seeds: &[u64], at: &[usize]) {
+            SeedPrefix::for_each_batched(seeds, |q, p| slots[at[q]].next = Some(p));
+        }
+        for i in 0..b.slots.len() {
+            let s = &b.slots[i];
+            if s.next.is_none() {
+                seeds[m] = episode_seed(base, n, b.start + i, s.episode + 1);
+                at[m] = i;
+                m += 1;
+                if m == SEED_BATCH {
+                    flush(&mut b.slots, &seeds, &at);
+                    m = 0;
+                }
+            }
+        }
+        if m > 0 {
+            flush(&mut b.slots, &seeds[..m], &at[..m]);
         }
     }
 
@@ -298,19 +405,22 @@ impl Chunk {
         self.b.finished.clear();
         let mut off = 0;
         for g in &mut self.groups {
-            on_group!(g, l => step_group(l, &mut self.b, off, scenario, base, n));
-            off += g.width();
+            let real = g.real;
+            on_lanes!(&mut g.lanes, l => step_group(l, real, &mut self.b, off, scenario, base, n));
+            off += real;
         }
+        let batch = SEED_BATCH.min(self.len());
+        Self::prefetch(&mut self.b, base, n, batch);
     }
 
     /// The group holding the chunk's env `i`, and its lane there.
     fn lane_of(&self, i: usize) -> (&Group, usize) {
         let mut off = 0;
         for g in &self.groups {
-            if i < off + g.width() {
+            if i < off + g.real {
                 return (g, i - off);
             }
-            off += g.width();
+            off += g.real;
         }
         unreachable!("groups cover every env of the chunk")
     }
@@ -337,6 +447,8 @@ struct Shared {
     shutdown: AtomicBool,
     /// Set by a worker that panicked.
     failed: AtomicBool,
+    /// Workers that have started running.
+    started: AtomicUsize,
     spin: Duration,
 }
 
@@ -375,6 +487,7 @@ impl Drop for Done<'_> {
 }
 
 fn worker(shared: Arc<Shared>) {
+    shared.started.fetch_add(1, Ordering::AcqRel);
     // Workers start before the first step, at generation 0; loading the
     // counter here instead could miss a step published before this line.
     let mut seen = 0;
@@ -468,7 +581,7 @@ impl VecEnv {
             let count = widths.len() / n_chunks + usize::from(c < widths.len() % n_chunks);
             let w = &widths[g..g + count];
             chunks.push(Padded(Mutex::new(Chunk::new(&scenario, start, w))));
-            start += w.iter().sum::<usize>();
+            start += w.iter().map(|g| g.1).sum::<usize>();
             g += count;
         }
         let shared = Arc::new(Shared {
@@ -481,6 +594,7 @@ impl VecEnv {
             done: AtomicUsize::new(0),
             shutdown: AtomicBool::new(false),
             failed: AtomicBool::new(false),
+            started: AtomicUsize::new(0),
             spin,
         });
         let workers = (1..threads)
@@ -491,7 +605,13 @@ impl VecEnv {
                     .spawn(move || worker(s))
                     .expect("spawning a VecEnv worker thread")
             })
-            .collect();
+            .collect::<Vec<_>>();
+        // A thread's start-up allocates (its name, thread-locals); waiting
+        // for it here keeps every allocation out of the steps, even when
+        // the OS schedules a worker late and the caller steps alone.
+        while shared.started.load(Ordering::Acquire) < workers.len() {
+            thread::yield_now();
+        }
         let mut v = VecEnv {
             shared,
             workers,
@@ -688,7 +808,7 @@ impl VecEnv {
         let (c, i) = self.locate(j);
         let ch = self.shared.lock(c);
         let (g, lane) = ch.lane_of(i);
-        let (params, draws) = on_group!(g, l => (*l.params(lane), *l.draws(lane)));
+        let (params, draws) = on_lanes!(&g.lanes, l => (*l.params(lane), *l.draws(lane)));
         let slot = &ch.b.slots[i];
         let mut env = Env::new(params);
         env.reset_with(params, draws, slot.seed);
@@ -818,7 +938,7 @@ mod tests {
         let s = Scenario::shipped("randomized").unwrap();
         assert!(s.is_randomized());
         let n = 23;
-        assert_eq!(group_widths(n), vec![8, 8, 4, 2, 1]);
+        assert_eq!(group_widths(n), vec![(8, 8), (8, 8), (8, 7)]);
         let base = 5000;
         let mut v = VecEnv::new(s.clone(), n, base, 2);
         let mut singles: Vec<(Env, u64)> = (0..n)
@@ -873,10 +993,76 @@ mod tests {
     fn group_widths_cover_n() {
         for n in 1..70 {
             let w = group_widths(n);
-            assert_eq!(w.iter().sum::<usize>(), n);
-            assert!(w.iter().filter(|&&x| x != LANES).count() <= 3);
-            assert!(w.windows(2).all(|p| p[0] >= p[1]));
+            assert_eq!(w.iter().map(|g| g.1).sum::<usize>(), n);
+            assert!(w
+                .iter()
+                .all(|&(w, r)| [1, 2, 4, 8].contains(&w) && 0 < r && r <= w));
+            assert!(w.iter().filter(|g| g.0 != LANES).count() <= 2);
         }
+        assert_eq!(group_widths(5), [(4, 4), (1, 1)]);
+        assert_eq!(group_widths(11), [(8, 8), (4, 3)]);
+    }
+
+    /// Every remainder shape (exact narrow groups and padded ones) gives
+    /// the scalar env's episodes, and the padding lanes never surface.
+    #[test]
+    fn every_remainder_shape_matches_scalar_envs() {
+        let s = Scenario::shipped("laggy").unwrap();
+        for n in [1, 2, 3, 5, 6, 13] {
+            let mut v = VecEnv::new(s.clone(), n, 77, 1);
+            let mut singles: Vec<(Env, u64)> =
+                (0..n).map(|j| (s.make_env(77 + j as u64).0, 0)).collect();
+            let mut rng = ChaCha8Rng::seed_from_u64(n as u64);
+            let mut ends = 0;
+            for step in 0..300 {
+                let a = actions(&mut rng, n);
+                v.step(&a);
+                assert_eq!(v.obs().len(), n);
+                for (j, (env, k)) in singles.iter_mut().enumerate() {
+                    let r = env.step(a[j]);
+                    let o = if r.done {
+                        *k += 1;
+                        ends += 1;
+                        s.reset(env, 77 + *k * n as u64 + j as u64)
+                    } else {
+                        r.obs
+                    };
+                    assert_eq!(v.obs()[j], o, "n {n} env {j} step {step}");
+                    assert_eq!(v.rewards()[j], r.reward, "n {n} env {j} step {step}");
+                }
+                assert!(v.finished().iter().all(|e| e.env < n));
+            }
+            assert!(ends >= n, "n {n}: {ends} episode ends");
+        }
+    }
+
+    /// Resets seeded from prefetched prefixes and from scratch agree: a
+    /// chunk of 40 envs (prefetching in batches of 16) against the same
+    /// envs in 40 separate one-env `VecEnv`s can't tell them apart.
+    #[test]
+    fn prefetched_seeds_give_the_same_episodes() {
+        let s = Scenario::default();
+        let n = 40;
+        let mut v = VecEnv::new(s.clone(), n, 9, 1);
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let mut singles: Vec<(Env, u64)> =
+            (0..n).map(|j| (s.make_env(9 + j as u64).0, 0)).collect();
+        let mut ends = 0;
+        for _ in 0..400 {
+            let a = actions(&mut rng, n);
+            v.step(&a);
+            for (j, (env, k)) in singles.iter_mut().enumerate() {
+                let r = env.step(a[j]);
+                if r.done {
+                    *k += 1;
+                    ends += 1;
+                    let o = s.reset(env, 9 + *k * n as u64 + j as u64);
+                    assert_eq!(v.obs()[j], o);
+                    assert_eq!(env.draws(), v.env(j).draws());
+                }
+            }
+        }
+        assert!(ends > 4 * n);
     }
 
     #[test]
