@@ -4,7 +4,14 @@
 //!   reference `expert_demos.jsonl`) and a streaming, atomic writer.
 //! * [`eval`]: deterministic evaluation over episode seeds.
 //! * [`ppo`]: PPO after SB3/CleanRL, over [`crate::sim::vec_env::VecEnv`].
+//! * [`gail`]: GAIL's discriminator, reward and learner over PPO.
+//! * [`meta`]: tasks of a scenario's distribution (dynamics + target
+//!   sub-zone), flying a policy to record demonstrations, the expert pool.
+//! * [`reptile`]: Reptile (Algorithm 1) and Reptile + GAIL (Algorithm 2).
 
 pub mod demos;
 pub mod eval;
+pub mod gail;
+pub mod meta;
 pub mod ppo;
+pub mod reptile;

@@ -588,7 +588,9 @@ impl Ppo {
             }
         }
         self.work = w;
-        if self.cfg.normalise_every > 0 && (self.iteration + 1).is_multiple_of(self.cfg.normalise_every) {
+        if self.cfg.normalise_every > 0
+            && (self.iteration + 1).is_multiple_of(self.cfg.normalise_every)
+        {
             self.refit_normaliser();
         }
         self.iteration += 1;
@@ -745,6 +747,14 @@ impl Ppo {
         self.collect(venv);
         self.compute_advantages(None);
         self.update()
+    }
+
+    /// Hands over the raw-observation statistics gathered since the last
+    /// normaliser refit and starts afresh: a meta-learner that owns the
+    /// normaliser (Reptile, with `normalise_every = 0` in its inner loops)
+    /// merges them over tasks and refits between meta-iterations.
+    pub fn take_obs_stats(&mut self) -> RunningStats {
+        std::mem::replace(&mut self.stats, RunningStats::new(OBS_DIM))
     }
 }
 
