@@ -19,6 +19,7 @@
 //! | [`vehicle`] | the SITL vehicle state machine: modes, arming, AUTO controller, lockstep, episodes |
 //! | [`io`] | tokio drivers: UDP/TCP/serial links, timers, shutdown |
 //! | [`bench`] | `metafly bench` measurements |
+//! | [`experiments`] | the paper's experiments (Fig. 9–14, Table 3) as functions writing CSV and PNG, and the run driver of the four learners |
 //!
 //! Data flow in flight:
 //!
@@ -35,6 +36,7 @@
 pub mod bench;
 pub mod companion;
 pub mod control;
+pub mod experiments;
 pub mod frames;
 pub mod io;
 pub mod learn;

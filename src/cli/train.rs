@@ -20,6 +20,12 @@ use super::common::{default_curve_path, provenance, steps_bar, Csv};
 pub enum TrainCommand {
     /// PPO on the scenario's env reward.
     Ppo(PpoArgs),
+    /// GAIL on demonstrations (the env reward is only reported).
+    Gail(GailArgs),
+    /// Reptile with PPO inner loops over the scenario's tasks (Algorithm 1, batched).
+    Reptile(ReptileArgs),
+    /// Reptile + GAIL over demonstrated tasks (Algorithm 2).
+    ReptileGail(ReptileGailArgs),
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -84,6 +90,9 @@ pub fn overlay_config(base: &PpoConfig, text: &str) -> Result<PpoConfig> {
 pub fn run(cmd: TrainCommand) -> Result<ExitCode> {
     match cmd {
         TrainCommand::Ppo(a) => ppo(a),
+        TrainCommand::Gail(a) => gail(a),
+        TrainCommand::Reptile(a) => reptile(a),
+        TrainCommand::ReptileGail(a) => reptile_gail(a),
     }
 }
 
@@ -194,6 +203,429 @@ fn ppo(a: PpoArgs) -> Result<ExitCode> {
     if let Some(e) = eval {
         eprintln!(
             "deterministic eval on seeds 1000..{}: mean return {:.1}, median {:.1}, failures {:.1}%, arrival {:.1}%",
+            999 + e.episodes,
+            e.mean_return,
+            e.median_return,
+            100.0 * e.failure_rate,
+            100.0 * e.arrival_rate
+        );
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+// ---------------------------------------------------------------------------
+// GAIL, Reptile and Reptile + GAIL.
+
+/// Options every imitation / meta-learning command shares.
+#[derive(Args, Debug)]
+pub struct RunArgs {
+    /// Scenario: a shipped name or a path to a .toml file (the task
+    /// distribution for the meta-learners).
+    #[arg(long, default_value = "sitl/scenarios/default.toml")]
+    pub scenario: String,
+    /// Env steps to train for (whole iterations; at least one).
+    #[arg(long)]
+    pub steps: u64,
+    /// Training seed (networks, sampling, tasks, episode seeds far from evaluation seeds).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Output policy file.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// TOML file of hyper-parameters overriding the defaults (unknown keys are refused).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Continue from this policy file (its networks and normaliser; the discriminator restarts).
+    #[arg(long)]
+    pub init: Option<PathBuf>,
+    /// Learning-curve CSV (default: beside --out, .curve.csv).
+    #[arg(long)]
+    pub curve: Option<PathBuf>,
+    /// Episodes of the curve's periodic deterministic evaluation (seeds 5000..; 0 = none).
+    #[arg(long, default_value_t = 20)]
+    pub curve_eval_episodes: usize,
+    /// Env steps between the curve's evaluations.
+    #[arg(long, default_value_t = 500_000)]
+    pub curve_eval_every: u64,
+    /// Episodes of the final deterministic evaluation stored in the file's provenance (seeds 1000..).
+    #[arg(long, default_value_t = 200)]
+    pub eval_episodes: usize,
+    /// Env threads.
+    #[arg(long, default_value_t = 2)]
+    pub threads: usize,
+}
+
+/// Where GAIL's demonstrations come from.
+#[derive(Args, Debug)]
+pub struct DemoArgs {
+    /// Demonstration file (metafly-demos/1 or a reference file).
+    #[arg(long, conflicts_with = "expert")]
+    pub demos: Option<PathBuf>,
+    /// Or: fly this policy file to record the demonstrations.
+    #[arg(long)]
+    pub expert: Option<PathBuf>,
+    /// Episodes the expert flies per task (2 ≈ 1000 pairs, Table 2).
+    #[arg(long, default_value_t = 2)]
+    pub demo_episodes: usize,
+    /// Keep only the first N pairs of each task's demonstrations.
+    #[arg(long)]
+    pub demo_pairs: Option<usize>,
+    /// Std of Gaussian noise added to the expert's flown actions (low-quality demos).
+    #[arg(long, default_value_t = 0.0)]
+    pub demo_noise: f64,
+}
+
+#[derive(Args, Debug)]
+pub struct GailArgs {
+    #[command(flatten)]
+    pub run: RunArgs,
+    #[command(flatten)]
+    pub demo: DemoArgs,
+}
+
+/// Overrides of the Reptile keys most often changed (the rest: --config).
+#[derive(Args, Debug)]
+pub struct MetaArgs {
+    /// Tasks per meta-iteration (N).
+    #[arg(long)]
+    pub tasks: Option<usize>,
+    /// Inner iterations per task (K).
+    #[arg(long)]
+    pub inner: Option<usize>,
+    /// Meta step β.
+    #[arg(long)]
+    pub meta_step: Option<f64>,
+    /// How Φ is formed: mean (batched Reptile) or chain (Algorithm 2).
+    #[arg(long, value_enum)]
+    pub mode: Option<ModeArg>,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum ModeArg {
+    Mean,
+    Chain,
+}
+
+#[derive(Args, Debug)]
+pub struct ReptileArgs {
+    #[command(flatten)]
+    pub run: RunArgs,
+    #[command(flatten)]
+    pub meta: MetaArgs,
+}
+
+#[derive(Args, Debug)]
+pub struct ReptileGailArgs {
+    #[command(flatten)]
+    pub run: RunArgs,
+    #[command(flatten)]
+    pub meta: MetaArgs,
+    #[command(flatten)]
+    pub demo: DemoArgs,
+    /// Tasks in the expert set (with --expert), each demonstrated --demo-episodes times.
+    #[arg(long, default_value_t = 50)]
+    pub demo_tasks: usize,
+}
+
+/// `base` with the keys of the TOML `text` replaced, tables merged key by
+/// key; unknown keys are refused with their path.
+pub fn overlay<T: serde::Serialize + serde::de::DeserializeOwned>(
+    base: &T,
+    text: &str,
+) -> Result<T> {
+    fn merge(dst: &mut toml::Table, src: toml::Table, path: &str) -> Result<()> {
+        for (k, v) in src {
+            let key = if path.is_empty() {
+                k.clone()
+            } else {
+                format!("{path}.{k}")
+            };
+            match (dst.get_mut(&k), v) {
+                (None, _) => anyhow::bail!("unknown key `{key}`"),
+                (Some(toml::Value::Table(d)), toml::Value::Table(s)) => merge(d, s, &key)?,
+                (Some(slot), v) => *slot = v,
+            }
+        }
+        Ok(())
+    }
+    let mut table = toml::Table::try_from(base).context("serialising the defaults")?;
+    let over: toml::Table = toml::from_str(text)?;
+    merge(&mut table, over, "")?;
+    Ok(toml::Value::Table(table).try_into()?)
+}
+
+fn read_overlay<T: serde::Serialize + serde::de::DeserializeOwned>(
+    base: T,
+    path: &Option<PathBuf>,
+) -> Result<T> {
+    match path {
+        None => Ok(base),
+        Some(p) => {
+            let text =
+                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            overlay(&base, &text).with_context(|| format!("{}: invalid configuration", p.display()))
+        }
+    }
+}
+
+/// GAIL's two tables: the generator's PPO and the discriminator's.
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GailRunConfig {
+    pub ppo: PpoConfig,
+    pub gail: metafly::learn::gail::GailConfig,
+}
+
+fn load_init(path: &Option<PathBuf>) -> Result<Option<metafly::experiments::runs::Start>> {
+    let Some(p) = path else { return Ok(None) };
+    let f = PolicyFile::load(p)?;
+    anyhow::ensure!(
+        f.model().critic.is_some(),
+        "{}: has no critic to continue training with",
+        p.display()
+    );
+    Ok(Some(metafly::experiments::runs::Start {
+        model: f.model().clone(),
+        params: f.params().to_vec(),
+        normaliser: f.normaliser().clone(),
+    }))
+}
+
+fn load_demos(path: &std::path::Path, keep: Option<usize>) -> Result<metafly::learn::demos::Demos> {
+    let mut d = metafly::learn::demos::read(path)?;
+    if let Some(n) = keep {
+        d.truncate(n);
+    }
+    Ok(d)
+}
+
+fn apply_meta_args(cfg: &mut metafly::learn::reptile::ReptileConfig, m: &MetaArgs) {
+    use metafly::learn::reptile::ReptileMode;
+    if let Some(n) = m.tasks {
+        cfg.tasks = n;
+    }
+    if let Some(k) = m.inner {
+        cfg.inner_iters = k;
+    }
+    if let Some(b) = m.meta_step {
+        cfg.meta_step = b;
+    }
+    if let Some(mode) = m.mode {
+        cfg.mode = match mode {
+            ModeArg::Mean => ReptileMode::Mean,
+            ModeArg::Chain => ReptileMode::Chain,
+        };
+    }
+}
+
+fn gail(a: GailArgs) -> Result<ExitCode> {
+    use metafly::experiments::runs::Learner;
+    use metafly::learn::gail::{ExpertData, GailConfig};
+    use metafly::learn::meta::{demo_seed_base, fly_demos};
+    let scenario = scenario_arg(&a.run.scenario).context("loading the scenario")?;
+    let cfg = read_overlay(
+        GailRunConfig {
+            ppo: PpoConfig::fast(),
+            gail: GailConfig::default(),
+        },
+        &a.run.config,
+    )?;
+    cfg.gail.validate()?;
+    let max_steps = scenario.params.mdp.max_steps;
+    let expert = match (&a.demo.demos, &a.demo.expert) {
+        (Some(p), _) => {
+            let d = load_demos(p, a.demo.demo_pairs)?;
+            ExpertData::from_pairs(&d.pairs, max_steps)
+                .with_context(|| format!("{}: unusable demonstrations", p.display()))?
+        }
+        (None, Some(p)) => {
+            let mut pol = PolicyFile::load(p)?.policy();
+            let first = demo_seed_base(a.run.seed);
+            let (mut pairs, out) = fly_demos(
+                &mut pol,
+                &scenario,
+                first,
+                a.demo.demo_episodes,
+                a.demo.demo_noise,
+                first,
+            );
+            if let Some(n) = a.demo.demo_pairs {
+                pairs.truncate(n);
+            }
+            eprintln!(
+                "expert {} flew {} episodes ({} pairs, mean return {:.0})",
+                p.display(),
+                out.len(),
+                pairs.len(),
+                out.iter().map(|o| o.ret).sum::<f64>() / out.len().max(1) as f64
+            );
+            ExpertData::from_pairs(&pairs, max_steps)?
+        }
+        (None, None) => anyhow::bail!("give --demos FILE or --expert POLICY"),
+    };
+    let learner = Learner::Gail {
+        ppo: cfg.ppo,
+        gail: cfg.gail,
+        scenario: scenario.clone(),
+        expert,
+    };
+    run_learner(&a.run, learner, scenario)
+}
+
+fn reptile(a: ReptileArgs) -> Result<ExitCode> {
+    use metafly::experiments::runs::Learner;
+    use metafly::learn::meta::TaskDistribution;
+    use metafly::learn::reptile::ReptileConfig;
+    let scenario = scenario_arg(&a.run.scenario).context("loading the scenario")?;
+    let mut cfg = read_overlay(ReptileConfig::reptile(), &a.run.config)?;
+    apply_meta_args(&mut cfg, &a.meta);
+    cfg.validate()?;
+    let dist = TaskDistribution::new(scenario.clone(), cfg.zone_fraction);
+    run_learner(&a.run, Learner::Reptile { cfg, dist }, scenario)
+}
+
+fn reptile_gail(a: ReptileGailArgs) -> Result<ExitCode> {
+    use metafly::experiments::runs::Learner;
+    use metafly::learn::meta::{ExpertPool, TaskDistribution};
+    use metafly::learn::reptile::ReptileConfig;
+    let scenario = scenario_arg(&a.run.scenario).context("loading the scenario")?;
+    let mut cfg = read_overlay(ReptileConfig::reptile_gail(), &a.run.config)?;
+    apply_meta_args(&mut cfg, &a.meta);
+    cfg.validate()?;
+    let pool = match (&a.demo.demos, &a.demo.expert) {
+        (Some(p), _) => {
+            let d = load_demos(p, a.demo.demo_pairs)?;
+            ExpertPool::from_demos(&scenario, &d)
+                .with_context(|| format!("{}: unusable demonstrations", p.display()))?
+        }
+        (None, Some(p)) => {
+            anyhow::ensure!(a.demo_tasks > 0, "--demo-tasks must be positive");
+            let mut pol = PolicyFile::load(p)?.policy();
+            let dist = TaskDistribution::new(scenario.clone(), cfg.zone_fraction);
+            let mut pool = ExpertPool::collect(
+                &mut pol,
+                &dist,
+                a.demo_tasks,
+                a.demo.demo_episodes,
+                a.demo.demo_noise,
+                a.run.seed,
+            )?;
+            if let Some(n) = a.demo.demo_pairs {
+                for t in &mut pool.tasks {
+                    t.data.obs.truncate(n);
+                    t.data.actions.truncate(n);
+                }
+            }
+            eprintln!(
+                "expert {} demonstrated {} tasks: {} episodes, {} pairs, mean return {:.0}",
+                p.display(),
+                pool.tasks.len(),
+                pool.trajectories(),
+                pool.pairs(),
+                pool.mean_return()
+            );
+            pool
+        }
+        (None, None) => anyhow::bail!("give --demos FILE or --expert POLICY"),
+    };
+    run_learner(&a.run, Learner::ReptileGail { cfg, pool }, scenario)
+}
+
+/// The loop shared by the three commands: curve, progress bar, policy file
+/// with provenance and a final deterministic evaluation.
+fn run_learner(
+    a: &RunArgs,
+    learner: metafly::experiments::runs::Learner,
+    scenario: metafly::sim::scenario::Scenario,
+) -> Result<ExitCode> {
+    use metafly::experiments::runs::{train, CurvePoint, EvalSpec, CURVE_EVAL_SEED};
+    anyhow::ensure!(a.steps > 0, "--steps must be positive");
+    anyhow::ensure!(a.threads > 0, "--threads must be positive");
+    let init = load_init(&a.init)?;
+    let curve_path = a
+        .curve
+        .clone()
+        .unwrap_or_else(|| default_curve_path(&a.out));
+    let mut curve = Csv::create(
+        &curve_path,
+        &format!("{},wall_time_s", CurvePoint::CSV_HEADER),
+    )?;
+    let eval = (a.curve_eval_episodes > 0).then(|| EvalSpec {
+        scenario: scenario.clone(),
+        first_seed: CURVE_EVAL_SEED,
+        episodes: a.curve_eval_episodes,
+        every_steps: a.curve_eval_every.max(1),
+    });
+    let bar = steps_bar(a.steps);
+    let t0 = Instant::now();
+    let mut io_err = None;
+    let mut last_eval = f64::NAN;
+    let trained = train(
+        &learner,
+        init,
+        a.seed,
+        a.steps,
+        a.threads,
+        eval.as_ref(),
+        &mut |p| {
+            let mut row = p.csv_row();
+            row.push(format!("{:.3}", t0.elapsed().as_secs_f64()));
+            if let Err(e) = curve.row(&row) {
+                io_err.get_or_insert(e);
+            }
+            if p.eval_return.is_finite() {
+                last_eval = p.eval_return;
+            }
+            bar.set_position(p.env_steps.min(a.steps));
+            bar.set_message(format!(
+                "train {:.0} fail {:.0}% | eval {:.0}",
+                p.train_return,
+                100.0 * p.train_failure,
+                last_eval
+            ));
+        },
+    )?;
+    if let Some(e) = io_err {
+        return Err(e);
+    }
+    let wall = t0.elapsed().as_secs_f64();
+    bar.finish_and_clear();
+    let file = PolicyFile::new(
+        trained.model.clone(),
+        trained.params.clone(),
+        trained.normaliser.clone(),
+        provenance(a.seed, trained.env_steps, wall, None),
+    )?;
+    let eval = (a.eval_episodes > 0).then(|| {
+        let mut p = file.policy();
+        evaluate(
+            &mut p,
+            |s| scenario.episode_params(s),
+            1000,
+            a.eval_episodes,
+        )
+        .0
+    });
+    let mut file = file;
+    file.provenance = provenance(a.seed, trained.env_steps, wall, eval.as_ref());
+    if let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir)?;
+    }
+    file.save_atomic(&a.out)?;
+    eprintln!(
+        "{}: trained {} env steps ({} episodes) in {:.1} s ({:.0} steps/s); wrote {} and {}",
+        learner.name(),
+        trained.env_steps,
+        trained.episodes,
+        wall,
+        trained.env_steps as f64 / wall,
+        a.out.display(),
+        curve_path.display()
+    );
+    if let Some(e) = eval {
+        eprintln!(
+            "deterministic eval on {} seeds 1000..{}: mean return {:.1}, median {:.1}, failures {:.1}%, arrival {:.1}%",
+            scenario.name,
             999 + e.episodes,
             e.mean_return,
             e.median_return,

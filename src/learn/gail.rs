@@ -51,27 +51,38 @@
 //!
 //! # Failure modes guarded
 //!
-//! * **Discriminator overfitting** (1000 expert pairs are few): a limited
-//!   number of discriminator minibatch steps per policy iteration
-//!   (`disc_steps`), L2 on its weights (`disc_weight_decay`, Table 2's 10⁻³),
-//!   and Ho & Ermon's entropy bonus on its output (`disc_entropy_coef`,
-//!   10⁻³), which keeps the logits finite so the reward keeps ordering
-//!   pairs instead of being 0 almost everywhere. A gradient penalty would
-//!   need second derivatives of the MLP, which [`crate::nn`] does not have.
-//! * **Absorbing-state bias** (Kostrikov et al. 2019, DAC): with the plain
-//!   GAE cut at a failure, the value after the end is 0, an implicit reward
-//!   the discriminator never judged. With `absorbing = true`, every failure
-//!   end (not a time limit: PPO bootstraps those) adds one absorbing row
-//!   (zeros, flag 1) to its side's data, the discriminator learns its
-//!   reward `r_abs = −log D(absorbing)`, and the policy's reward at a failure
-//!   step becomes `r(s,a) + γ/(1−γ) · r_abs`, the discounted value of
-//!   staying in the absorbing state forever. If the expert never fails,
-//!   `D(absorbing) → 1` and `r_abs → 0`: failing is correctly judged
-//!   un-expert-like; if (low-quality) demonstrations do fail, failing is
-//!   rewarded as much as the expert does it. Time-limit ends are not
-//!   absorbing (the episode would have gone on); PPO bootstraps them with
-//!   `γ V(s_T)` as for the env reward. A demo pair marked `done` counts as a
-//!   failure end when its `t + 1 < max_steps`.
+//! * **Discriminator overfitting** (1000 expert pairs are few; measured: with
+//!   16 unconditional steps per iteration `D` reaches 0.99 on policy pairs
+//!   and 0.005 on expert pairs within 2M env steps, the reward collapses to
+//!   ~0.01 everywhere and the policy's return falls from its peak):
+//!   - accuracy-gated steps: an iteration's discriminator steps stop as soon
+//!     as one minibatch is classified with `disc_max_accuracy` (0.8), so `D`
+//!     stays near the point where its reward still orders pairs;
+//!   - at most `disc_steps` minibatch steps per policy iteration;
+//!   - L2 on its weights (`disc_weight_decay`, Table 2's 10⁻³);
+//!   - Ho & Ermon's entropy bonus on its output (`disc_entropy_coef`, 10⁻³);
+//!   - optional instance noise on its inputs (`disc_input_noise`).
+//!
+//!   A gradient penalty would need second derivatives of the MLP, which
+//!   [`crate::nn`] does not have.
+//! * **Absorbing-state bias** at episode ends (Kostrikov et al. 2019, DAC).
+//!   Time-limit ends are not absorbing (the episode would have gone on): PPO
+//!   bootstraps them with `γ V(s_T)` as for the env reward. At a *failure*
+//!   end the default (`absorbing = false`) cuts GAE: the value after a
+//!   failure is 0, which is the lower bound of `−log D ≥ 0`, i.e. failing
+//!   forfeits all future imitation reward. That is exactly DAC's solution
+//!   when the expert never fails (its learned `D(absorbing) → 1`, reward 0).
+//!   With `absorbing = true` the DAC state is learned: each failure end adds
+//!   one absorbing row (zeros, flag 1) to its side's data, and the policy's
+//!   reward at a failure step becomes `r(s,a) + γ/(1−γ) · r_abs` with
+//!   `r_abs = −log D(absorbing)`. Measured here it is harmful: the absorbing
+//!   row is one row per episode, so `D` learns it slowly, and until it does
+//!   `r_abs ≈ ln 2` times γ/(1−γ) = 99 pays ≈ 69 for crashing at once, more
+//!   than surviving a hundred steps; the learner then learns to crash
+//!   (return 96 vs 2,900 without it, `docs/results.md`). It is kept for
+//!   demonstrations that do fail (low-quality experts), where the lower
+//!   bound would be wrong. A demo pair marked `done` counts as a failure end
+//!   when its `t + 1 < max_steps`.
 //!
 //! # Behaviour cloning (Algorithm 2, line 10)
 //!
@@ -85,6 +96,7 @@
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
 use serde::{Deserialize, Serialize};
 
 use super::demos::DemoPair;
@@ -114,6 +126,12 @@ pub struct GailConfig {
     pub disc_weight_decay: f64,
     /// Weight of the entropy bonus on `D`'s output.
     pub disc_entropy_coef: f64,
+    /// Std of Gaussian noise added to every discriminator training row
+    /// (normalised observation and action; instance noise), 0 = none.
+    pub disc_input_noise: f64,
+    /// Skip the rest of an iteration's discriminator steps once a
+    /// minibatch is classified with at least this accuracy (1 = never skip).
+    pub disc_max_accuracy: f64,
     /// Multiplies `−log D` in the learner's GAE (Table 2: 0.01).
     pub reward_scale: f64,
     /// Learn the reward of an absorbing state after failure ends (DAC).
@@ -135,8 +153,10 @@ impl Default for GailConfig {
             disc_steps: 16,
             disc_weight_decay: 1e-3,
             disc_entropy_coef: 1e-3,
+            disc_input_noise: 0.0,
+            disc_max_accuracy: 0.8,
             reward_scale: 0.01,
-            absorbing: true,
+            absorbing: false,
             bc_steps: 0,
             bc_batch: 64,
             bc_lr: 3e-4,
@@ -163,6 +183,8 @@ impl GailConfig {
         for (k, v) in [
             ("disc_weight_decay", self.disc_weight_decay),
             ("disc_entropy_coef", self.disc_entropy_coef),
+            ("disc_input_noise", self.disc_input_noise),
+            ("disc_max_accuracy", self.disc_max_accuracy),
         ] {
             if !(v >= 0.0 && v.is_finite()) {
                 return bad(format!("{k} must be >= 0, got {v}"));
@@ -725,6 +747,10 @@ impl Gail {
         let n_e = self.expert_rows.len() / DISC_IN;
         let n_p = self.policy_rows.len() / DISC_IN;
         let (mut l, mut ae, mut ap) = (0.0, 0.0, 0.0);
+        let noise = (self.cfg.disc_input_noise > 0.0)
+            .then(|| Normal::new(0.0, self.cfg.disc_input_noise as f32).ok())
+            .flatten();
+        let mut done = 0usize;
         for _ in 0..self.cfg.disc_steps {
             self.sample_e.clear();
             self.sample_p.clear();
@@ -736,14 +762,28 @@ impl Gail {
                 self.sample_p
                     .extend_from_slice(&self.policy_rows[j * DISC_IN..(j + 1) * DISC_IN]);
             }
+            if let Some(n) = &noise {
+                // The absorbing flag stays exact: it is a label, not a measurement.
+                for rows in [&mut self.sample_e, &mut self.sample_p] {
+                    for row in rows.chunks_exact_mut(DISC_IN) {
+                        for v in &mut row[..OBS_DIM + ACT_DIM] {
+                            *v += n.sample(&mut self.rng);
+                        }
+                    }
+                }
+            }
             let s =
                 self.disc
                     .train_step(&self.sample_e, &self.sample_p, self.cfg.disc_entropy_coef);
             l += s.loss;
             ae += s.acc_expert;
             ap += s.acc_policy;
+            done += 1;
+            if 0.5 * (s.acc_expert + s.acc_policy) >= self.cfg.disc_max_accuracy {
+                break;
+            }
         }
-        let k = self.cfg.disc_steps as f64;
+        let k = done as f64;
         (l / k, ae / k, ap / k)
     }
 
