@@ -21,11 +21,11 @@ pub enum TrainCommand {
     /// PPO on the scenario's env reward.
     Ppo(PpoArgs),
     /// GAIL on demonstrations (the env reward is only reported).
-    Gail(GailArgs),
+    Gail(Box<GailArgs>),
     /// Reptile with PPO inner loops over the scenario's tasks (Algorithm 1, batched).
-    Reptile(ReptileArgs),
+    Reptile(Box<ReptileArgs>),
     /// Reptile + GAIL over demonstrated tasks (Algorithm 2).
-    ReptileGail(ReptileGailArgs),
+    ReptileGail(Box<ReptileGailArgs>),
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -90,9 +90,9 @@ pub fn overlay_config(base: &PpoConfig, text: &str) -> Result<PpoConfig> {
 pub fn run(cmd: TrainCommand) -> Result<ExitCode> {
     match cmd {
         TrainCommand::Ppo(a) => ppo(a),
-        TrainCommand::Gail(a) => gail(a),
-        TrainCommand::Reptile(a) => reptile(a),
-        TrainCommand::ReptileGail(a) => reptile_gail(a),
+        TrainCommand::Gail(a) => gail(*a),
+        TrainCommand::Reptile(a) => reptile(*a),
+        TrainCommand::ReptileGail(a) => reptile_gail(*a),
     }
 }
 
