@@ -359,7 +359,7 @@ impl Vehicle {
                 thrust_setpoint,
                 ..
             } => self.handle_controls(now, time_usec, thrust_setpoint),
-            CompanionMsg::SetTarget { x, z } => self.handle_target(x, z),
+            CompanionMsg::SetTarget { x, z, .. } => self.handle_target(x, z),
             CompanionMsg::Command {
                 target_system,
                 command,

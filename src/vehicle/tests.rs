@@ -761,7 +761,11 @@ fn disarm_in_flight_cuts_the_motors_and_the_fall_ends_the_episode() {
 #[test]
 fn targets_inside_the_box_move_the_target_others_are_refused() {
     let mut s = Sim::new(VehicleConfig::default());
-    s.send(CompanionMsg::SetTarget { x: 2.5, z: -6.0 });
+    s.send(CompanionMsg::SetTarget {
+        target_system: 1,
+        x: 2.5,
+        z: -6.0,
+    });
     assert_eq!(s.v.env().target(), [250.0, 600.0]);
     assert!(
         matches!(s.log.last().unwrap().1, VehicleMsg::Target { x, z, .. } if x == 2.5 && z == -6.0)
@@ -774,7 +778,11 @@ fn targets_inside_the_box_move_the_target_others_are_refused() {
         (f32::NAN, -4.0),
         (4.0, f32::NEG_INFINITY),
     ] {
-        s.send(CompanionMsg::SetTarget { x, z });
+        s.send(CompanionMsg::SetTarget {
+            target_system: 1,
+            x,
+            z,
+        });
     }
     assert_eq!(s.v.stats().targets_refused, 6);
     assert_eq!(s.v.env().target(), [250.0, 600.0]);
@@ -797,7 +805,11 @@ fn targets_inside_the_box_move_the_target_others_are_refused() {
     });
     s.send(CompanionMsg::arm(1, true));
     s.run_for(Duration::from_secs(2));
-    s.send(CompanionMsg::SetTarget { x: 2.0, z: -3.0 });
+    s.send(CompanionMsg::SetTarget {
+        target_system: 1,
+        x: 2.0,
+        z: -3.0,
+    });
     let r = s.run_episode(Duration::from_secs(10));
     assert_eq!(r.end, EndReason::TimeLimit);
     assert!(r.final_distance_m < 0.02, "{r:?}");
@@ -872,7 +884,11 @@ fn scripted_run(
     s.silent();
     s.inbox.clear();
     s.run_for(Duration::from_millis(700));
-    s.send(CompanionMsg::SetTarget { x: 3.0, z: -3.0 });
+    s.send(CompanionMsg::SetTarget {
+        target_system: 1,
+        x: 3.0,
+        z: -3.0,
+    });
     s.run_episode(Duration::from_secs(5));
     s.send(CompanionMsg::arm(1, true));
     s.run_episode(Duration::from_secs(5));
