@@ -326,13 +326,13 @@ impl<E: Endpoint> Driver<E> {
 
     /// Sends what the endpoint queued and reports its events. Returns when
     /// the last answer's send call returned, if one was sent.
-    fn pump(&mut self, on: &mut impl FnMut(Note<'_, E::Event>)) -> Option<Instant> {
+    fn pump(&mut self, on: &mut impl FnMut(Note<'_, E::Event>, &LinkStats)) -> Option<Instant> {
         let mut answered = None;
         while let Some(msg) = self.endpoint.poll_transmit() {
             self.tx_buf.clear();
             if let Err(e) = self.encoder.encode(&msg, &mut self.tx_buf) {
                 self.encode_errors += 1;
-                on(Note::Encode(e.to_string()));
+                on(Note::Encode(e.to_string()), &self.link_stats());
                 continue;
             }
             self.frames_sent += 1;
@@ -347,8 +347,12 @@ impl<E: Endpoint> Driver<E> {
                 let _ = t.write(unix_micros(SystemTime::now()), &self.tx_buf);
             }
         }
-        while let Some(ev) = self.endpoint.poll_event() {
-            on(Note::Event(ev));
+        if let Some(first) = self.endpoint.poll_event() {
+            let stats = self.link_stats();
+            on(Note::Event(first), &stats);
+            while let Some(ev) = self.endpoint.poll_event() {
+                on(Note::Event(ev), &stats);
+            }
         }
         if self.endpoint.is_done() {
             self.finished = true;
@@ -363,7 +367,7 @@ impl<E: Endpoint> Driver<E> {
         n: usize,
         datagram: bool,
         now: Instant,
-        on: &mut impl FnMut(Note<'_, E::Event>),
+        on: &mut impl FnMut(Note<'_, E::Event>, &LinkStats),
     ) {
         let slot = &mut self.slots[i];
         let frames_before = slot.decoder.stats().frames;
@@ -378,10 +382,16 @@ impl<E: Endpoint> Driver<E> {
             }
             match r {
                 Ok(env) => self.endpoint.handle_message(now, env),
-                Err(error) => on(Note::Decode {
-                    link: i,
-                    error: &error,
-                }),
+                Err(error) => {
+                    let stats = slot.decoder.stats().clone();
+                    on(
+                        Note::Decode {
+                            link: i,
+                            error: &error,
+                        },
+                        &stats,
+                    )
+                }
             }
         }
         if datagram
@@ -392,7 +402,7 @@ impl<E: Endpoint> Driver<E> {
                 "peer {}",
                 slot.link.peer().unwrap_or_else(|| "?".to_string())
             );
-            on(Note::Link { link: i, what });
+            on(Note::Link { link: i, what }, &slot.decoder.stats().clone());
         }
     }
 
@@ -401,7 +411,7 @@ impl<E: Endpoint> Driver<E> {
     pub async fn run(
         &mut self,
         shutdown: impl Future<Output = ()>,
-        mut on: impl FnMut(Note<'_, E::Event>),
+        mut on: impl FnMut(Note<'_, E::Event>, &LinkStats),
     ) -> Result<DriverReport, IoError> {
         let started = Instant::now();
         let result = self.run_inner(started, shutdown, &mut on).await;
@@ -434,7 +444,7 @@ impl<E: Endpoint> Driver<E> {
         &mut self,
         started: Instant,
         shutdown: impl Future<Output = ()>,
-        on: &mut impl FnMut(Note<'_, E::Event>),
+        on: &mut impl FnMut(Note<'_, E::Event>, &LinkStats),
     ) -> Result<(), IoError> {
         let mut shutdown = pin!(shutdown);
         let mut shutdown_fired = false;
@@ -528,15 +538,23 @@ impl<E: Endpoint> Driver<E> {
                     self.receive(i, n, false, now, on);
                     self.answer(now, on);
                 }
-                Wake::Recv(i, Recv::Connected(peer)) => on(Note::Link {
-                    link: i,
-                    what: format!("connected to {peer}"),
-                }),
-                Wake::Recv(i, Recv::Disconnected(why)) => on(Note::Link {
-                    link: i,
-                    what: format!("disconnected: {why}"),
-                }),
-                Wake::Recv(i, Recv::Transient(why)) => on(Note::Link { link: i, what: why }),
+                Wake::Recv(i, Recv::Connected(peer)) => on(
+                    Note::Link {
+                        link: i,
+                        what: format!("connected to {peer}"),
+                    },
+                    &self.link_stats(),
+                ),
+                Wake::Recv(i, Recv::Disconnected(why)) => on(
+                    Note::Link {
+                        link: i,
+                        what: format!("disconnected: {why}"),
+                    },
+                    &self.link_stats(),
+                ),
+                Wake::Recv(i, Recv::Transient(why)) => {
+                    on(Note::Link { link: i, what: why }, &self.link_stats())
+                }
                 Wake::Timer => {}
             }
             if self.endpoint.poll_timeout().is_some_and(|t| now >= t) {
@@ -552,7 +570,7 @@ impl<E: Endpoint> Driver<E> {
     }
 
     /// Sends the answers to what was just received, timing them for the probe.
-    fn answer(&mut self, rx: Instant, on: &mut impl FnMut(Note<'_, E::Event>)) {
+    fn answer(&mut self, rx: Instant, on: &mut impl FnMut(Note<'_, E::Event>, &LinkStats)) {
         if let Some(sent) = self.pump(on) {
             if self.latencies.len() < self.opts.latency_samples {
                 self.latencies.push(sent.saturating_duration_since(rx));

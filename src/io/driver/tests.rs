@@ -83,14 +83,14 @@ async fn fly_pair(
         async {
             let _ = stop_rx.await;
         },
-        |n| {
+        |n, _| {
             if let Note::Event(VehicleEvent::EpisodeEnded(r)) = n {
                 reports.push(r);
             }
         },
     );
     let companion = async {
-        let r = cd.run(std::future::pending(), |_| {}).await;
+        let r = cd.run(std::future::pending(), |_, _| {}).await;
         let _ = stop_tx.send(());
         r
     };
@@ -179,7 +179,7 @@ fn a_companion_that_hears_nothing_fails_with_a_clear_error() {
                 ..DriverOptions::default()
             },
         );
-        d.run(std::future::pending(), |_| {}).await.unwrap_err()
+        d.run(std::future::pending(), |_, _| {}).await.unwrap_err()
     });
     let msg = err.to_string();
     assert!(matches!(err, IoError::NoPeer { .. }), "{msg}");
@@ -201,7 +201,7 @@ fn shutdown_stops_a_vehicle_at_once() {
             None,
             DriverOptions::default(),
         );
-        d.run(tokio::time::sleep(Duration::from_millis(100)), |_| {})
+        d.run(tokio::time::sleep(Duration::from_millis(100)), |_, _| {})
             .await
             .unwrap()
     });
