@@ -17,6 +17,8 @@ use std::time::{Duration, Instant};
 use metafly::mav::codec::Decoder;
 use metafly::mav::proto::CompanionMsg;
 
+// Shared with the other suites, formatted by their owners.
+#[rustfmt::skip]
 #[path = "../common/mod.rs"]
 mod common;
 pub use common::*;
