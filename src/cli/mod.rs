@@ -9,6 +9,7 @@ mod bench;
 mod common;
 mod demos;
 mod eval;
+mod fly;
 mod sim;
 mod train;
 
@@ -35,6 +36,8 @@ enum Command {
     Eval(eval::EvalArgs),
     /// Write expert demonstrations (state-action pairs) from a policy file.
     Demos(demos::DemosArgs),
+    /// The companion runtime: fly a policy file against a vehicle over MAVLink.
+    Fly(fly::FlyArgs),
 }
 
 /// Parses the command line and runs it; prints the error chain on failure.
@@ -46,6 +49,7 @@ pub fn main() -> ExitCode {
         Command::Train(c) => train::run(c),
         Command::Eval(a) => eval::run(a),
         Command::Demos(a) => demos::run(a),
+        Command::Fly(a) => fly::run(a),
     };
     match result {
         Ok(code) => code,
