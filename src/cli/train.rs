@@ -20,7 +20,7 @@ use super::common::{default_curve_path, provenance, steps_bar, Csv};
 #[derive(Subcommand, Debug)]
 pub enum TrainCommand {
     /// PPO on the scenario's env reward.
-    Ppo(PpoArgs),
+    Ppo(Box<PpoArgs>),
     /// GAIL on demonstrations (the env reward is only reported).
     Gail(Box<GailArgs>),
     /// Reptile with PPO inner loops over the scenario's tasks (Algorithm 1, batched).
@@ -148,7 +148,7 @@ pub fn evaluate_parallel(
 
 pub fn run(cmd: TrainCommand) -> Result<ExitCode> {
     match cmd {
-        TrainCommand::Ppo(a) => ppo(a),
+        TrainCommand::Ppo(a) => ppo(*a),
         TrainCommand::Gail(a) => gail(*a),
         TrainCommand::Reptile(a) => reptile(*a),
         TrainCommand::ReptileGail(a) => reptile_gail(*a),
