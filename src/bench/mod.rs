@@ -1,4 +1,5 @@
 //! `metafly bench`: throughput and latency measurements that print their
 //! figures. Timings live here and in criterion benches, never in tests.
 
+pub mod link;
 pub mod sim;

@@ -3,9 +3,10 @@
 use std::path::Path;
 use std::process::ExitCode;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use clap::Subcommand;
 
+use metafly::bench::link as bench_link;
 use metafly::bench::sim::{self as bench_sim, SimBenchConfig};
 use metafly::sim::scenario::Scenario;
 
@@ -32,6 +33,27 @@ pub enum BenchCommand {
         #[arg(long)]
         json: bool,
     },
+    /// Runtime latency (state received -> setpoint sent) beside a pymavlink companion, and `metafly fly` CPU/RSS at 60 Hz.
+    Link {
+        /// Latency samples per companion.
+        #[arg(long, default_value_t = 10_000)]
+        samples: usize,
+        /// Policy file the Rust companion flies (default: the best shipped policy).
+        #[arg(long)]
+        policy: Option<std::path::PathBuf>,
+        /// Python with pymavlink for sitl/py_companion.py and sitl/pymavlink_sim.py.
+        #[arg(long, default_value = ".venv/bin/python")]
+        python: std::path::PathBuf,
+        /// Measure the Rust runtime only.
+        #[arg(long)]
+        no_python: bool,
+        /// Seconds of the `metafly fly` CPU/RSS run at 60 Hz (0 skips it).
+        #[arg(long, default_value_t = 20.0)]
+        fly_seconds: f64,
+        /// Print the report as JSON instead of text.
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 /// A shipped scenario name, or a file path (anything with a `/` or `.toml`).
@@ -46,6 +68,53 @@ pub fn scenario_arg(s: &str) -> Result<Scenario> {
 
 pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
     match cmd {
+        BenchCommand::Link {
+            samples,
+            policy,
+            python,
+            no_python,
+            fly_seconds,
+            json,
+        } => {
+            anyhow::ensure!(
+                (1..=10_000_000).contains(&samples),
+                "--samples must be in 1..=10000000"
+            );
+            anyhow::ensure!(
+                fly_seconds.is_finite() && (0.0..=3600.0).contains(&fly_seconds),
+                "--fly-seconds must be in [0, 3600]"
+            );
+            let policy = match policy {
+                Some(p) => p,
+                None => super::sim::default_policy()?,
+            };
+            let file = metafly::policy::PolicyFile::load(&policy)
+                .with_context(|| format!("--policy {}", policy.display()))?;
+            let python = if no_python {
+                None
+            } else {
+                anyhow::ensure!(
+                    python.exists(),
+                    "{} not found: create the venv (python3 -m venv .venv && .venv/bin/pip install -r sitl/requirements.txt), pass --python, or --no-python",
+                    python.display()
+                );
+                Some((python, std::path::PathBuf::from("sitl")))
+            };
+            let cfg = bench_link::LinkBenchConfig {
+                samples,
+                policy: Box::new(move || Box::new(file.policy())),
+                python,
+                fly: Some((std::env::current_exe()?, policy)),
+                fly_seconds,
+            };
+            let report = bench_link::run(&cfg)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                print!("{report}");
+            }
+            Ok(ExitCode::SUCCESS)
+        }
         BenchCommand::Sim {
             scenario,
             round_s,
