@@ -7,9 +7,11 @@ use clap::{Parser, Subcommand};
 
 mod bench;
 mod common;
+mod demo;
 mod eval;
 mod fly;
 mod sim;
+mod sitl;
 mod train;
 
 /// metafly: fly and adapt a Reptile+GAIL meta-policy for a planar drone over MAVLink.
@@ -35,6 +37,10 @@ enum Command {
     Eval(eval::EvalArgs),
     /// The companion runtime: fly a policy file against a vehicle over MAVLink.
     Fly(fly::FlyArgs),
+    /// The bundled simulator as a MAVLink vehicle over UDP/TCP/serial.
+    Sitl(sitl::SitlArgs),
+    /// The one-command demo: in-process SITL + companion over loopback UDP, summary, .tlog and PNG.
+    Demo(demo::DemoArgs),
 }
 
 /// Parses the command line and runs it; prints the error chain on failure.
@@ -46,6 +52,8 @@ pub fn main() -> ExitCode {
         Command::Train(c) => train::run(c),
         Command::Eval(a) => eval::run(a),
         Command::Fly(a) => fly::run(a),
+        Command::Sitl(a) => sitl::run(a),
+        Command::Demo(a) => demo::run(a),
     };
     match result {
         Ok(code) => code,

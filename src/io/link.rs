@@ -91,6 +91,11 @@ type Connecting = Pin<Box<dyn Future<Output = io::Result<TcpStream>> + Send>>;
 enum Transport {
     Udp {
         socket: UdpSocket,
+        /// The same socket for sending: a plain non-blocking `sendto`, which
+        /// (unlike tokio's `try_send_to`) does not wait for the reactor to
+        /// have seen the socket writable once, so the first frames of a
+        /// fresh socket are not dropped.
+        tx: std::net::UdpSocket,
         /// udpout's fixed destination.
         fixed: Option<SocketAddr>,
         /// udpin's learned peer and when it last sent a valid frame.
@@ -150,6 +155,14 @@ async fn resolve(host: &str, port: u16) -> Result<SocketAddr, IoError> {
     })
 }
 
+/// A UDP socket bound to `addr`: the tokio half receives, the std half sends.
+fn udp_bind(addr: SocketAddr) -> io::Result<(UdpSocket, std::net::UdpSocket)> {
+    let std = std::net::UdpSocket::bind(addr)?;
+    std.set_nonblocking(true)?;
+    let tx = std.try_clone()?;
+    Ok((UdpSocket::from_std(std)?, tx))
+}
+
 fn tcp_connect(host: String, port: u16, delay: Duration) -> Connecting {
     Box::pin(async move {
         if !delay.is_zero() {
@@ -174,9 +187,10 @@ impl Link {
         let transport = match conn {
             Connection::UdpIn { host, port } => {
                 let addr = resolve(host, *port).await?;
-                let socket = UdpSocket::bind(addr).await.map_err(open_err)?;
+                let (socket, tx) = udp_bind(addr).map_err(open_err)?;
                 Transport::Udp {
                     socket,
+                    tx,
                     fixed: None,
                     learned: None,
                     last_source: None,
@@ -189,9 +203,10 @@ impl Link {
                 } else {
                     ([0u16; 8], 0).into()
                 };
-                let socket = UdpSocket::bind(any).await.map_err(open_err)?;
+                let (socket, tx) = udp_bind(any).map_err(open_err)?;
                 Transport::Udp {
                     socket,
+                    tx,
                     fixed: Some(dest),
                     learned: None,
                     last_source: None,
@@ -402,16 +417,13 @@ impl Link {
         let stats = &mut self.stats;
         match &mut self.transport {
             Transport::Udp {
-                socket,
-                fixed,
-                learned,
-                ..
+                tx, fixed, learned, ..
             } => {
                 let Some(dest) = fixed.or(learned.map(|(a, _)| a)) else {
                     stats.tx_no_peer += 1;
                     return;
                 };
-                match socket.try_send_to(frame, dest) {
+                match tx.send_to(frame, dest) {
                     Ok(n) => stats.tx_bytes += n as u64,
                     Err(_) => stats.tx_failed += 1,
                 }

@@ -1,0 +1,276 @@
+//! `metafly demo`: the one-command demonstration. Starts the bundled SITL
+//! in-process over loopback UDP (real sockets, real MAVLink; the vehicle
+//! and the companion are two tasks of one runtime), flies the shipped
+//! policy for a few episodes, prints a line per episode and a summary
+//! table, and writes a .tlog and a PNG plot of the trajectories and
+//! targets. `--fast` runs both sides in lockstep.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use clap::Args;
+use plotters::prelude::*;
+
+use metafly::companion::{Companion, CompanionConfig, Event};
+use metafly::io::{Connection, Driver, DriverOptions, Link, Note};
+use metafly::mav::tlog::TlogWriter;
+use metafly::mav::Encoder;
+use metafly::policy::PolicyFile;
+use metafly::vehicle::{EndReason, EpisodeReport, Vehicle, VehicleEvent};
+
+use super::bench::scenario_arg;
+use super::fly::{runtime, COMPANION_COMPID};
+use super::sitl::vehicle_config;
+
+#[derive(Args, Debug)]
+pub struct DemoArgs {
+    /// Lockstep: as fast as the two sides answer each other.
+    #[arg(long)]
+    pub fast: bool,
+    /// Episodes to fly.
+    #[arg(long, default_value_t = 3)]
+    pub episodes: u32,
+    /// Policy file (default: policies/meta.json, else policies/expert.json).
+    #[arg(long)]
+    pub policy: Option<PathBuf>,
+    /// Scenario: a shipped name or a path to a .toml file.
+    #[arg(long, default_value = "default")]
+    pub scenario: String,
+    /// Seed of the first episode.
+    #[arg(long, default_value_t = 1000)]
+    pub seed: u64,
+    /// Directory for demo.tlog and demo.png.
+    #[arg(long, default_value = "out/demo")]
+    pub out: PathBuf,
+}
+
+/// One episode's path as the companion saw it over MAVLink.
+#[derive(Clone, Debug, Default)]
+pub struct Track {
+    /// (x north, altitude) [m] per answered state.
+    pub points: Vec<(f64, f64)>,
+    /// (x, altitude) of the target [m].
+    pub target: Option<(f64, f64)>,
+}
+
+pub fn run(a: DemoArgs) -> Result<ExitCode> {
+    anyhow::ensure!(
+        (1..=1000).contains(&a.episodes),
+        "--episodes must be in 1..=1000"
+    );
+    let policy_path = match &a.policy {
+        Some(p) => p.clone(),
+        None => super::sim::default_policy()?,
+    };
+    let policy = PolicyFile::load(&policy_path)
+        .with_context(|| format!("policy {}", policy_path.display()))?;
+    let scenario = scenario_arg(&a.scenario).context("--scenario")?;
+    let scenario_name = scenario.name.clone();
+    let vcfg = vehicle_config(scenario, 1, a.fast, a.seed, None)?;
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let tlog_path = a.out.join("demo.tlog");
+    let png_path = a.out.join("demo.png");
+    let tlog = TlogWriter::create(&tlog_path)?;
+    println!(
+        "metafly demo: policy {}, scenario {scenario_name}, {} episodes, {}",
+        policy_path.display(),
+        a.episodes,
+        if a.fast {
+            "lockstep (--fast)"
+        } else {
+            "real time 60 Hz"
+        }
+    );
+
+    let ccfg = CompanionConfig {
+        lockstep: a.fast,
+        episodes: a.episodes,
+        step_events: true,
+        ..CompanionConfig::default()
+    };
+    let companion = Companion::new(ccfg, Box::new(policy.policy()))?;
+    let started = Instant::now();
+    let (reports, tracks, records) = runtime()?.block_on(async {
+        let clink = Link::open(&Connection::UdpIn {
+            host: "127.0.0.1".into(),
+            port: 0,
+        })
+        .await?;
+        let port = clink.local_addr().context("companion socket")?.port();
+        let vlink = Link::open(&Connection::UdpOut {
+            host: "127.0.0.1".into(),
+            port,
+        })
+        .await?;
+        println!(
+            "vehicle udpout:127.0.0.1:{port} -> companion udpin:127.0.0.1:{port}, tlog {}",
+            tlog_path.display()
+        );
+        let mut cd = Driver::new(
+            companion,
+            Encoder::new(1, COMPANION_COMPID),
+            vec![clink],
+            Some(tlog),
+            DriverOptions {
+                peer_timeout: Some(std::time::Duration::from_secs(10)),
+                silence_timeout: Some(std::time::Duration::from_secs(10)),
+                latency_samples: 0,
+            },
+        );
+        let mut vd = Driver::new(
+            Vehicle::new(vcfg, Instant::now()),
+            Encoder::new(1, 1),
+            vec![vlink],
+            None,
+            DriverOptions::default(),
+        );
+        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+        let mut reports: Vec<(EpisodeReport, f64)> = Vec::new();
+        let mut ep_start = Instant::now();
+        let vehicle = vd.run(
+            async {
+                let _ = stop_rx.await;
+            },
+            |n, _| match n {
+                Note::Event(VehicleEvent::EpisodeStarted { .. }) => ep_start = Instant::now(),
+                Note::Event(VehicleEvent::EpisodeEnded(r)) => {
+                    let wall = ep_start.elapsed().as_secs_f64();
+                    println!(
+                        "episode {:>2}  seed {:>5}  return {:>8.1}  {:<10}  final distance {:>6.3} m  {:>4.1} s",
+                        r.episode + 1,
+                        r.seed,
+                        r.ret,
+                        r.end.as_str(),
+                        r.final_distance_m,
+                        wall
+                    );
+                    reports.push((r, wall));
+                }
+                Note::Event(VehicleEvent::OffboardFailsafe { episode }) => {
+                    println!("episode {:>2}: OFFBOARD lost, vehicle in AUTO", episode + 1)
+                }
+                _ => {}
+            },
+        );
+        let mut tracks: Vec<Track> = Vec::new();
+        let mut flying = false;
+        let companion = async {
+            let r = cd
+                .run(std::future::pending(), |n, _| match n {
+                    Note::Event(Event::EpisodeStarted(_)) => {
+                        flying = true;
+                        tracks.push(Track::default());
+                    }
+                    Note::Event(Event::EpisodeEnded(_)) => flying = false,
+                    Note::Event(Event::Step(s)) if flying => {
+                        if let Some(t) = tracks.last_mut() {
+                            t.points.push((s.state.x, -s.state.z));
+                            t.target = Some((f64::from(s.target[0]), -f64::from(s.target[1])));
+                        }
+                    }
+                    Note::Event(Event::LinkLost) => println!("companion: link lost"),
+                    _ => {}
+                })
+                .await;
+            let _ = stop_tx.send(());
+            r
+        };
+        let (v, c) = tokio::join!(vehicle, companion);
+        v?;
+        let c = c?;
+        Ok::<_, anyhow::Error>((reports, tracks, c.tlog_records))
+    })?;
+
+    println!();
+    println!(
+        "{:>3} {:>6} {:>9} {:<11} {:>8} {:>6} {:>7}",
+        "ep", "seed", "return", "end", "final m", "steps", "wall s"
+    );
+    for (r, wall) in &reports {
+        println!(
+            "{:>3} {:>6} {:>9.1} {:<11} {:>8.3} {:>6} {:>7.1}",
+            r.episode + 1,
+            r.seed,
+            r.ret,
+            r.end.as_str(),
+            r.final_distance_m,
+            r.steps,
+            wall
+        );
+    }
+    let n = reports.len().max(1) as f64;
+    let arrived = reports
+        .iter()
+        .filter(|(r, _)| r.end == EndReason::TimeLimit && r.final_distance_m <= 0.5)
+        .count();
+    println!(
+        "mean return {:.1}, arrived {arrived}/{} (time limit within 0.5 m), mean final distance {:.3} m, {:.1} s",
+        reports.iter().map(|(r, _)| r.ret).sum::<f64>() / n,
+        reports.len(),
+        reports.iter().map(|(r, _)| r.final_distance_m).sum::<f64>() / n,
+        started.elapsed().as_secs_f64()
+    );
+    plot(&png_path, &tracks, [8.0, 8.0])?;
+    println!("tlog {} ({records} records)", tlog_path.display());
+    println!(
+        "plot {} (box 8 x 8 m, 1 m grid; line = path, dot = start, cross = target, ring = end)",
+        png_path.display()
+    );
+    Ok(if reports.len() == a.episodes as usize {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::FAILURE
+    })
+}
+
+/// Draws the flight box, a 1 m grid, and each track with its target. No
+/// text: the bitmap backend is built without a font renderer.
+pub fn plot(path: &Path, tracks: &[Track], box_m: [f64; 2]) -> Result<()> {
+    let draw = || -> Result<(), Box<dyn std::error::Error>> {
+        let root = BitMapBackend::new(path, (800, 800)).into_drawing_area();
+        root.fill(&WHITE)?;
+        let mut chart = ChartBuilder::on(&root)
+            .margin(24)
+            .build_cartesian_2d(0f64..box_m[0], 0f64..box_m[1])?;
+        let grid = RGBColor(225, 225, 225);
+        for i in 0..=box_m[0].floor() as i32 {
+            let x = f64::from(i);
+            chart.draw_series(LineSeries::new([(x, 0.0), (x, box_m[1])], grid))?;
+        }
+        for i in 0..=box_m[1].floor() as i32 {
+            let y = f64::from(i);
+            chart.draw_series(LineSeries::new([(0.0, y), (box_m[0], y)], grid))?;
+        }
+        chart.draw_series(LineSeries::new(
+            [
+                (0.0, 0.0),
+                (box_m[0], 0.0),
+                (box_m[0], box_m[1]),
+                (0.0, box_m[1]),
+                (0.0, 0.0),
+            ],
+            BLACK.stroke_width(2),
+        ))?;
+        for (i, t) in tracks.iter().enumerate() {
+            let color = Palette99::pick(i).to_rgba();
+            chart.draw_series(LineSeries::new(
+                t.points.iter().copied(),
+                color.stroke_width(2),
+            ))?;
+            if let Some(&p) = t.points.first() {
+                chart.draw_series([Circle::new(p, 5, color.filled())])?;
+            }
+            if let Some(&p) = t.points.last() {
+                chart.draw_series([Circle::new(p, 7, color.stroke_width(2))])?;
+            }
+            if let Some(p) = t.target {
+                chart.draw_series([Cross::new(p, 9, color.stroke_width(3))])?;
+            }
+        }
+        root.present()?;
+        Ok(())
+    };
+    draw().map_err(|e| anyhow::anyhow!("writing the plot {}: {e}", path.display()))
+}
