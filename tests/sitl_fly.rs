@@ -1,0 +1,142 @@
+//! `metafly sitl` (the bundled simulator as a MAVLink vehicle, real
+//! binary) flown by `metafly fly` in lockstep over UDP, and by the plain
+//! pymavlink companion `sitl/py_companion.py`; its .tlog read back with
+//! pymavlink's `mavutil`.
+
+mod fly_support;
+
+use std::process::Command;
+use std::time::Duration;
+
+use fly_support::*;
+
+const LONG: Duration = Duration::from_secs(60);
+
+fn sitl(args: &[&str]) -> Proc {
+    let mut cmd = metafly();
+    cmd.arg("sitl").args(args);
+    Proc::spawn("metafly sitl", &mut cmd)
+}
+
+#[test]
+fn fly_reaches_the_sitl_targets_in_lockstep() {
+    let dir = tempdir();
+    let tlog = dir.path().join("sitl.tlog");
+    let port = free_udp_port();
+    // The companion listens first, so it hears the vehicle's boot messages.
+    let mut fly = fly(&[
+        "--connect",
+        &format!("udpin:127.0.0.1:{port}"),
+        "--lockstep",
+        "--episodes",
+        "2",
+        "--json",
+    ]);
+    let mut sitl = sitl(&[
+        "--connect",
+        &format!("udpout:127.0.0.1:{port}"),
+        "--lockstep",
+        "--episodes",
+        "2",
+        "--seed",
+        "1000",
+        "--tlog",
+        tlog.to_str().unwrap(),
+    ]);
+    let status = fly.wait(LONG);
+    assert!(status.success(), "{status}: {}", fly.stderr());
+    let eps = json_lines(&mut sitl, 2, LONG);
+    for (k, ep) in eps.iter().enumerate() {
+        assert_eq!(ep["episode"], k as u64, "{ep}");
+        assert_eq!(ep["seed"], 1000 + k as u64, "{ep}");
+        assert_eq!(ep["reason"], "time_limit", "{ep}");
+        assert!(ep["final_distance_m"].as_f64().unwrap() <= 0.5, "{ep}");
+        // Flown by the companion: every flight step on its controls.
+        assert_eq!(ep["auto_steps"], 0, "{ep}");
+        assert_eq!(ep["offboard_steps"], ep["steps"], "{ep}");
+        assert!(ep["return"].as_f64().unwrap() > 0.0, "{ep}");
+    }
+    assert!(sitl.wait(LONG).success(), "{}", sitl.stderr());
+    let s = last_json(&mut fly);
+    assert_eq!(s["episodes_flown"], 2, "{s}");
+    assert_eq!(s["link"]["bad_crc"], 0, "{s}");
+
+    let code = r#"
+import json, os, sys
+os.environ["MAVLINK20"] = "1"
+from pymavlink import mavutil
+m = mavutil.mavlink_connection(sys.argv[1], dialect="common")
+counts = {}
+while True:
+    msg = m.recv_match()
+    if msg is None:
+        break
+    k = "%s/%d:%d" % (msg.get_type(), msg.get_srcSystem(), msg.get_srcComponent())
+    counts[k] = counts.get(k, 0) + 1
+print(json.dumps(counts))
+"#;
+    let c: serde_json::Value =
+        serde_json::from_str(python_snippet(code, &[tlog.to_str().unwrap()]).trim()).unwrap();
+    let n = |k: &str| c[k].as_u64().unwrap_or(0);
+    assert!(n("ATTITUDE/1:1") >= 1000, "{c}");
+    assert_eq!(n("ATTITUDE/1:1"), n("LOCAL_POSITION_NED/1:1"), "{c}");
+    assert_eq!(n("ATTITUDE/1:1"), n("SERVO_OUTPUT_RAW/1:1"), "{c}");
+    assert!(n("HIL_ACTUATOR_CONTROLS/1:191") >= 1000, "{c}");
+    assert!(n("POSITION_TARGET_LOCAL_NED/1:1") >= 2, "{c}");
+    assert!(n("STATUSTEXT/1:1") >= 4, "{c}");
+    assert!(n("COMMAND_ACK/1:1") >= 2, "{c}");
+    assert_eq!(n("BAD_DATA/1:1"), 0, "{c}");
+}
+
+#[test]
+fn the_pymavlink_companion_flies_the_sitl() {
+    let port = free_udp_port();
+    let mut sitl = sitl(&[
+        "--connect",
+        &format!("udpout:127.0.0.1:{port}"),
+        "--lockstep",
+        "--episodes",
+        "1",
+        "--seed",
+        "1001",
+    ]);
+    let out = Command::new(python())
+        .arg(root().join("sitl/py_companion.py"))
+        .args([
+            "--connect",
+            &format!("udpin:127.0.0.1:{port}"),
+            "--lockstep",
+            "--episodes",
+            "1",
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let ep = &json_lines(&mut sitl, 1, LONG)[0];
+    assert_ne!(ep["offboard_steps"], 0, "{ep}");
+    assert!(sitl.wait(LONG).success(), "{}", sitl.stderr());
+    let py: serde_json::Value =
+        serde_json::from_str(String::from_utf8_lossy(&out.stdout).trim()).unwrap();
+    assert_eq!(py["episodes"], 1, "{py}");
+    assert_eq!(py["parse_errors"], 0, "{py}");
+}
+
+#[test]
+fn bad_sitl_arguments_are_refused_before_anything_runs() {
+    for (args, want) in [
+        (vec!["--scenario", "nope"], "no shipped scenario named"),
+        (vec!["--target=9,-1"], "not inside the flight box"),
+        (vec!["--connect", "bogus:1"], "unknown kind"),
+        (vec!["--sysid", "0"], "broadcast"),
+    ] {
+        let out = metafly().arg("sitl").args(&args).output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{args:?}: {err}");
+        assert!(err.contains(want), "{args:?}: {err}");
+        assert!(out.stdout.is_empty());
+    }
+}
