@@ -8,6 +8,7 @@ use clap::{Parser, Subcommand};
 mod bench;
 mod common;
 mod eval;
+mod experiment;
 mod sim;
 mod train;
 
@@ -32,6 +33,8 @@ enum Command {
     Train(train::TrainCommand),
     /// Evaluate a policy file deterministically over episode seeds.
     Eval(eval::EvalArgs),
+    /// Regenerate one of the paper's experiments (CSV + PNG in docs/results).
+    Experiment(experiment::ExperimentArgs),
 }
 
 /// Parses the command line and runs it; prints the error chain on failure.
@@ -42,6 +45,7 @@ pub fn main() -> ExitCode {
         Command::Bench(c) => bench::run(c),
         Command::Train(c) => train::run(c),
         Command::Eval(a) => eval::run(a),
+        Command::Experiment(a) => experiment::run(a),
     };
     match result {
         Ok(code) => code,

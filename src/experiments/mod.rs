@@ -2,8 +2,18 @@
 //! (`metafly experiment <name>`), and the run driver behind them and behind
 //! `metafly train gail|reptile|reptile-gail`.
 //!
+//! * [`figures`]: Fig. 9/10 (PCA of visited states with action arrows),
+//!   Fig. 11 (the four learners), Fig. 12 (tasks per meta-iteration),
+//!   Table 3 (tasks × expert trajectories), Fig. 13/14 (few and noisy
+//!   demonstrations), each writing CSV and PNG and checking that learning
+//!   happened.
+//! * [`plot`]: PNG line plots with confidence bands and quiver plots.
+//! * [`stats`]: confidence intervals, resampling, moving averages, PCA.
 //! * [`runs`]: one training run of PPO, GAIL, Reptile or Reptile + GAIL with
 //!   its learning curve (training-episode returns and periodic
 //!   deterministic evaluations of the current policy).
 
+pub mod figures;
+pub mod plot;
 pub mod runs;
+pub mod stats;

@@ -149,11 +149,13 @@ impl Default for ReptileConfig {
 impl ReptileConfig {
     /// The inner PPO both meta-learners use: Table 2's policy learning rate
     /// 3·10⁻⁴ and batch 64, 2×64 networks, a 2048-step rollout (SB3's) in
-    /// 32 envs, 5 epochs.
+    /// 8 envs × 256 steps (so that K = 5 iterations see whole 500-step
+    /// episodes: with 32 × 64 only failing episodes ever finish inside a
+    /// task), 5 epochs.
     pub fn inner_ppo() -> PpoConfig {
         PpoConfig {
-            n_envs: 32,
-            n_steps: 64,
+            n_envs: 8,
+            n_steps: 256,
             batch_size: 64,
             n_epochs: 5,
             learning_rate: 3e-4,
@@ -181,10 +183,15 @@ impl ReptileConfig {
         }
     }
 
-    /// Reptile + GAIL (Algorithm 2): chained tasks, GAIL inside.
+    /// Reptile + GAIL (Algorithm 2): chained tasks, GAIL inside with line
+    /// 10's behaviour cloning (16 minibatch steps per inner iteration).
     pub fn reptile_gail() -> Self {
         ReptileConfig {
             mode: ReptileMode::Chain,
+            gail: GailConfig {
+                bc_steps: 16,
+                ..GailConfig::default()
+            },
             ..Self::reptile()
         }
     }

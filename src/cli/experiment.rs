@@ -1,0 +1,88 @@
+//! `metafly experiment <name>`: regenerates one of the paper's figures or
+//! tables (CSV + PNG in `--out`), prints its results, and in `--quick` mode
+//! exits non-zero when a check that learning happened fails.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Instant;
+
+use anyhow::Result;
+use clap::Args;
+
+use metafly::experiments::figures::{self, Options, NAMES};
+
+#[derive(Args, Debug)]
+pub struct ExperimentArgs {
+    /// fig9 (with fig10), fig11, fig12, table3, fig13, fig14, or all.
+    pub name: String,
+    /// Tiny budgets (all experiments together in under two minutes); assert learning.
+    #[arg(long)]
+    pub quick: bool,
+    /// Seeds per configuration (default: per experiment, e.g. 5 for fig11).
+    #[arg(long)]
+    pub seeds: Option<usize>,
+    /// Output directory (default docs/results, or target/experiments-quick with --quick).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// The expert policy file for demonstrations (trained with PPO if missing).
+    #[arg(long, default_value = "policies/expert.json")]
+    pub expert: PathBuf,
+    /// Fig. 9's well-trained policy (trained if missing).
+    #[arg(long, default_value = "policies/meta.json")]
+    pub policy: PathBuf,
+    /// Env threads per run.
+    #[arg(long, default_value_t = 2)]
+    pub threads: usize,
+}
+
+pub fn run(a: ExperimentArgs) -> Result<ExitCode> {
+    anyhow::ensure!(a.threads > 0, "--threads must be positive");
+    let names: Vec<&str> = if a.name == "all" {
+        NAMES.to_vec()
+    } else {
+        vec![a.name.as_str()]
+    };
+    let out = a.out.clone().unwrap_or_else(|| {
+        PathBuf::from(if a.quick {
+            "target/experiments-quick"
+        } else {
+            "docs/results"
+        })
+    });
+    let o = Options {
+        quick: a.quick,
+        seeds: a.seeds,
+        out_dir: out,
+        expert: a.expert.clone(),
+        policy: Some(a.policy.clone()),
+        threads: a.threads,
+    };
+    let mut failed = false;
+    for name in names {
+        let t0 = Instant::now();
+        let report = figures::run(name, &o, &mut |l| {
+            eprintln!("[{:7.1} s] {l}", t0.elapsed().as_secs_f64())
+        })?;
+        println!(
+            "## {} ({:.1} s{})",
+            report.name,
+            t0.elapsed().as_secs_f64(),
+            if a.quick { ", quick" } else { "" }
+        );
+        for l in &report.lines {
+            println!("{l}");
+        }
+        for f in &report.files {
+            println!("wrote {}", f.display());
+        }
+        for c in &report.checks {
+            println!("[{}] {}", if c.passed { "ok" } else { "FAILED" }, c.what);
+        }
+        failed |= !report.passed();
+    }
+    Ok(if failed && a.quick {
+        ExitCode::FAILURE
+    } else {
+        ExitCode::SUCCESS
+    })
+}

@@ -1,0 +1,866 @@
+//! The experiments of the paper's §5, one function each, writing CSV and
+//! PNG into an output directory and returning a [`Report`] (text lines and
+//! pass/fail checks that learning happened).
+//!
+//! Common setup: the env is `sitl/scenarios/default.toml` (the paper's
+//! drone2d env); the meta-learners' tasks are its target sub-zones
+//! (`zone_fraction` 0.35); demonstrations come from an expert policy file
+//! flown deterministically (two episodes ≈ 1000 pairs per task, Table 2);
+//! every curve is the deterministic return of the *current* policy (θ
+//! before adaptation for the meta-learners) on episodes 5000.. of the
+//! default scenario, against env steps or training episodes; bands are 95 %
+//! confidence intervals over seeds (Student's t). `quick` shrinks budgets
+//! (and the meta-learners' inner rollouts to 8 × 64 steps) so that all
+//! experiments together run in under two minutes.
+
+use std::path::{Path, PathBuf};
+
+use super::plot::{self, line_plot, quiver_plot, Series};
+use super::runs::{train, CurvePoint, EvalSpec, Learner, RunError, Trained, CURVE_EVAL_SEED};
+use super::stats::{arrow_coherence, band, linspace, mean_ci, moving_average, pca, project};
+use crate::learn::gail::{ExpertData, GailConfig, GailError};
+use crate::learn::meta::{fly_demos, ExpertPool, TaskDistribution};
+use crate::learn::ppo::PpoConfig;
+use crate::learn::reptile::ReptileConfig;
+use crate::policy::{MlpPolicy, PolicyFile, PolicyFileError, Provenance};
+use crate::sim::scenario::Scenario;
+
+/// Experiment names accepted by [`run`] (`fig9` also draws Fig. 10).
+pub const NAMES: [&str; 6] = ["fig9", "fig11", "fig12", "table3", "fig13", "fig14"];
+
+/// How to run an experiment.
+#[derive(Clone, Debug)]
+pub struct Options {
+    /// Tiny budgets, learning asserted.
+    pub quick: bool,
+    /// Seeds per configuration (default per experiment).
+    pub seeds: Option<usize>,
+    /// Where CSV and PNG files go.
+    pub out_dir: PathBuf,
+    /// The expert's policy file; trained with PPO (and saved in `out_dir`) if absent.
+    pub expert: PathBuf,
+    /// Fig. 9's well-trained policy (trained if absent).
+    pub policy: Option<PathBuf>,
+    /// Env threads per run.
+    pub threads: usize,
+}
+
+/// One assertion about the results.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Check {
+    /// What is asserted, with the measured values.
+    pub what: String,
+    /// Whether it held.
+    pub passed: bool,
+}
+
+/// What an experiment measured.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Report {
+    /// Experiment name.
+    pub name: String,
+    /// Human-readable results (markdown table rows and notes).
+    pub lines: Vec<String>,
+    /// Assertions that learning happened.
+    pub checks: Vec<Check>,
+    /// Files written.
+    pub files: Vec<PathBuf>,
+}
+
+impl Report {
+    fn check(&mut self, what: String, passed: bool) {
+        self.checks.push(Check { what, passed });
+    }
+
+    /// True when every check passed.
+    pub fn passed(&self) -> bool {
+        self.checks.iter().all(|c| c.passed)
+    }
+}
+
+/// Why an experiment could not run.
+#[derive(Debug, thiserror::Error)]
+pub enum ExperimentError {
+    /// No experiment of that name.
+    #[error("unknown experiment {0:?} (known: fig9, fig11, fig12, table3, fig13, fig14)")]
+    Unknown(String),
+    /// Writing an output failed.
+    #[error("writing {path}: {source}")]
+    Io {
+        /// The file.
+        path: String,
+        /// The OS error.
+        source: std::io::Error,
+    },
+    /// A training run refused its inputs.
+    #[error(transparent)]
+    Run(#[from] RunError),
+    /// The demonstrations were unusable.
+    #[error(transparent)]
+    Gail(#[from] GailError),
+    /// A policy file could not be read or written.
+    #[error(transparent)]
+    Policy(#[from] PolicyFileError),
+    /// A figure could not be drawn.
+    #[error(transparent)]
+    Plot(#[from] plot::PlotError),
+}
+
+/// Runs experiment `name`; `log` receives progress lines.
+pub fn run(name: &str, o: &Options, log: &mut dyn FnMut(&str)) -> Result<Report, ExperimentError> {
+    std::fs::create_dir_all(&o.out_dir).map_err(|e| io_err(&o.out_dir, e))?;
+    match name {
+        "fig9" | "fig10" => fig9(o, log),
+        "fig11" => fig11(o, log),
+        "fig12" => fig12(o, log),
+        "table3" => table3(o, log),
+        "fig13" => fig13(o, log),
+        "fig14" => fig14(o, log),
+        other => Err(ExperimentError::Unknown(other.to_string())),
+    }
+}
+
+fn io_err(p: &Path, source: std::io::Error) -> ExperimentError {
+    ExperimentError::Io {
+        path: p.display().to_string(),
+        source,
+    }
+}
+
+fn scenario() -> Scenario {
+    Scenario::shipped("default").expect("the default scenario is compiled in")
+}
+
+/// The zone fraction of every experiment's task distribution.
+pub const ZONE_FRACTION: f64 = 0.35;
+
+fn dist() -> TaskDistribution {
+    TaskDistribution::new(scenario(), ZONE_FRACTION)
+}
+
+/// The meta-learners' configuration: the defaults, with short inner
+/// rollouts in quick mode.
+fn meta_cfg(base: ReptileConfig, quick: bool) -> ReptileConfig {
+    let mut c = base;
+    if quick {
+        c.ppo.n_envs = 8;
+        c.ppo.n_steps = 64;
+    }
+    c
+}
+
+fn rg_cfg(quick: bool) -> ReptileConfig {
+    meta_cfg(ReptileConfig::reptile_gail(), quick)
+}
+
+fn inner_steps(c: &ReptileConfig) -> u64 {
+    (c.tasks * c.inner_iters * c.ppo.rollout_len()) as u64
+}
+
+fn eval_spec(steps: u64, quick: bool) -> EvalSpec {
+    EvalSpec {
+        scenario: scenario(),
+        first_seed: CURVE_EVAL_SEED,
+        episodes: if quick { 10 } else { 20 },
+        every_steps: (steps / 10).max(1),
+    }
+}
+
+/// The expert: the given file, or a PPO expert trained here (6M steps, or
+/// 400k in quick mode) and saved as `out_dir/expert-trained.json`.
+fn expert(o: &Options, log: &mut dyn FnMut(&str)) -> Result<(MlpPolicy, String), ExperimentError> {
+    if o.expert.exists() {
+        let f = PolicyFile::load(&o.expert)?;
+        return Ok((f.policy(), o.expert.display().to_string()));
+    }
+    let steps = if o.quick { 400_000 } else { 6_000_000 };
+    log(&format!(
+        "{} not found: training a PPO expert for {steps} env steps",
+        o.expert.display()
+    ));
+    let learner = Learner::Ppo {
+        cfg: PpoConfig::fast(),
+        scenario: scenario(),
+    };
+    let t = train(&learner, None, 1, steps, o.threads, None, &mut |_| {})?;
+    let path = o.out_dir.join("expert-trained.json");
+    let f = PolicyFile::new(
+        t.model.clone(),
+        t.params.clone(),
+        t.normaliser.clone(),
+        Provenance {
+            command_line: vec![format!(
+                "experiments: PPO fast schedule, seed 1, {steps} steps"
+            )],
+            seed: 1,
+            env_steps: t.env_steps,
+            ..Provenance::default()
+        },
+    )?;
+    f.save_atomic(&path)?;
+    Ok((f.policy(), path.display().to_string()))
+}
+
+/// An expert set of `trajectories` demonstrated episodes: two per task.
+fn pool(
+    expert: &mut MlpPolicy,
+    trajectories: usize,
+    noise: f64,
+    seed: u64,
+) -> Result<ExpertPool, ExperimentError> {
+    let per_task = if trajectories >= 2 { 2 } else { 1 };
+    let tasks = (trajectories / per_task).max(1);
+    Ok(ExpertPool::collect(
+        expert,
+        &dist(),
+        tasks,
+        per_task,
+        noise,
+        seed,
+    )?)
+}
+
+/// All of a pool's pairs as one demonstration set (GAIL alone sees the
+/// same demonstrations as Reptile + GAIL).
+fn union(pool: &ExpertPool) -> ExpertData {
+    let mut d = ExpertData {
+        obs: Vec::new(),
+        actions: Vec::new(),
+        failure_ends: 0,
+    };
+    for t in &pool.tasks {
+        d.obs.extend_from_slice(&t.data.obs);
+        d.actions.extend_from_slice(&t.data.actions);
+        d.failure_ends += t.data.failure_ends;
+    }
+    d
+}
+
+/// One labelled run.
+struct RunOut {
+    label: String,
+    seed: u64,
+    trained: Trained,
+}
+
+fn run_one(
+    label: &str,
+    learner: &Learner,
+    seed: u64,
+    steps: u64,
+    eval: &EvalSpec,
+    o: &Options,
+    log: &mut dyn FnMut(&str),
+) -> Result<RunOut, ExperimentError> {
+    let trained = train(
+        learner,
+        None,
+        seed,
+        steps,
+        o.threads,
+        Some(eval),
+        &mut |_| {},
+    )?;
+    let last = trained
+        .curve
+        .iter()
+        .rev()
+        .find(|p| p.eval_return.is_finite())
+        .map_or(f64::NAN, |p| p.eval_return);
+    log(&format!(
+        "{label} seed {seed}: {} env steps, {} episodes, final eval return {last:.0}",
+        trained.env_steps, trained.episodes
+    ));
+    Ok(RunOut {
+        label: label.to_string(),
+        seed,
+        trained,
+    })
+}
+
+fn write_text(path: &Path, text: &str, r: &mut Report) -> Result<(), ExperimentError> {
+    std::fs::write(path, text).map_err(|e| io_err(path, e))?;
+    r.files.push(path.to_path_buf());
+    Ok(())
+}
+
+/// Every evaluated point of every run, long format.
+fn write_curves(path: &Path, runs: &[RunOut], r: &mut Report) -> Result<(), ExperimentError> {
+    let mut s = format!("label,seed,{}\n", CurvePoint::CSV_HEADER);
+    for run in runs {
+        for p in &run.trained.curve {
+            s += &format!("{},{},{}\n", run.label, run.seed, p.csv_row().join(","));
+        }
+    }
+    write_text(path, &s, r)
+}
+
+fn evaluated(run: &RunOut, x: impl Fn(&CurvePoint) -> f64) -> Vec<(f64, f64)> {
+    run.trained
+        .curve
+        .iter()
+        .filter(|p| p.eval_return.is_finite())
+        .map(|p| (x(p), p.eval_return))
+        .collect()
+}
+
+fn labels(runs: &[RunOut]) -> Vec<String> {
+    let mut l: Vec<String> = Vec::new();
+    for r in runs {
+        if !l.contains(&r.label) {
+            l.push(r.label.clone());
+        }
+    }
+    l
+}
+
+/// Bands of eval return against env steps (common grid) and against
+/// training episodes (per label, up to the shortest run's episodes).
+fn bands(runs: &[RunOut], steps: u64) -> (Vec<Series>, Vec<Series>) {
+    let grid = linspace(0.0, steps as f64, 10);
+    let mut by_steps = Vec::new();
+    let mut by_eps = Vec::new();
+    for l in labels(runs) {
+        let mine: Vec<&RunOut> = runs.iter().filter(|r| r.label == l).collect();
+        let s: Vec<Vec<(f64, f64)>> = mine
+            .iter()
+            .map(|r| evaluated(r, |p| p.env_steps as f64))
+            .collect();
+        by_steps.push(Series {
+            name: l.clone(),
+            points: band(&s, &grid),
+        });
+        let e: Vec<Vec<(f64, f64)>> = mine
+            .iter()
+            .map(|r| evaluated(r, |p| p.episodes as f64))
+            .collect();
+        let max_e = e
+            .iter()
+            .map(|v| v.last().map_or(0.0, |p| p.0))
+            .fold(f64::INFINITY, f64::min);
+        by_eps.push(Series {
+            name: l,
+            points: band(&e, &linspace(0.0, max_e.max(1.0), 10)),
+        });
+    }
+    (by_steps, by_eps)
+}
+
+fn bands_csv(
+    path: &Path,
+    x: &str,
+    series: &[Series],
+    r: &mut Report,
+) -> Result<(), ExperimentError> {
+    let mut s = format!("label,{x},mean_eval_return,ci95_lo,ci95_hi\n");
+    for se in series {
+        for p in &se.points {
+            s += &format!("{},{:.0},{:.2},{:.2},{:.2}\n", se.name, p.0, p.1, p.2, p.3);
+        }
+    }
+    write_text(path, &s, r)
+}
+
+fn png(
+    path: PathBuf,
+    title: &str,
+    x: &str,
+    series: &[Series],
+    r: &mut Report,
+) -> Result<(), ExperimentError> {
+    line_plot(
+        &path,
+        title,
+        x,
+        "deterministic return (default, 95% CI)",
+        series,
+    )?;
+    r.files.push(path);
+    Ok(())
+}
+
+/// First and last evaluation of a run.
+fn first_last(run: &RunOut) -> (f64, f64) {
+    let e = evaluated(run, |p| p.env_steps as f64);
+    (
+        e.first().map_or(f64::NAN, |p| p.1),
+        e.last().map_or(f64::NAN, |p| p.1),
+    )
+}
+
+/// Summary rows `| label | start | final mean [CI] | episodes |` and the
+/// per-label final means.
+fn summary(runs: &[RunOut], r: &mut Report) -> Vec<(String, f64, f64)> {
+    r.lines
+        .push("| learner | return at 0 steps | final return, mean [95% CI] | seeds | training episodes (mean) |".into());
+    r.lines.push("| --- | --- | --- | --- | --- |".into());
+    let mut out = Vec::new();
+    for l in labels(runs) {
+        let mine: Vec<&RunOut> = runs.iter().filter(|x| x.label == l).collect();
+        let fl: Vec<(f64, f64)> = mine.iter().map(|x| first_last(x)).collect();
+        let (f0, _, _) = mean_ci(&fl.iter().map(|v| v.0).collect::<Vec<_>>());
+        let (m, lo, hi) = mean_ci(&fl.iter().map(|v| v.1).collect::<Vec<_>>());
+        let eps = mine.iter().map(|x| x.trained.episodes as f64).sum::<f64>() / mine.len() as f64;
+        r.lines.push(format!(
+            "| {l} | {f0:.0} | {m:.0} [{lo:.0}, {hi:.0}] | {} | {eps:.0} |",
+            mine.len()
+        ));
+        out.push((l, f0, m));
+    }
+    out
+}
+
+fn seeds(o: &Options, quick: usize, full: usize) -> Vec<u64> {
+    let n = o.seeds.unwrap_or(if o.quick { quick } else { full }).max(1);
+    (1..=n as u64).collect()
+}
+
+fn fig11(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Report, ExperimentError> {
+    let mut r = Report {
+        name: "fig11".into(),
+        ..Report::default()
+    };
+    let steps: u64 = if o.quick { 200_000 } else { 2_000_000 };
+    let (mut ex, src) = expert(o, log)?;
+    let pool = pool(&mut ex, 100, 0.0, 7)?;
+    r.lines.push(format!(
+        "expert {src}: {} tasks, {} trajectories, {} pairs, mean demo return {:.0}",
+        pool.tasks.len(),
+        pool.trajectories(),
+        pool.pairs(),
+        pool.mean_return()
+    ));
+    let eval = eval_spec(steps, o.quick);
+    let mut methods: Vec<(String, Learner)> = vec![
+        (
+            "PPO".into(),
+            Learner::Ppo {
+                cfg: PpoConfig::fast(),
+                scenario: scenario(),
+            },
+        ),
+        (
+            "GAIL".into(),
+            Learner::Gail {
+                ppo: PpoConfig::fast(),
+                gail: GailConfig::default(),
+                scenario: scenario(),
+                expert: union(&pool),
+            },
+        ),
+        (
+            "Reptile".into(),
+            Learner::Reptile {
+                cfg: meta_cfg(ReptileConfig::reptile(), o.quick),
+                dist: dist(),
+            },
+        ),
+        (
+            "Reptile+GAIL".into(),
+            Learner::ReptileGail {
+                cfg: rg_cfg(o.quick),
+                pool: pool.clone(),
+            },
+        ),
+    ];
+    if !o.quick {
+        let mut c = rg_cfg(false);
+        c.gail.bc_steps = 0;
+        methods.push((
+            "Reptile+GAIL without line 10".into(),
+            Learner::ReptileGail {
+                cfg: c,
+                pool: pool.clone(),
+            },
+        ));
+    }
+    let mut runs = Vec::new();
+    for seed in seeds(o, 1, 5) {
+        for (label, l) in &methods {
+            runs.push(run_one(label, l, seed, steps, &eval, o, log)?);
+        }
+    }
+    write_curves(&o.out_dir.join("fig11_runs.csv"), &runs, &mut r)?;
+    let (by_steps, by_eps) = bands(&runs, steps);
+    bands_csv(
+        &o.out_dir.join("fig11_steps.csv"),
+        "env_steps",
+        &by_steps,
+        &mut r,
+    )?;
+    bands_csv(
+        &o.out_dir.join("fig11_episodes.csv"),
+        "episodes",
+        &by_eps,
+        &mut r,
+    )?;
+    png(
+        o.out_dir.join("fig11_steps.png"),
+        "Fig. 11: learning curves against env steps",
+        "env steps",
+        &by_steps,
+        &mut r,
+    )?;
+    png(
+        o.out_dir.join("fig11_episodes.png"),
+        "Fig. 11: learning curves against training episodes",
+        "training episodes",
+        &by_eps,
+        &mut r,
+    )?;
+    let s = summary(&runs, &mut r);
+    for (l, f0, m) in &s {
+        if l == "Reptile+GAIL" || l == "GAIL" {
+            r.check(
+                format!("{l} learned: final return {m:.0} > 2 × start {f0:.0}"),
+                *m > 2.0 * f0,
+            );
+        }
+    }
+    let improved = s.iter().filter(|(_, f0, m)| m > f0).count();
+    r.check(
+        format!(
+            "at least 3 of {} learners improved on their start ({improved})",
+            s.len()
+        ),
+        improved >= 3,
+    );
+    Ok(r)
+}
+
+fn fig12(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Report, ExperimentError> {
+    let mut r = Report {
+        name: "fig12".into(),
+        ..Report::default()
+    };
+    let steps: u64 = if o.quick { 160_000 } else { 2_000_000 };
+    let (mut ex, _) = expert(o, log)?;
+    let pool = pool(&mut ex, 100, 0.0, 7)?;
+    let eval = eval_spec(steps, o.quick);
+    let ns: &[usize] = if o.quick { &[5, 20] } else { &[5, 10, 15, 20] };
+    let mut runs = Vec::new();
+    for seed in seeds(o, 1, 3) {
+        for &n in ns {
+            let mut c = rg_cfg(o.quick);
+            c.tasks = n;
+            let l = Learner::ReptileGail {
+                cfg: c,
+                pool: pool.clone(),
+            };
+            runs.push(run_one(
+                &format!("N = {n}"),
+                &l,
+                seed,
+                steps,
+                &eval,
+                o,
+                log,
+            )?);
+        }
+    }
+    write_curves(&o.out_dir.join("fig12_runs.csv"), &runs, &mut r)?;
+    let (by_steps, _) = bands(&runs, steps);
+    bands_csv(
+        &o.out_dir.join("fig12_steps.csv"),
+        "env_steps",
+        &by_steps,
+        &mut r,
+    )?;
+    png(
+        o.out_dir.join("fig12_steps.png"),
+        "Fig. 12: Reptile+GAIL with N tasks per meta-iteration",
+        "env steps",
+        &by_steps,
+        &mut r,
+    )?;
+    let s = summary(&runs, &mut r);
+    for (l, f0, m) in s {
+        r.check(format!("{l} learned: {m:.0} > {f0:.0}"), m > f0);
+    }
+    Ok(r)
+}
+
+fn table3(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Report, ExperimentError> {
+    let mut r = Report {
+        name: "table3".into(),
+        ..Report::default()
+    };
+    // The paper's columns are epochs 0, 250 and 2500 of T = 2500: here T
+    // meta-iterations and columns 0, T/10 and T.
+    let t_iters: usize = if o.quick { 3 } else { 40 };
+    let cols = [0, (t_iters / 10).max(1), t_iters];
+    let window = (t_iters / 8).max(1);
+    let (mut ex, _) = expert(o, log)?;
+    let paper: [(usize, usize, [f64; 3]); 6] = [
+        (5, 100, [2650.6, 4022.2, 7603.1]),
+        (10, 100, [2998.1, 4953.3, 7988.3]),
+        (20, 100, [3158.9, 5603.8, 7999.3]),
+        (5, 250, [2836.3, 4183.2, 8020.5]),
+        (10, 250, [3104.2, 5287.6, 8035.9]),
+        (20, 250, [3223.8, 5584.3, 8027.3]),
+    ];
+    r.lines.push(format!(
+        "| n, num | MA return at 0 | at {} | at {} | paper (0 / 250 / 2500) |",
+        cols[1], cols[2]
+    ));
+    r.lines.push("| --- | --- | --- | --- | --- |".into());
+    let mut csv = String::from("n,num,seed,meta_iteration,env_steps,eval_return,moving_average\n");
+    let mut table = String::from("n,num,ma_at_0,ma_at_t10,ma_at_t,paper_0,paper_250,paper_2500\n");
+    let mut improved = 0;
+    for &(n, num, p) in &paper {
+        let pl = pool(&mut ex, num, 0.0, 11)?;
+        let mut c = rg_cfg(o.quick);
+        c.tasks = n;
+        let steps = t_iters as u64 * inner_steps(&c);
+        let eval = EvalSpec {
+            episodes: 10,
+            every_steps: inner_steps(&c),
+            ..eval_spec(steps, o.quick)
+        };
+        let l = Learner::ReptileGail { cfg: c, pool: pl };
+        let mut at = vec![Vec::new(); 3];
+        for seed in seeds(o, 1, 1) {
+            let run = run_one(&format!("n={n} num={num}"), &l, seed, steps, &eval, o, log)?;
+            let e: Vec<&CurvePoint> = run
+                .trained
+                .curve
+                .iter()
+                .filter(|p| p.eval_return.is_finite())
+                .collect();
+            let ys: Vec<f64> = e.iter().map(|p| p.eval_return).collect();
+            let ma = moving_average(&ys, window);
+            for (pt, m) in e.iter().zip(&ma) {
+                csv += &format!(
+                    "{n},{num},{seed},{},{},{:.2},{:.2}\n",
+                    pt.iteration, pt.env_steps, pt.eval_return, m
+                );
+            }
+            for (j, &c) in cols.iter().enumerate() {
+                at[j].push(ma.get(c).copied().unwrap_or(f64::NAN));
+            }
+        }
+        let m: Vec<f64> = at.iter().map(|v| mean_ci(v).0).collect();
+        if m[2] > m[0] {
+            improved += 1;
+        }
+        r.lines.push(format!(
+            "| n = {n:02}, num = {num} | {:.0} | {:.0} | {:.0} | {:.0} / {:.0} / {:.0} |",
+            m[0], m[1], m[2], p[0], p[1], p[2]
+        ));
+        table += &format!(
+            "{n},{num},{:.2},{:.2},{:.2},{},{},{}\n",
+            m[0], m[1], m[2], p[0], p[1], p[2]
+        );
+    }
+    write_text(&o.out_dir.join("table3_curves.csv"), &csv, &mut r)?;
+    write_text(&o.out_dir.join("table3.csv"), &table, &mut r)?;
+    r.check(
+        format!("moving-average return grew from iteration 0 to {t_iters} in {improved} of 6 configurations"),
+        improved >= 5,
+    );
+    Ok(r)
+}
+
+fn demo_sweep(
+    o: &Options,
+    log: &mut dyn FnMut(&str),
+    name: &str,
+    configs: &[(String, usize, f64)],
+    title: &str,
+) -> Result<Report, ExperimentError> {
+    let mut r = Report {
+        name: name.into(),
+        ..Report::default()
+    };
+    let steps: u64 = if o.quick { 120_000 } else { 2_000_000 };
+    let (mut ex, _) = expert(o, log)?;
+    let eval = eval_spec(steps, o.quick);
+    let mut runs = Vec::new();
+    r.lines
+        .push("| demonstrations | tasks | pairs | mean demo return | demo failure ends |".into());
+    r.lines.push("| --- | --- | --- | --- | --- |".into());
+    let mut pools = Vec::new();
+    for (label, num, noise) in configs {
+        let pl = pool(&mut ex, *num, *noise, 13)?;
+        let fails: usize = pl.tasks.iter().map(|t| t.data.failure_ends).sum();
+        r.lines.push(format!(
+            "| {label} | {} | {} | {:.0} | {fails} |",
+            pl.tasks.len(),
+            pl.pairs(),
+            pl.mean_return()
+        ));
+        pools.push((label.clone(), pl));
+    }
+    for seed in seeds(o, 1, 2) {
+        for (label, pl) in &pools {
+            let l = Learner::ReptileGail {
+                cfg: rg_cfg(o.quick),
+                pool: pl.clone(),
+            };
+            runs.push(run_one(label, &l, seed, steps, &eval, o, log)?);
+        }
+    }
+    write_curves(&o.out_dir.join(format!("{name}_runs.csv")), &runs, &mut r)?;
+    let (by_steps, _) = bands(&runs, steps);
+    bands_csv(
+        &o.out_dir.join(format!("{name}_steps.csv")),
+        "env_steps",
+        &by_steps,
+        &mut r,
+    )?;
+    png(
+        o.out_dir.join(format!("{name}_steps.png")),
+        title,
+        "env steps",
+        &by_steps,
+        &mut r,
+    )?;
+    r.lines.push(String::new());
+    let s = summary(&runs, &mut r);
+    let best = s.iter().map(|v| v.2).fold(f64::MIN, f64::max);
+    let start = s.iter().map(|v| v.1).fold(f64::MAX, f64::min);
+    r.check(
+        format!("learning happened with the best demonstrations ({best:.0} > 2 × {start:.0})"),
+        best > 2.0 * start,
+    );
+    Ok(r)
+}
+
+fn fig13(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Report, ExperimentError> {
+    let nums: &[usize] = if o.quick { &[2, 40] } else { &[2, 10, 40, 100] };
+    let configs: Vec<(String, usize, f64)> = nums
+        .iter()
+        .map(|&n| (format!("{n} trajectories"), n, 0.0))
+        .collect();
+    demo_sweep(
+        o,
+        log,
+        "fig13",
+        &configs,
+        "Fig. 13: number of expert trajectories",
+    )
+}
+
+fn fig14(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Report, ExperimentError> {
+    let noises: &[f64] = if o.quick {
+        &[0.0, 1.0]
+    } else {
+        &[0.0, 0.3, 0.6, 1.0]
+    };
+    let configs: Vec<(String, usize, f64)> = noises
+        .iter()
+        .map(|&s| (format!("action noise σ = {s}"), 100, s))
+        .collect();
+    demo_sweep(
+        o,
+        log,
+        "fig14",
+        &configs,
+        "Fig. 14: low-quality (noisy) expert trajectories",
+    )
+}
+
+/// States visited and actions taken by `policy` over `episodes` episodes.
+fn visit(policy: &mut MlpPolicy, episodes: usize) -> (Vec<Vec<f64>>, Vec<[f32; 2]>, f64) {
+    let (pairs, out) = fly_demos(policy, &scenario(), CURVE_EVAL_SEED, episodes, 0.0, 0);
+    let ret = out.iter().map(|o| o.ret).sum::<f64>() / out.len().max(1) as f64;
+    (
+        pairs.iter().map(|p| p.obs.to_vec()).collect(),
+        pairs.iter().map(|p| p.a).collect(),
+        ret,
+    )
+}
+
+fn fig9(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Report, ExperimentError> {
+    let mut r = Report {
+        name: "fig9".into(),
+        ..Report::default()
+    };
+    let (good_steps, poor_steps): (u64, u64) = if o.quick {
+        (300_000, 20_000)
+    } else {
+        (3_000_000, 100_000)
+    };
+    let (mut ex, _) = expert(o, log)?;
+    let pl = pool(&mut ex, 100, 0.0, 7)?;
+    let l = Learner::ReptileGail {
+        cfg: rg_cfg(o.quick),
+        pool: pl,
+    };
+    let mut good = match o.policy.as_ref().filter(|p| p.exists()) {
+        Some(p) => {
+            log(&format!("well-trained policy: {}", p.display()));
+            PolicyFile::load(p)?.policy()
+        }
+        None => {
+            log(&format!(
+                "training the well-trained policy: Reptile+GAIL, {good_steps} steps"
+            ));
+            train(&l, None, 1, good_steps, o.threads, None, &mut |_| {})?.policy()
+        }
+    };
+    let mut poor = train(&l, None, 1, poor_steps, o.threads, None, &mut |_| {})?.policy();
+    let episodes = if o.quick { 4 } else { 10 };
+    let (gs, ga, gret) = visit(&mut good, episodes);
+    let (ps, pa, pret) = visit(&mut poor, episodes);
+    let all: Vec<Vec<f64>> = gs.iter().chain(&ps).cloned().collect();
+    let (mean, axes, frac) = pca(&all, 2);
+    let mut csv = String::from("policy,pc1,pc2,a_rear,a_front\n");
+    for (name, states, acts, ret, fig, file) in [
+        (
+            "good",
+            &gs,
+            &ga,
+            gret,
+            "Fig. 9: well-trained policy (PCA of states, arrows = actions)",
+            "fig9_good_pca.png",
+        ),
+        (
+            "poor",
+            &ps,
+            &pa,
+            pret,
+            "Fig. 10: poorly trained policy (PCA of states, arrows = actions)",
+            "fig10_poor_pca.png",
+        ),
+    ] {
+        // About 400 arrows per figure.
+        let stride = (states.len() / 400).max(1);
+        let mut pts = Vec::new();
+        let mut arr = Vec::new();
+        for (s, a) in states.iter().zip(acts.iter()).step_by(stride) {
+            let p = project(s, &mean, &axes);
+            pts.push((p[0], p[1]));
+            arr.push((a[0] as f64, a[1] as f64));
+            csv += &format!("{name},{:.5},{:.5},{:.4},{:.4}\n", p[0], p[1], a[0], a[1]);
+        }
+        let scale = 0.08
+            * pts
+                .iter()
+                .map(|p| p.0.abs().max(p.1.abs()))
+                .fold(0.0, f64::max)
+                .max(1e-6);
+        let drawn: Vec<(f64, f64)> = arr.iter().map(|a| (a.0 * scale, a.1 * scale)).collect();
+        let path = o.out_dir.join(file);
+        quiver_plot(&path, fig, "PC 1", "PC 2", &pts, &drawn)?;
+        r.files.push(path);
+        let coh = arrow_coherence(&pts, &arr, 8);
+        r.lines.push(format!(
+            "| {name} | {ret:.0} | {} | {coh:.3} |",
+            states.len()
+        ));
+    }
+    r.lines.insert(0, "| policy | mean return (default, seeds 5000..) | states | local arrow coherence (1 = parallel) |".into());
+    r.lines.insert(1, "| --- | --- | --- | --- |".into());
+    r.lines.push(format!(
+        "PCA of both policies' states together: PC 1 and PC 2 explain {:.0}% and {:.0}% of the variance",
+        100.0 * frac[0],
+        100.0 * frac.get(1).copied().unwrap_or(0.0)
+    ));
+    write_text(&o.out_dir.join("fig9_pca.csv"), &csv, &mut r)?;
+    r.check(
+        format!("the well-trained policy flies better than the poor one ({gret:.0} > {pret:.0})"),
+        gret > pret,
+    );
+    Ok(r)
+}
