@@ -10,8 +10,7 @@
 //! before adaptation for the meta-learners) on episodes 5000.. of the
 //! default scenario, against env steps or training episodes; bands are 95 %
 //! confidence intervals over seeds (Student's t). `quick` shrinks budgets
-//! (and the meta-learners' inner rollouts to 8 × 64 steps) so that all
-//! experiments together run in under two minutes.
+//! and seeds so that all experiments together run in under two minutes.
 
 use std::path::{Path, PathBuf};
 
@@ -138,15 +137,10 @@ fn dist() -> TaskDistribution {
     TaskDistribution::new(scenario(), ZONE_FRACTION)
 }
 
-/// The meta-learners' configuration: the defaults, with short inner
-/// rollouts in quick mode.
-fn meta_cfg(base: ReptileConfig, quick: bool) -> ReptileConfig {
-    let mut c = base;
-    if quick {
-        c.ppo.n_envs = 8;
-        c.ppo.n_steps = 64;
-    }
-    c
+/// The meta-learners' configuration: the defaults (quick mode changes
+/// budgets only, not the learners).
+fn meta_cfg(base: ReptileConfig, _quick: bool) -> ReptileConfig {
+    base
 }
 
 fn rg_cfg(quick: bool) -> ReptileConfig {
@@ -533,7 +527,7 @@ fn fig12(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Report, ExperimentErr
         name: "fig12".into(),
         ..Report::default()
     };
-    let steps: u64 = if o.quick { 160_000 } else { 2_000_000 };
+    let steps: u64 = if o.quick { 160_000 } else { 1_000_000 };
     let (mut ex, _) = expert(o, log)?;
     let pool = pool(&mut ex, 100, 0.0, 7)?;
     let eval = eval_spec(steps, o.quick);
@@ -587,7 +581,7 @@ fn table3(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Report, ExperimentEr
     };
     // The paper's columns are epochs 0, 250 and 2500 of T = 2500: here T
     // meta-iterations and columns 0, T/10 and T.
-    let t_iters: usize = if o.quick { 3 } else { 40 };
+    let t_iters: usize = if o.quick { 3 } else { 100 };
     let cols = [0, (t_iters / 10).max(1), t_iters];
     let window = (t_iters / 8).max(1);
     let (mut ex, _) = expert(o, log)?;
@@ -672,7 +666,7 @@ fn demo_sweep(
         name: name.into(),
         ..Report::default()
     };
-    let steps: u64 = if o.quick { 120_000 } else { 2_000_000 };
+    let steps: u64 = if o.quick { 120_000 } else { 1_000_000 };
     let (mut ex, _) = expert(o, log)?;
     let eval = eval_spec(steps, o.quick);
     let mut runs = Vec::new();

@@ -148,14 +148,15 @@ impl Default for ReptileConfig {
 
 impl ReptileConfig {
     /// The inner PPO both meta-learners use: Table 2's policy learning rate
-    /// 3·10⁻⁴ and batch 64, 2×64 networks, a 2048-step rollout (SB3's) in
-    /// 8 envs × 256 steps (so that K = 5 iterations see whole 500-step
-    /// episodes: with 32 × 64 only failing episodes ever finish inside a
-    /// task), 5 epochs.
+    /// 3·10⁻⁴ and batch 64, 2×64 networks, 5 epochs, and short rollouts of
+    /// 8 envs × 64 steps, so that a task's K = 5 iterations cost 2560 env
+    /// steps (measured: per env step this learns much faster than 8 × 256
+    /// or 32 × 64; the inner loops then see the first 320 steps of their
+    /// episodes, the rest of which is hovering at the target).
     pub fn inner_ppo() -> PpoConfig {
         PpoConfig {
             n_envs: 8,
-            n_steps: 256,
+            n_steps: 64,
             batch_size: 64,
             n_epochs: 5,
             learning_rate: 3e-4,
@@ -628,6 +629,7 @@ impl MetaLearner {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::learn::meta::ExpertPool;
     use crate::policy::MlpPolicy;
     use crate::sim::scenario::Scenario;
 
@@ -754,6 +756,50 @@ mod tests {
                 assert!((m[k] - b[k]).abs() < 1e-3, "{m:?} vs {b:?}");
             }
         }
+    }
+
+    #[test]
+    fn reptile_gail_on_a_tiny_budget_improves_its_return() {
+        // The reference SB3 expert's 20 demonstrated episodes on the default
+        // task; Algorithm 2 with N = 2, K = 2 and short rollouts.
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/tests/fixtures/expert_demos.jsonl.gz"
+        );
+        let demos = crate::learn::demos::read(std::path::Path::new(path)).unwrap();
+        let sc = Scenario::shipped("default").unwrap();
+        let pool = ExpertPool::from_demos(&sc, &demos).unwrap();
+        let cfg = ReptileConfig {
+            tasks: 2,
+            inner_iters: 2,
+            ppo: PpoConfig {
+                n_envs: 8,
+                n_steps: 64,
+                ..ReptileConfig::inner_ppo()
+            },
+            ..ReptileConfig::reptile_gail()
+        };
+        let mut meta = MetaLearner::new(cfg, 5, 0, 2).unwrap();
+        let eval = |m: &MetaLearner| {
+            let a = m.model.actor_range();
+            let mut p = MlpPolicy::new(&m.model.actor, &m.theta[a], m.normaliser.clone());
+            crate::learn::eval::evaluate(&mut p, |_| sc.params, 5000, 10)
+                .0
+                .mean_return
+        };
+        let before = eval(&meta);
+        let mut last = None;
+        for _ in 0..30 {
+            last = Some(meta.meta_iteration(Inner::Gail(&pool)).unwrap());
+        }
+        let after = eval(&meta);
+        let s = last.unwrap();
+        assert_eq!(s.env_steps, 30 * 2 * 2 * 8 * 64);
+        assert!(s.d_policy.is_finite() && s.d_expert.is_finite() && s.gail_reward > 0.0);
+        assert!(
+            after > 2.0 * before && after > 1500.0,
+            "no improvement: {before:.0} -> {after:.0}"
+        );
     }
 
     #[test]

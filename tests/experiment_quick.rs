@@ -1,0 +1,41 @@
+//! Runs one `--quick` experiment through the real binary: Fig. 9/10 (PCA of
+//! visited states), with no expert file so that it also trains its own.
+
+mod common;
+
+#[test]
+fn quick_fig9_writes_its_figures_and_passes_its_check() {
+    let dir = common::tempdir();
+    let out = dir.path().join("results");
+    let missing = dir.path().join("absent.json");
+    let o = common::metafly()
+        .args(["experiment", "fig9", "--quick", "--out"])
+        .arg(&out)
+        .arg("--expert")
+        .arg(&missing)
+        .arg("--policy")
+        .arg(&missing)
+        .output()
+        .expect("running metafly");
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        o.status.success(),
+        "exit {:?}\n{stdout}\n{stderr}",
+        o.status
+    );
+    assert!(
+        stdout.contains("[ok] the well-trained policy flies better"),
+        "{stdout}"
+    );
+    assert!(stderr.contains("training a PPO expert"), "{stderr}");
+    for f in ["fig9_good_pca.png", "fig10_poor_pca.png"] {
+        let bytes = std::fs::read(out.join(f)).unwrap();
+        assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n", "{f}");
+    }
+    let csv = std::fs::read_to_string(out.join("fig9_pca.csv")).unwrap();
+    assert!(csv.starts_with("policy,pc1,pc2,a_rear,a_front\n"));
+    assert!(csv.lines().filter(|l| l.starts_with("good,")).count() > 50);
+    assert!(csv.lines().filter(|l| l.starts_with("poor,")).count() > 10);
+    assert!(out.join("expert-trained.json").exists());
+}
