@@ -11,6 +11,7 @@ mod demos;
 mod demo;
 mod eval;
 mod fly;
+mod experiment;
 mod sim;
 mod sitl;
 mod train;
@@ -44,6 +45,8 @@ enum Command {
     Sitl(sitl::SitlArgs),
     /// The one-command demo: in-process SITL + companion over loopback UDP, summary, .tlog and PNG.
     Demo(demo::DemoArgs),
+    /// Regenerate one of the paper's experiments (CSV + PNG in docs/results).
+    Experiment(experiment::ExperimentArgs),
 }
 
 /// Parses the command line and runs it; prints the error chain on failure.
@@ -58,6 +61,7 @@ pub fn main() -> ExitCode {
         Command::Fly(a) => fly::run(a),
         Command::Sitl(a) => sitl::run(a),
         Command::Demo(a) => demo::run(a),
+        Command::Experiment(a) => experiment::run(a),
     };
     match result {
         Ok(code) => code,
