@@ -126,7 +126,10 @@ pub struct CurvePoint {
     pub iteration: usize,
     /// Env steps so far.
     pub env_steps: u64,
-    /// Training episodes finished so far.
+    /// Training episodes started so far: finished ones plus those still
+    /// running (every `VecEnv` of `n_envs` envs has `n_envs` running; the
+    /// meta-learners' inner loops leave `n_envs` unfinished per task, which
+    /// were flown all the same).
     pub episodes: u64,
     /// Mean env return of the training episodes finished in this iteration (NaN if none).
     pub train_return: f64,
@@ -176,7 +179,7 @@ pub struct Trained {
     pub normaliser: Normaliser,
     /// Env steps spent.
     pub env_steps: u64,
-    /// Training episodes finished.
+    /// Training episodes started (see [`CurvePoint::episodes`]).
     pub episodes: u64,
     /// Every point handed to the callback.
     pub curve: Vec<CurvePoint>,
@@ -423,7 +426,7 @@ fn run_ppo(
             CurvePoint {
                 iteration: s.iteration,
                 env_steps: s.env_steps,
-                episodes: s.episodes,
+                episodes: s.episodes + cfg.n_envs as u64,
                 train_return,
                 train_failure,
                 d_policy,
@@ -452,7 +455,7 @@ fn run_ppo(
         params: p.params,
         normaliser: p.normaliser,
         env_steps: p.env_steps,
-        episodes: p.episodes,
+        episodes: p.episodes + cfg.n_envs as u64,
         curve: std::mem::take(&mut sink.curve),
         disc,
     })
@@ -493,7 +496,7 @@ fn run_meta(
             CurvePoint {
                 iteration: s.iteration,
                 env_steps: s.env_steps,
-                episodes: s.episodes,
+                episodes: s.episodes + meta.tasks_done * cfg.ppo.n_envs as u64,
                 train_return: s.mean_return,
                 train_failure: s.failure_rate,
                 d_policy: s.d_policy,
@@ -515,7 +518,7 @@ fn run_meta(
         params: meta.theta,
         normaliser: meta.normaliser,
         env_steps: meta.env_steps,
-        episodes: meta.episodes,
+        episodes: meta.episodes + meta.tasks_done * cfg.ppo.n_envs as u64,
         curve: std::mem::take(&mut sink.curve),
         disc: meta.disc_theta,
     })
