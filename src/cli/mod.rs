@@ -7,9 +7,11 @@ use clap::{Parser, Subcommand};
 
 mod bench;
 mod common;
+mod demos;
 mod demo;
 mod eval;
 mod fly;
+mod experiment;
 mod sim;
 mod sitl;
 mod train;
@@ -35,12 +37,16 @@ enum Command {
     Train(train::TrainCommand),
     /// Evaluate a policy file deterministically over episode seeds.
     Eval(eval::EvalArgs),
+    /// Write expert demonstrations (state-action pairs) from a policy file.
+    Demos(demos::DemosArgs),
     /// The companion runtime: fly a policy file against a vehicle over MAVLink.
     Fly(fly::FlyArgs),
     /// The bundled simulator as a MAVLink vehicle over UDP/TCP/serial.
     Sitl(sitl::SitlArgs),
     /// The one-command demo: in-process SITL + companion over loopback UDP, summary, .tlog and PNG.
     Demo(demo::DemoArgs),
+    /// Regenerate one of the paper's experiments (CSV + PNG in docs/results).
+    Experiment(experiment::ExperimentArgs),
 }
 
 /// Parses the command line and runs it; prints the error chain on failure.
@@ -51,9 +57,11 @@ pub fn main() -> ExitCode {
         Command::Bench(c) => bench::run(c),
         Command::Train(c) => train::run(c),
         Command::Eval(a) => eval::run(a),
+        Command::Demos(a) => demos::run(a),
         Command::Fly(a) => fly::run(a),
         Command::Sitl(a) => sitl::run(a),
         Command::Demo(a) => demo::run(a),
+        Command::Experiment(a) => experiment::run(a),
     };
     match result {
         Ok(code) => code,

@@ -8,9 +8,10 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand, ValueEnum};
 
-use metafly::learn::eval::evaluate;
+use metafly::learn::eval::{evaluate, EpisodeOutcome, EvalSummary};
 use metafly::learn::ppo::{Ppo, PpoConfig};
 use metafly::policy::PolicyFile;
+use metafly::sim::scenario::Scenario;
 use metafly::sim::vec_env::VecEnv;
 
 use super::bench::scenario_arg;
@@ -19,7 +20,13 @@ use super::common::{default_curve_path, provenance, steps_bar, Csv};
 #[derive(Subcommand, Debug)]
 pub enum TrainCommand {
     /// PPO on the scenario's env reward.
-    Ppo(PpoArgs),
+    Ppo(Box<PpoArgs>),
+    /// GAIL on demonstrations (the env reward is only reported).
+    Gail(Box<GailArgs>),
+    /// Reptile with PPO inner loops over the scenario's tasks (Algorithm 1, batched).
+    Reptile(Box<ReptileArgs>),
+    /// Reptile + GAIL over demonstrated tasks (Algorithm 2).
+    ReptileGail(Box<ReptileGailArgs>),
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -62,6 +69,27 @@ pub struct PpoArgs {
     /// Env threads.
     #[arg(long, default_value_t = 2)]
     pub threads: usize,
+    /// Scenario of checkpoint selection and of the final evaluation (default:
+    /// the training scenario), e.g. to train on a curriculum and judge on
+    /// the default task.
+    #[arg(long)]
+    pub eval_scenario: Option<String>,
+    /// Checkpoint selection: every this many env steps (0 = off) evaluate the
+    /// deterministic policy on validation seeds and keep the best checkpoint
+    /// (fewest failures, then highest mean return) as the output instead of
+    /// the last one.
+    #[arg(long, default_value_t = 0)]
+    pub select_every: u64,
+    /// First validation seed of checkpoint selection (keep it apart from
+    /// the evaluation seeds 1000..).
+    #[arg(long, default_value_t = 5000)]
+    pub select_seed: u64,
+    /// Validation episodes per checkpoint.
+    #[arg(long, default_value_t = 400)]
+    pub select_episodes: usize,
+    /// Only consider checkpoints after this many env steps.
+    #[arg(long, default_value_t = 0)]
+    pub select_after: u64,
 }
 
 /// First episode seed of training runs: far above any evaluation seed, so
@@ -70,20 +98,60 @@ pub fn training_seed_base(seed: u64) -> u64 {
     (1u64 << 40) + (seed << 24)
 }
 
-/// `base` with the keys present in the TOML `text` replaced; unknown keys are refused.
+/// `base` with the keys present in the TOML `text` replaced; unknown keys
+/// are refused (by `PpoConfig`'s `deny_unknown_fields`: optional keys that
+/// are unset in the base are absent from its table, yet valid).
 pub fn overlay_config(base: &PpoConfig, text: &str) -> Result<PpoConfig> {
     let mut table = toml::Table::try_from(base).context("serialising the base schedule")?;
     let over: toml::Table = toml::from_str(text)?;
     for (k, v) in over {
-        anyhow::ensure!(table.contains_key(&k), "unknown PPO key `{k}`");
         table.insert(k, v);
     }
     Ok(toml::Value::Table(table).try_into()?)
 }
 
+/// [`evaluate`] split over `threads` scoped threads (episode seeds and
+/// results are those of the sequential call).
+pub fn evaluate_parallel(
+    file: &PolicyFile,
+    scenario: &Scenario,
+    seed: u64,
+    episodes: usize,
+    threads: usize,
+) -> EvalSummary {
+    let threads = threads.clamp(1, episodes.max(1));
+    let chunk = episodes.div_ceil(threads);
+    let outcomes: Vec<EpisodeOutcome> = std::thread::scope(|s| {
+        let handles: Vec<_> = (0..threads)
+            .map(|k| {
+                let start = k * chunk;
+                let n = chunk.min(episodes.saturating_sub(start));
+                let mut p = file.policy();
+                s.spawn(move || {
+                    evaluate(
+                        &mut p,
+                        |x| scenario.episode_params(x),
+                        seed + start as u64,
+                        n,
+                    )
+                    .1
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .flat_map(|h| h.join().expect("evaluation thread"))
+            .collect()
+    });
+    EvalSummary::from_outcomes(&outcomes)
+}
+
 pub fn run(cmd: TrainCommand) -> Result<ExitCode> {
     match cmd {
-        TrainCommand::Ppo(a) => ppo(a),
+        TrainCommand::Ppo(a) => ppo(*a),
+        TrainCommand::Gail(a) => gail(*a),
+        TrainCommand::Reptile(a) => reptile(*a),
+        TrainCommand::ReptileGail(a) => reptile_gail(*a),
     }
 }
 
@@ -91,6 +159,10 @@ fn ppo(a: PpoArgs) -> Result<ExitCode> {
     anyhow::ensure!(a.steps > 0, "--steps must be positive");
     anyhow::ensure!(a.threads > 0, "--threads must be positive");
     let scenario = scenario_arg(&a.scenario).context("loading the scenario")?;
+    let eval_scenario = match &a.eval_scenario {
+        Some(s) => scenario_arg(s).context("loading the evaluation scenario")?,
+        None => scenario.clone(),
+    };
     let mut cfg = match a.schedule {
         Schedule::Sb3 => PpoConfig::sb3(),
         Schedule::Fast => PpoConfig::fast(),
@@ -128,7 +200,9 @@ fn ppo(a: PpoArgs) -> Result<ExitCode> {
         .unwrap_or_else(|| default_curve_path(&a.out));
     let mut curve = Csv::create(
         &curve_path,
-        "env_steps,episodes,mean_return,mean_length,failure_rate,wall_time_s",
+        "env_steps,episodes,mean_return,mean_length,failure_rate,wall_time_s,\
+         std0,std1,approx_kl,clip_fraction,value_loss,grad_norm,learning_rate,\
+         val_mean_return,val_failure_rate",
     )?;
     let mut venv = VecEnv::new(
         scenario.clone(),
@@ -138,8 +212,43 @@ fn ppo(a: PpoArgs) -> Result<ExitCode> {
     );
     let bar = steps_bar(a.steps);
     let t0 = Instant::now();
+    let snapshot = |ppo: &Ppo, wall: f64| {
+        PolicyFile::new(
+            ppo.model.clone(),
+            ppo.params.clone(),
+            ppo.normaliser.clone(),
+            provenance(a.seed, ppo.env_steps, wall, None),
+        )
+    };
+    // (failures, mean return, file) of the best validated checkpoint.
+    let mut best: Option<(usize, f64, PolicyFile)> = None;
+    let mut next_select = a.select_every.max(a.select_after);
     while ppo.env_steps < a.steps {
         let s = ppo.iterate(&mut venv);
+        let last = ppo.env_steps >= a.steps;
+        let mut val = (String::new(), String::new());
+        if a.select_every > 0 && (ppo.env_steps >= next_select || last) {
+            next_select = ppo.env_steps + a.select_every;
+            let file = snapshot(&ppo, t0.elapsed().as_secs_f64())?;
+            let v = evaluate_parallel(
+                &file,
+                &eval_scenario,
+                a.select_seed,
+                a.select_episodes,
+                cfg.threads,
+            );
+            let fails = (v.failure_rate * v.episodes as f64).round() as usize;
+            val = (
+                format!("{:.3}", v.mean_return),
+                format!("{:.4}", v.failure_rate),
+            );
+            let better = best
+                .as_ref()
+                .is_none_or(|(f, m, _)| fails < *f || (fails == *f && v.mean_return > *m));
+            if better {
+                best = Some((fails, v.mean_return, file));
+            }
+        }
         curve.row(&[
             s.env_steps.to_string(),
             s.episodes.to_string(),
@@ -147,6 +256,15 @@ fn ppo(a: PpoArgs) -> Result<ExitCode> {
             format!("{:.2}", s.mean_length),
             format!("{:.4}", s.failure_rate),
             format!("{:.3}", t0.elapsed().as_secs_f64()),
+            format!("{:.4}", s.std[0]),
+            format!("{:.4}", s.std[1]),
+            format!("{:.5}", s.approx_kl),
+            format!("{:.4}", s.clip_fraction),
+            format!("{:.4}", s.value_loss),
+            format!("{:.4}", s.grad_norm),
+            format!("{:.3e}", s.learning_rate),
+            val.0,
+            val.1,
         ])?;
         bar.set_position(s.env_steps.min(a.steps));
         if s.iter_episodes > 0 {
@@ -160,25 +278,27 @@ fn ppo(a: PpoArgs) -> Result<ExitCode> {
     let wall = t0.elapsed().as_secs_f64();
     bar.finish_and_clear();
     drop(venv);
-    let params = ppo.params.clone();
-    let file = PolicyFile::new(
-        ppo.model.clone(),
-        params,
-        ppo.normaliser.clone(),
-        provenance(a.seed, ppo.env_steps, wall, None),
-    )?;
-    let eval = (a.eval_episodes > 0).then(|| {
-        let mut p = file.policy();
-        evaluate(
-            &mut p,
-            |s| scenario.episode_params(s),
-            1000,
-            a.eval_episodes,
-        )
-        .0
-    });
+    let file = match best {
+        Some((fails, mean, file)) => {
+            eprintln!(
+                "selected the checkpoint at {} env steps: {fails} failures in {} validation episodes from seed {}, mean return {mean:.1}",
+                file.provenance.env_steps, a.select_episodes, a.select_seed
+            );
+            file
+        }
+        None => snapshot(&ppo, wall)?,
+    };
+    let steps_at = file.provenance.env_steps;
+    let eval = (a.eval_episodes > 0)
+        .then(|| evaluate_parallel(&file, &eval_scenario, 1000, a.eval_episodes, cfg.threads));
     let mut file = file;
+    // Steps and wall time are the run's (what it cost to find this policy).
     file.provenance = provenance(a.seed, ppo.env_steps, wall, eval.as_ref());
+    if steps_at != ppo.env_steps {
+        if let Some(e) = file.provenance.evaluation.as_mut() {
+            e.insert("selected_at_env_steps".into(), steps_at.into());
+        }
+    }
     if let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir)?;
     }
@@ -193,7 +313,431 @@ fn ppo(a: PpoArgs) -> Result<ExitCode> {
     );
     if let Some(e) = eval {
         eprintln!(
-            "deterministic eval on seeds 1000..{}: mean return {:.1}, median {:.1}, failures {:.1}%, arrival {:.1}%",
+            "deterministic eval on {} seeds 1000..{}: mean return {:.1}, median {:.1}, failures {:.1}%, arrival {:.1}%",
+            eval_scenario.name,
+            999 + e.episodes,
+            e.mean_return,
+            e.median_return,
+            100.0 * e.failure_rate,
+            100.0 * e.arrival_rate
+        );
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+// ---------------------------------------------------------------------------
+// GAIL, Reptile and Reptile + GAIL.
+
+/// Options every imitation / meta-learning command shares.
+#[derive(Args, Debug)]
+pub struct RunArgs {
+    /// Scenario: a shipped name or a path to a .toml file (the task
+    /// distribution for the meta-learners).
+    #[arg(long, default_value = "sitl/scenarios/default.toml")]
+    pub scenario: String,
+    /// Env steps to train for (whole iterations; at least one).
+    #[arg(long)]
+    pub steps: u64,
+    /// Training seed (networks, sampling, tasks, episode seeds far from evaluation seeds).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Output policy file.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// TOML file of hyper-parameters overriding the defaults (unknown keys are refused).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Continue from this policy file (its networks and normaliser; the discriminator restarts).
+    #[arg(long)]
+    pub init: Option<PathBuf>,
+    /// Learning-curve CSV (default: beside --out, .curve.csv).
+    #[arg(long)]
+    pub curve: Option<PathBuf>,
+    /// Episodes of the curve's periodic deterministic evaluation (seeds 5000..; 0 = none).
+    #[arg(long, default_value_t = 20)]
+    pub curve_eval_episodes: usize,
+    /// Env steps between the curve's evaluations.
+    #[arg(long, default_value_t = 500_000)]
+    pub curve_eval_every: u64,
+    /// Episodes of the final deterministic evaluation stored in the file's provenance (seeds 1000..).
+    #[arg(long, default_value_t = 200)]
+    pub eval_episodes: usize,
+    /// Env threads.
+    #[arg(long, default_value_t = 2)]
+    pub threads: usize,
+}
+
+/// Where GAIL's demonstrations come from.
+#[derive(Args, Debug)]
+pub struct DemoArgs {
+    /// Demonstration file (metafly-demos/1 or a reference file).
+    #[arg(long, conflicts_with = "expert")]
+    pub demos: Option<PathBuf>,
+    /// Or: fly this policy file to record the demonstrations.
+    #[arg(long)]
+    pub expert: Option<PathBuf>,
+    /// Episodes the expert flies per task (2 ≈ 1000 pairs, Table 2).
+    #[arg(long, default_value_t = 2)]
+    pub demo_episodes: usize,
+    /// Keep only the first N pairs of each task's demonstrations.
+    #[arg(long)]
+    pub demo_pairs: Option<usize>,
+    /// Std of Gaussian noise added to the expert's flown actions (low-quality demos).
+    #[arg(long, default_value_t = 0.0)]
+    pub demo_noise: f64,
+}
+
+#[derive(Args, Debug)]
+pub struct GailArgs {
+    #[command(flatten)]
+    pub run: RunArgs,
+    #[command(flatten)]
+    pub demo: DemoArgs,
+}
+
+/// Overrides of the Reptile keys most often changed (the rest: --config).
+#[derive(Args, Debug)]
+pub struct MetaArgs {
+    /// Tasks per meta-iteration (N).
+    #[arg(long)]
+    pub tasks: Option<usize>,
+    /// Inner iterations per task (K).
+    #[arg(long)]
+    pub inner: Option<usize>,
+    /// Meta step β.
+    #[arg(long)]
+    pub meta_step: Option<f64>,
+    /// How Φ is formed: mean (batched Reptile) or chain (Algorithm 2).
+    #[arg(long, value_enum)]
+    pub mode: Option<ModeArg>,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum ModeArg {
+    Mean,
+    Chain,
+}
+
+#[derive(Args, Debug)]
+pub struct ReptileArgs {
+    #[command(flatten)]
+    pub run: RunArgs,
+    #[command(flatten)]
+    pub meta: MetaArgs,
+}
+
+#[derive(Args, Debug)]
+pub struct ReptileGailArgs {
+    #[command(flatten)]
+    pub run: RunArgs,
+    #[command(flatten)]
+    pub meta: MetaArgs,
+    #[command(flatten)]
+    pub demo: DemoArgs,
+    /// Tasks in the expert set (with --expert), each demonstrated --demo-episodes times.
+    #[arg(long, default_value_t = 50)]
+    pub demo_tasks: usize,
+}
+
+/// `base` with the keys of the TOML `text` replaced, tables merged key by
+/// key; unknown keys are refused with their path.
+pub fn overlay<T: serde::Serialize + serde::de::DeserializeOwned>(
+    base: &T,
+    text: &str,
+) -> Result<T> {
+    fn merge(dst: &mut toml::Table, src: toml::Table, path: &str) -> Result<()> {
+        for (k, v) in src {
+            let key = if path.is_empty() {
+                k.clone()
+            } else {
+                format!("{path}.{k}")
+            };
+            match (dst.get_mut(&k), v) {
+                (None, _) => anyhow::bail!("unknown key `{key}`"),
+                (Some(toml::Value::Table(d)), toml::Value::Table(s)) => merge(d, s, &key)?,
+                (Some(slot), v) => *slot = v,
+            }
+        }
+        Ok(())
+    }
+    let mut table = toml::Table::try_from(base).context("serialising the defaults")?;
+    let over: toml::Table = toml::from_str(text)?;
+    merge(&mut table, over, "")?;
+    Ok(toml::Value::Table(table).try_into()?)
+}
+
+fn read_overlay<T: serde::Serialize + serde::de::DeserializeOwned>(
+    base: T,
+    path: &Option<PathBuf>,
+) -> Result<T> {
+    match path {
+        None => Ok(base),
+        Some(p) => {
+            let text =
+                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            overlay(&base, &text).with_context(|| format!("{}: invalid configuration", p.display()))
+        }
+    }
+}
+
+/// GAIL's two tables: the generator's PPO and the discriminator's.
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GailRunConfig {
+    pub ppo: PpoConfig,
+    pub gail: metafly::learn::gail::GailConfig,
+}
+
+fn load_init(path: &Option<PathBuf>) -> Result<Option<metafly::experiments::runs::Start>> {
+    let Some(p) = path else { return Ok(None) };
+    let f = PolicyFile::load(p)?;
+    anyhow::ensure!(
+        f.model().critic.is_some(),
+        "{}: has no critic to continue training with",
+        p.display()
+    );
+    Ok(Some(metafly::experiments::runs::Start {
+        model: f.model().clone(),
+        params: f.params().to_vec(),
+        normaliser: f.normaliser().clone(),
+    }))
+}
+
+fn load_demos(path: &std::path::Path, keep: Option<usize>) -> Result<metafly::learn::demos::Demos> {
+    let mut d = metafly::learn::demos::read(path)?;
+    if let Some(n) = keep {
+        d.truncate(n);
+    }
+    Ok(d)
+}
+
+fn apply_meta_args(cfg: &mut metafly::learn::reptile::ReptileConfig, m: &MetaArgs) {
+    use metafly::learn::reptile::ReptileMode;
+    if let Some(n) = m.tasks {
+        cfg.tasks = n;
+    }
+    if let Some(k) = m.inner {
+        cfg.inner_iters = k;
+    }
+    if let Some(b) = m.meta_step {
+        cfg.meta_step = b;
+    }
+    if let Some(mode) = m.mode {
+        cfg.mode = match mode {
+            ModeArg::Mean => ReptileMode::Mean,
+            ModeArg::Chain => ReptileMode::Chain,
+        };
+    }
+}
+
+fn gail(a: GailArgs) -> Result<ExitCode> {
+    use metafly::experiments::runs::Learner;
+    use metafly::learn::gail::{ExpertData, GailConfig};
+    use metafly::learn::meta::{demo_seed_base, fly_demos};
+    let scenario = scenario_arg(&a.run.scenario).context("loading the scenario")?;
+    let cfg = read_overlay(
+        GailRunConfig {
+            ppo: PpoConfig::fast(),
+            gail: GailConfig::default(),
+        },
+        &a.run.config,
+    )?;
+    cfg.gail.validate()?;
+    let max_steps = scenario.params.mdp.max_steps;
+    let expert = match (&a.demo.demos, &a.demo.expert) {
+        (Some(p), _) => {
+            let d = load_demos(p, a.demo.demo_pairs)?;
+            ExpertData::from_pairs(&d.pairs, max_steps)
+                .with_context(|| format!("{}: unusable demonstrations", p.display()))?
+        }
+        (None, Some(p)) => {
+            let mut pol = PolicyFile::load(p)?.policy();
+            let first = demo_seed_base(a.run.seed);
+            let (mut pairs, out) = fly_demos(
+                &mut pol,
+                &scenario,
+                first,
+                a.demo.demo_episodes,
+                a.demo.demo_noise,
+                first,
+            );
+            if let Some(n) = a.demo.demo_pairs {
+                pairs.truncate(n);
+            }
+            eprintln!(
+                "expert {} flew {} episodes ({} pairs, mean return {:.0})",
+                p.display(),
+                out.len(),
+                pairs.len(),
+                out.iter().map(|o| o.ret).sum::<f64>() / out.len().max(1) as f64
+            );
+            ExpertData::from_pairs(&pairs, max_steps)?
+        }
+        (None, None) => anyhow::bail!("give --demos FILE or --expert POLICY"),
+    };
+    let learner = Learner::Gail {
+        ppo: cfg.ppo,
+        gail: cfg.gail,
+        scenario: scenario.clone(),
+        expert,
+    };
+    run_learner(&a.run, learner, scenario)
+}
+
+fn reptile(a: ReptileArgs) -> Result<ExitCode> {
+    use metafly::experiments::runs::Learner;
+    use metafly::learn::meta::TaskDistribution;
+    use metafly::learn::reptile::ReptileConfig;
+    let scenario = scenario_arg(&a.run.scenario).context("loading the scenario")?;
+    let mut cfg = read_overlay(ReptileConfig::reptile(), &a.run.config)?;
+    apply_meta_args(&mut cfg, &a.meta);
+    cfg.validate()?;
+    let dist = TaskDistribution::new(scenario.clone(), cfg.zone_fraction);
+    run_learner(&a.run, Learner::Reptile { cfg, dist }, scenario)
+}
+
+fn reptile_gail(a: ReptileGailArgs) -> Result<ExitCode> {
+    use metafly::experiments::runs::Learner;
+    use metafly::learn::meta::{ExpertPool, TaskDistribution};
+    use metafly::learn::reptile::ReptileConfig;
+    let scenario = scenario_arg(&a.run.scenario).context("loading the scenario")?;
+    let mut cfg = read_overlay(ReptileConfig::reptile_gail(), &a.run.config)?;
+    apply_meta_args(&mut cfg, &a.meta);
+    cfg.validate()?;
+    let pool = match (&a.demo.demos, &a.demo.expert) {
+        (Some(p), _) => {
+            let d = load_demos(p, a.demo.demo_pairs)?;
+            ExpertPool::from_demos(&scenario, &d)
+                .with_context(|| format!("{}: unusable demonstrations", p.display()))?
+        }
+        (None, Some(p)) => {
+            anyhow::ensure!(a.demo_tasks > 0, "--demo-tasks must be positive");
+            let mut pol = PolicyFile::load(p)?.policy();
+            let dist = TaskDistribution::new(scenario.clone(), cfg.zone_fraction);
+            let mut pool = ExpertPool::collect(
+                &mut pol,
+                &dist,
+                a.demo_tasks,
+                a.demo.demo_episodes,
+                a.demo.demo_noise,
+                a.run.seed,
+            )?;
+            if let Some(n) = a.demo.demo_pairs {
+                for t in &mut pool.tasks {
+                    t.data.obs.truncate(n);
+                    t.data.actions.truncate(n);
+                }
+            }
+            eprintln!(
+                "expert {} demonstrated {} tasks: {} episodes, {} pairs, mean return {:.0}",
+                p.display(),
+                pool.tasks.len(),
+                pool.trajectories(),
+                pool.pairs(),
+                pool.mean_return()
+            );
+            pool
+        }
+        (None, None) => anyhow::bail!("give --demos FILE or --expert POLICY"),
+    };
+    run_learner(&a.run, Learner::ReptileGail { cfg, pool }, scenario)
+}
+
+/// The loop shared by the three commands: curve, progress bar, policy file
+/// with provenance and a final deterministic evaluation.
+fn run_learner(
+    a: &RunArgs,
+    learner: metafly::experiments::runs::Learner,
+    scenario: metafly::sim::scenario::Scenario,
+) -> Result<ExitCode> {
+    use metafly::experiments::runs::{train, CurvePoint, EvalSpec, CURVE_EVAL_SEED};
+    anyhow::ensure!(a.steps > 0, "--steps must be positive");
+    anyhow::ensure!(a.threads > 0, "--threads must be positive");
+    let init = load_init(&a.init)?;
+    let curve_path = a
+        .curve
+        .clone()
+        .unwrap_or_else(|| default_curve_path(&a.out));
+    let mut curve = Csv::create(
+        &curve_path,
+        &format!("{},wall_time_s", CurvePoint::CSV_HEADER),
+    )?;
+    let eval = (a.curve_eval_episodes > 0).then(|| EvalSpec {
+        scenario: scenario.clone(),
+        first_seed: CURVE_EVAL_SEED,
+        episodes: a.curve_eval_episodes,
+        every_steps: a.curve_eval_every.max(1),
+    });
+    let bar = steps_bar(a.steps);
+    let t0 = Instant::now();
+    let mut io_err = None;
+    let mut last_eval = f64::NAN;
+    let trained = train(
+        &learner,
+        init,
+        a.seed,
+        a.steps,
+        a.threads,
+        eval.as_ref(),
+        &mut |p| {
+            let mut row = p.csv_row();
+            row.push(format!("{:.3}", t0.elapsed().as_secs_f64()));
+            if let Err(e) = curve.row(&row) {
+                io_err.get_or_insert(e);
+            }
+            if p.eval_return.is_finite() {
+                last_eval = p.eval_return;
+            }
+            bar.set_position(p.env_steps.min(a.steps));
+            bar.set_message(format!(
+                "train {:.0} fail {:.0}% | eval {:.0}",
+                p.train_return,
+                100.0 * p.train_failure,
+                last_eval
+            ));
+        },
+    )?;
+    if let Some(e) = io_err {
+        return Err(e);
+    }
+    let wall = t0.elapsed().as_secs_f64();
+    bar.finish_and_clear();
+    let file = PolicyFile::new(
+        trained.model.clone(),
+        trained.params.clone(),
+        trained.normaliser.clone(),
+        provenance(a.seed, trained.env_steps, wall, None),
+    )?;
+    let eval = (a.eval_episodes > 0).then(|| {
+        let mut p = file.policy();
+        evaluate(
+            &mut p,
+            |s| scenario.episode_params(s),
+            1000,
+            a.eval_episodes,
+        )
+        .0
+    });
+    let mut file = file;
+    file.provenance = provenance(a.seed, trained.env_steps, wall, eval.as_ref());
+    if let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir)?;
+    }
+    file.save_atomic(&a.out)?;
+    eprintln!(
+        "{}: trained {} env steps ({} episodes) in {:.1} s ({:.0} steps/s); wrote {} and {}",
+        learner.name(),
+        trained.env_steps,
+        trained.episodes,
+        wall,
+        trained.env_steps as f64 / wall,
+        a.out.display(),
+        curve_path.display()
+    );
+    if let Some(e) = eval {
+        eprintln!(
+            "deterministic eval on {} seeds 1000..{}: mean return {:.1}, median {:.1}, failures {:.1}%, arrival {:.1}%",
+            scenario.name,
             999 + e.episodes,
             e.mean_return,
             e.median_return,

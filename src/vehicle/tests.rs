@@ -779,7 +779,7 @@ fn targets_inside_the_box_move_the_target_others_are_refused() {
         (4.0, f32::NEG_INFINITY),
     ] {
         s.send(CompanionMsg::SetTarget {
-            target_system: 1,
+            target_system: 0,
             x,
             z,
         });
