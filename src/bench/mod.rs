@@ -1,6 +1,6 @@
 //! `metafly bench`: throughput and latency measurements that print their
 //! figures. Timings live here and in criterion benches, never in tests.
 
-pub mod nn;
 pub mod link;
+pub mod nn;
 pub mod sim;

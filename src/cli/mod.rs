@@ -7,11 +7,11 @@ use clap::{Parser, Subcommand};
 
 mod bench;
 mod common;
-mod demos;
 mod demo;
+mod demos;
 mod eval;
-mod fly;
 mod experiment;
+mod fly;
 mod sim;
 mod sitl;
 mod train;

@@ -54,7 +54,10 @@ pub fn python() -> PathBuf {
     })();
     let _ = std::fs::remove_dir(&lock);
     if let Err(e) = result {
-        panic!("could not set up the pymavlink venv in {}: {e}", venv.display());
+        panic!(
+            "could not set up the pymavlink venv in {}: {e}",
+            venv.display()
+        );
     }
     py
 }
@@ -64,13 +67,20 @@ fn run(cmd: &mut Command) -> Result<(), String> {
     if out.status.success() {
         Ok(())
     } else {
-        Err(format!("{cmd:?} failed: {}", String::from_utf8_lossy(&out.stderr)))
+        Err(format!(
+            "{cmd:?} failed: {}",
+            String::from_utf8_lossy(&out.stderr)
+        ))
     }
 }
 
 /// A free UDP port on 127.0.0.1 (bound then released).
 pub fn free_udp_port() -> u16 {
-    std::net::UdpSocket::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+    std::net::UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
 }
 
 /// A temporary directory for a test's files.
