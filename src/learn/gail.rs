@@ -79,9 +79,10 @@
 //!   row is one row per episode, so `D` learns it slowly, and until it does
 //!   `r_abs ≈ ln 2` times γ/(1−γ) = 99 pays ≈ 69 for crashing at once, more
 //!   than surviving a hundred steps; the learner then learns to crash
-//!   (return 96 vs 2,900 without it, `docs/results.md`). It is kept for
-//!   demonstrations that do fail (low-quality experts), where the lower
-//!   bound would be wrong. A demo pair marked `done` counts as a failure end
+//!   (GAIL alone: return 96 against 4,021 without it, `docs/results.md`;
+//!   inside Reptile + GAIL, where behaviour cloning dominates, it is
+//!   harmless). It is kept for demonstrations that do fail (low-quality
+//!   experts), where the lower bound would be wrong. A demo pair marked `done` counts as a failure end
 //!   when its `t + 1 < max_steps`.
 //!
 //! # Behaviour cloning (Algorithm 2, line 10)

@@ -37,8 +37,8 @@
 //! [`DiscInit::Meta`] (default) D_s starts from meta-discriminator
 //! parameters ψ, which the outer loop moves exactly like θ (chained or
 //! averaged); with [`DiscInit::Fresh`] every task starts a new random
-//! discriminator (the literal reading; K = 5 iterations are then too few for
-//! it to say much, see `docs/results.md`). Its input normaliser is the
+//! discriminator (the literal reading; measured slightly worse, 7,539 vs
+//! 7,742 after 1M steps, `docs/results.md`). Its input normaliser is the
 //! expert pool's, fixed for the run.
 //!
 //! # Normalisation
@@ -51,10 +51,11 @@
 //!
 //! # Meta step
 //!
-//! β is `meta_step`, optionally annealed linearly to 0 over the env-step
-//! budget (Nichol et al. anneal it). The paper's β = 0.001 barely moves θ
-//! here (each meta-iteration moves θ 0.1 % of the way to Φ); the measured
-//! comparison is in `docs/results.md`.
+//! β is `meta_step` (default 0.5), optionally annealed linearly to 0 over
+//! the env-step budget (Nichol et al. anneal it). The paper's β = 0.001
+//! barely moves θ here (each meta-iteration moves θ 0.1 % of the way to Φ:
+//! 277 after 1M steps against 7,742 with β = 0.5); the measured comparison
+//! is in `docs/results.md`.
 
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
