@@ -160,12 +160,17 @@ fn eval_spec(steps: u64, quick: bool) -> EvalSpec {
     }
 }
 
-/// The expert: the given file, or a PPO expert trained here (6M steps, or
-/// 400k in quick mode) and saved as `out_dir/expert-trained.json`.
+/// The expert: the given file; else one trained earlier into `out_dir`
+/// (`expert-trained.json`, so that a sequence of experiments trains it
+/// once); else a PPO expert trained here (6M steps, or 400k in quick mode)
+/// and saved there.
 fn expert(o: &Options, log: &mut dyn FnMut(&str)) -> Result<(MlpPolicy, String), ExperimentError> {
-    if o.expert.exists() {
-        let f = PolicyFile::load(&o.expert)?;
-        return Ok((f.policy(), o.expert.display().to_string()));
+    let trained = o.out_dir.join("expert-trained.json");
+    for p in [&o.expert, &trained] {
+        if p.exists() {
+            let f = PolicyFile::load(p)?;
+            return Ok((f.policy(), p.display().to_string()));
+        }
     }
     let steps = if o.quick { 400_000 } else { 6_000_000 };
     log(&format!(
@@ -177,7 +182,7 @@ fn expert(o: &Options, log: &mut dyn FnMut(&str)) -> Result<(MlpPolicy, String),
         scenario: scenario(),
     };
     let t = train(&learner, None, 1, steps, o.threads, None, &mut |_| {})?;
-    let path = o.out_dir.join("expert-trained.json");
+    let path = trained;
     let f = PolicyFile::new(
         t.model.clone(),
         t.params.clone(),
