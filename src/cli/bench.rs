@@ -3,16 +3,18 @@
 use std::path::Path;
 use std::process::ExitCode;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use clap::Subcommand;
 
+use metafly::bench::link as bench_link;
 use metafly::bench::ppo::{self as bench_ppo, PpoBenchConfig};
 use metafly::bench::sim::{self as bench_sim, SimBenchConfig};
 use metafly::sim::scenario::Scenario;
 
 #[derive(Subcommand, Debug)]
 pub enum BenchCommand {
-    /// Simulator throughput: raw physics, one env on one core, batched VecEnv.
+    /// Simulator throughput: raw physics, seeding, one env and EnvLanes<L> on
+    /// one core, batched VecEnv.
     Sim {
         /// Scenario: a shipped name (default, heavy, ...) or a path to a .toml file.
         #[arg(long, default_value = "default")]
@@ -23,12 +25,36 @@ pub enum BenchCommand {
         /// Timed rounds per figure.
         #[arg(long, default_value_t = 3)]
         rounds: usize,
+        /// Lane widths of the EnvLanes figures (each 1, 2, 4, 8 or 16).
+        #[arg(long, value_delimiter = ',', default_value = "1,4,8,16")]
+        lanes: Vec<usize>,
         /// Batch sizes of the VecEnv figures.
         #[arg(long, value_delimiter = ',', default_value = "16,64,256")]
         envs: Vec<usize>,
         /// Thread counts of the VecEnv figures (0 = all cores).
         #[arg(long, value_delimiter = ',', default_value = "1,2")]
         threads: Vec<usize>,
+        /// Print the report as JSON instead of text.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Runtime latency (state received -> setpoint sent) beside a pymavlink companion, and `metafly fly` CPU/RSS at 60 Hz.
+    Link {
+        /// Latency samples per companion.
+        #[arg(long, default_value_t = 10_000)]
+        samples: usize,
+        /// Policy file the Rust companion flies (default: the best shipped policy).
+        #[arg(long)]
+        policy: Option<std::path::PathBuf>,
+        /// Python with pymavlink for sitl/py_companion.py and sitl/pymavlink_sim.py.
+        #[arg(long, default_value = ".venv/bin/python")]
+        python: std::path::PathBuf,
+        /// Measure the Rust runtime only.
+        #[arg(long)]
+        no_python: bool,
+        /// Seconds of the `metafly fly` CPU/RSS run at 60 Hz (0 skips it).
+        #[arg(long, default_value_t = 20.0)]
+        fly_seconds: f64,
         /// Print the report as JSON instead of text.
         #[arg(long)]
         json: bool,
@@ -64,10 +90,58 @@ pub fn scenario_arg(s: &str) -> Result<Scenario> {
 
 pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
     match cmd {
+        BenchCommand::Link {
+            samples,
+            policy,
+            python,
+            no_python,
+            fly_seconds,
+            json,
+        } => {
+            anyhow::ensure!(
+                (1..=10_000_000).contains(&samples),
+                "--samples must be in 1..=10000000"
+            );
+            anyhow::ensure!(
+                fly_seconds.is_finite() && (0.0..=3600.0).contains(&fly_seconds),
+                "--fly-seconds must be in [0, 3600]"
+            );
+            let policy = match policy {
+                Some(p) => p,
+                None => super::sim::default_policy()?,
+            };
+            let file = metafly::policy::PolicyFile::load(&policy)
+                .with_context(|| format!("--policy {}", policy.display()))?;
+            let python = if no_python {
+                None
+            } else {
+                anyhow::ensure!(
+                    python.exists(),
+                    "{} not found: create the venv (python3 -m venv .venv && .venv/bin/pip install -r sitl/requirements.txt), pass --python, or --no-python",
+                    python.display()
+                );
+                Some((python, std::path::PathBuf::from("sitl")))
+            };
+            let cfg = bench_link::LinkBenchConfig {
+                samples,
+                policy: Box::new(move || Box::new(file.policy())),
+                python,
+                fly: Some((std::env::current_exe()?, policy)),
+                fly_seconds,
+            };
+            let report = bench_link::run(&cfg)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                print!("{report}");
+            }
+            Ok(ExitCode::SUCCESS)
+        }
         BenchCommand::Sim {
             scenario,
             round_s,
             rounds,
+            lanes,
             envs,
             threads,
             json,
@@ -77,6 +151,11 @@ pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
                 "--round-s must be in (0, 60], got {round_s}"
             );
             anyhow::ensure!((1..=100).contains(&rounds), "--rounds must be in 1..=100");
+            anyhow::ensure!(
+                lanes.iter().all(|l| bench_sim::LANE_WIDTHS.contains(l)),
+                "--lanes values must be among {:?}, got {lanes:?}",
+                bench_sim::LANE_WIDTHS
+            );
             anyhow::ensure!(
                 envs.iter().all(|&n| (1..=100_000).contains(&n)),
                 "--envs values must be in 1..=100000"
@@ -89,6 +168,7 @@ pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
                 scenario: scenario_arg(&scenario)?,
                 round_s,
                 rounds,
+                lane_widths: lanes,
                 batch_sizes: envs,
                 thread_counts: threads,
             };

@@ -7,9 +7,13 @@ use clap::{Parser, Subcommand};
 
 mod bench;
 mod common;
+mod demo;
 mod demos;
 mod eval;
+mod experiment;
+mod fly;
 mod sim;
+mod sitl;
 mod train;
 
 /// metafly: fly and adapt a Reptile+GAIL meta-policy for a planar drone over MAVLink.
@@ -35,6 +39,14 @@ enum Command {
     Eval(eval::EvalArgs),
     /// Write expert demonstrations (state-action pairs) from a policy file.
     Demos(demos::DemosArgs),
+    /// The companion runtime: fly a policy file against a vehicle over MAVLink.
+    Fly(fly::FlyArgs),
+    /// The bundled simulator as a MAVLink vehicle over UDP/TCP/serial.
+    Sitl(sitl::SitlArgs),
+    /// The one-command demo: in-process SITL + companion over loopback UDP, summary, .tlog and PNG.
+    Demo(demo::DemoArgs),
+    /// Regenerate one of the paper's experiments (CSV + PNG in docs/results).
+    Experiment(experiment::ExperimentArgs),
 }
 
 /// Parses the command line and runs it; prints the error chain on failure.
@@ -46,6 +58,10 @@ pub fn main() -> ExitCode {
         Command::Train(c) => train::run(c),
         Command::Eval(a) => eval::run(a),
         Command::Demos(a) => demos::run(a),
+        Command::Fly(a) => fly::run(a),
+        Command::Sitl(a) => sitl::run(a),
+        Command::Demo(a) => demo::run(a),
+        Command::Experiment(a) => experiment::run(a),
     };
     match result {
         Ok(code) => code,

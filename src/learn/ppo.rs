@@ -868,6 +868,14 @@ impl Ppo {
         self.compute_advantages(None);
         self.update()
     }
+
+    /// Hands over the raw-observation statistics gathered since the last
+    /// normaliser refit and starts afresh: a meta-learner that owns the
+    /// normaliser (Reptile, with `normalise_every = 0` in its inner loops)
+    /// merges them over tasks and refits between meta-iterations.
+    pub fn take_obs_stats(&mut self) -> RunningStats {
+        std::mem::replace(&mut self.stats, RunningStats::new(OBS_DIM))
+    }
 }
 
 /// Generalised advantage estimation over a time-major buffer of `n_envs`

@@ -17,7 +17,20 @@
 //! sequence depends only on `(base_seed, n, j)`, so results are bit-identical
 //! for every thread count.
 //!
-//! **Threads.** Envs are split into contiguous chunks (a few per thread).
+//! **Lanes.** Envs are stepped in groups of [`LANES`] = 8 on one
+//! [`EnvLanes<8>`] each (one core advances eight worlds at once; the
+//! remainder of `n` takes a narrower group or a group padded with parked
+//! lanes, whichever measured faster). A lane equals its scalar [`Env`] bit
+//! for bit, and each lane is reset with its own episode's parameters, so
+//! the grouping changes no result.
+//!
+//! **Seeding.** Each env's next episode seed is known in advance, so its
+//! MT19937 seeding runs ahead of the reset, batched with other envs' in
+//! [`SeedPrefix::for_each_batched`] (7× faster per seed than one at a
+//! time), bit-exact.
+//!
+//! **Threads.** Envs are split into contiguous chunks of whole lane groups
+//! (a few chunks per thread).
 //! Each step, the calling thread and persistent workers claim chunks from a
 //! shared counter until none are left, so a worker the OS has not scheduled
 //! yet delays nothing: the caller steps its chunks too. Workers spin for a
@@ -31,8 +44,10 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use std::thread::{self, JoinHandle};
 use std::time::{Duration, Instant};
 
-use super::env::Env;
+use super::env::{draw_episode, python_draws, Env, EnvLanes};
 use super::obs::Failure;
+use super::params::TaskParams;
+use super::rng::{EpisodeDraws, SeedPrefix, SEED_BATCH};
 use super::scenario::Scenario;
 use super::{Action, Obs, ACT_DIM, OBS_DIM};
 use crate::frames::PX_PER_M;
@@ -64,20 +79,135 @@ pub struct EpisodeStats {
     pub final_distance_m: f64,
 }
 
-/// One env and its running episode.
+/// Bookkeeping of one env's running episode.
 #[derive(Clone, Debug)]
 struct Slot {
-    env: Env,
     /// Episodes finished so far (`k` of the seed rule).
     episode: u64,
     seed: u64,
     ret: f64,
     len: u32,
+    /// The episode's actions so far: [`VecEnv::env`] rebuilds a scalar
+    /// [`Env`] by replaying them (a lane equals its scalar env bit for bit).
+    log: Vec<Action>,
+    /// The MT19937 prefix of the next episode's seed, computed ahead in a
+    /// batch with other envs' (`None` until the chunk's next batch).
+    next: Option<SeedPrefix>,
 }
 
-/// The envs one thread steps, with its share of the per-step buffers.
-struct Chunk {
-    /// Index of the first env of this chunk.
+/// `L` lanes of one core.
+#[derive(Clone, Debug)]
+#[allow(clippy::large_enum_variant)] // at most two narrow groups per VecEnv
+enum Lanes {
+    W8(EnvLanes<8>),
+    W4(EnvLanes<4>),
+    W2(EnvLanes<2>),
+    W1(EnvLanes<1>),
+}
+
+/// Runs `$body` with `$l` bound to the `EnvLanes<L>` inside a [`Lanes`],
+/// whatever `L`.
+macro_rules! on_lanes {
+    ($g:expr, $l:ident => $body:expr) => {
+        match $g {
+            Lanes::W8($l) => $body,
+            Lanes::W4($l) => $body,
+            Lanes::W2($l) => $body,
+            Lanes::W1($l) => $body,
+        }
+    };
+}
+
+/// The lane width of the full groups.
+pub const LANES: usize = 8;
+
+impl Lanes {
+    fn new(width: usize, params: TaskParams) -> Self {
+        match width {
+            8 => Lanes::W8(EnvLanes::new(params)),
+            4 => Lanes::W4(EnvLanes::new(params)),
+            2 => Lanes::W2(EnvLanes::new(params)),
+            1 => Lanes::W1(EnvLanes::new(params)),
+            _ => unreachable!("lane widths are 8, 4, 2 or 1"),
+        }
+    }
+}
+
+/// Envs one core steps together: the first `real` lanes are envs, the rest
+/// (if any) padding that hovers in a parked episode.
+#[derive(Clone, Debug)]
+struct Group {
+    lanes: Lanes,
+    real: usize,
+}
+
+/// `(width, real envs)` of the groups for `n` envs: full groups of
+/// [`LANES`], then the remainder. Per call on one core (`metafly bench sim
+/// --lanes 1,2,4,8`, with auto-reset), 8 lanes cost about 3× one lane,
+/// 4 lanes 1.8–2× and 2 lanes 1.3–1.5×: so 3 envs take a padded group of
+/// 4, 6 and 7 a padded group of 8, and 5 a group of 4 and one of 1.
+fn group_widths(n: usize) -> Vec<(usize, usize)> {
+    let mut w = vec![(LANES, LANES); n / LANES];
+    match n % LANES {
+        0 => {}
+        5 => w.extend([(4, 4), (1, 1)]),
+        r @ (1 | 2 | 4) => w.push((r, r)),
+        3 => w.push((4, 3)),
+        r => w.push((LANES, r)),
+    }
+    w
+}
+
+/// The episode padding lanes run: level at the box centre with the target
+/// there, no throw or fall (so no opening sub-steps), hover thrust. It
+/// restarts whenever it ends, costing no seeding.
+fn park<const L: usize>(lanes: &mut EnvLanes<L>, lane: usize) {
+    let mut p = TaskParams::default();
+    p.mdp.initial_throw = false;
+    p.mdp.fall_steps = 0;
+    let [w, h] = p.mdp.box_size;
+    let draws = EpisodeDraws {
+        drone_x0: w / 2.0,
+        drone_y0: h / 2.0,
+        angle0: 0.0,
+        target_x: w / 2.0,
+        target_y: h / 2.0,
+        throw_angle: 0.0,
+        throw_force: 0.0,
+        throw_rotation: 0.0,
+    };
+    lanes.reset_lane(lane, p, draws, 0);
+}
+
+/// Hover thrust (u = 0.5 on both motors) for the parked padding lanes.
+const PARK_ACTION: Action = [0.0, 0.0];
+
+/// Starts episode `seed` of `scenario` in `lane`, as [`Scenario::reset`]
+/// does for a scalar env, with the draws from `prefix` when it is that
+/// seed's.
+fn reset_lane<const L: usize>(
+    lanes: &mut EnvLanes<L>,
+    lane: usize,
+    scenario: &Scenario,
+    seed: u64,
+    prefix: Option<SeedPrefix>,
+) -> Obs {
+    let p = scenario.episode_params(seed);
+    let draws = match prefix {
+        Some(pre) if pre.seed() == seed => draw_episode(&mut pre.draws(), &p.mdp),
+        _ => python_draws(seed, &p.mdp),
+    };
+    lanes.reset_lane(lane, p, draws, seed)
+}
+
+/// Room for a whole default episode's actions, reserved up front so that
+/// stepping never allocates; longer episodes grow the log once.
+const LOG_RESERVE: usize = 1024;
+
+/// A chunk's per-env state and per-step buffers (indexed from the chunk's
+/// first env).
+struct Bufs {
+    /// Index of the chunk's first env.
     start: usize,
     slots: Vec<Slot>,
     actions: Vec<Action>,
@@ -87,6 +217,14 @@ struct Chunk {
     truncated: Vec<bool>,
     terminal_obs: Vec<Obs>,
     finished: Vec<EpisodeStats>,
+    /// Slots whose `next` prefix is `None`.
+    missing: usize,
+}
+
+/// The envs one thread steps at a time, with its share of the buffers.
+struct Chunk {
+    groups: Vec<Group>,
+    b: Bufs,
 }
 
 /// `base + k·n + j`, wrapping.
@@ -95,75 +233,196 @@ fn episode_seed(base: u64, n: usize, j: usize, k: u64) -> u64 {
         .wrapping_add(j as u64)
 }
 
+/// Steps one group whose first env is `off` in the chunk and handles its
+/// episode ends: statistics, the next seed, the reset.
+fn step_group<const L: usize>(
+    lanes: &mut EnvLanes<L>,
+    real: usize,
+    b: &mut Bufs,
+    off: usize,
+    scenario: &Scenario,
+    base: u64,
+    n: usize,
+) {
+    let actions: [Action; L] = std::array::from_fn(|k| {
+        if k < real {
+            b.actions[off + k]
+        } else {
+            PARK_ACTION
+        }
+    });
+    let results = lanes.step(&actions);
+    for (k, r) in results.iter().enumerate() {
+        if k >= real {
+            if r.done {
+                park(lanes, k);
+            }
+            continue;
+        }
+        let i = off + k;
+        let slot = &mut b.slots[i];
+        slot.ret += r.reward;
+        slot.len += 1;
+        b.rewards[i] = r.reward;
+        b.terminated[i] = r.failure.is_some();
+        b.truncated[i] = r.time_limit();
+        if r.done {
+            b.terminal_obs[i] = r.obs;
+            let s = lanes.frame_state(k);
+            let t = lanes.target(k);
+            b.finished.push(EpisodeStats {
+                env: b.start + i,
+                seed: slot.seed,
+                ret: slot.ret,
+                len: slot.len,
+                end: r.failure.map_or(EpisodeEnd::TimeLimit, EpisodeEnd::Failure),
+                final_distance_m: (s.x - t[0]).hypot(s.y - t[1]) / PX_PER_M,
+            });
+            slot.episode += 1;
+            slot.seed = episode_seed(base, n, b.start + i, slot.episode);
+            slot.ret = 0.0;
+            slot.len = 0;
+            slot.log.clear();
+            let prefix = slot.next.take();
+            b.missing += usize::from(prefix.is_some());
+            b.obs[i] = reset_lane(lanes, k, scenario, slot.seed, prefix);
+        } else {
+            slot.log.push(actions[k]);
+            b.obs[i] = r.obs;
+        }
+    }
+}
+
 impl Chunk {
-    fn new(scenario: &Scenario, start: usize, len: usize) -> Self {
+    fn new(scenario: &Scenario, start: usize, widths: &[(usize, usize)]) -> Self {
+        let len: usize = widths.iter().map(|w| w.1).sum();
+        let reserve = (scenario.params.mdp.max_steps as usize).min(LOG_RESERVE);
         let slots = (0..len)
             .map(|_| Slot {
-                env: Env::new(scenario.params),
                 episode: 0,
                 seed: 0,
                 ret: 0.0,
                 len: 0,
+                log: Vec::with_capacity(reserve),
+                next: None,
+            })
+            .collect();
+        let groups = widths
+            .iter()
+            .map(|&(w, real)| {
+                let mut lanes = Lanes::new(w, scenario.params);
+                on_lanes!(&mut lanes, l => (real..w).for_each(|k| park(l, k)));
+                Group { lanes, real }
             })
             .collect();
         Chunk {
-            start,
-            slots,
-            actions: vec![[0.0; ACT_DIM]; len],
-            obs: vec![[0.0; OBS_DIM]; len],
-            rewards: vec![0.0; len],
-            terminated: vec![false; len],
-            truncated: vec![false; len],
-            terminal_obs: vec![[0.0; OBS_DIM]; len],
-            // At most one episode per env ends per step: never reallocates.
-            finished: Vec::with_capacity(len),
+            groups,
+            b: Bufs {
+                start,
+                slots,
+                actions: vec![[0.0; ACT_DIM]; len],
+                obs: vec![[0.0; OBS_DIM]; len],
+                rewards: vec![0.0; len],
+                terminated: vec![false; len],
+                truncated: vec![false; len],
+                terminal_obs: vec![[0.0; OBS_DIM]; len],
+                // At most one episode per env ends per step: never reallocates.
+                finished: Vec::with_capacity(len),
+                missing: len,
+            },
         }
     }
 
+    fn len(&self) -> usize {
+        self.b.slots.len()
+    }
+
     fn reset(&mut self, scenario: &Scenario, base: u64, n: usize) {
-        self.finished.clear();
-        for (i, slot) in self.slots.iter_mut().enumerate() {
+        let b = &mut self.b;
+        b.finished.clear();
+        for (i, slot) in b.slots.iter_mut().enumerate() {
             slot.episode = 0;
-            slot.seed = episode_seed(base, n, self.start + i, 0);
+            slot.seed = episode_seed(base, n, b.start + i, 0);
             slot.ret = 0.0;
             slot.len = 0;
-            self.obs[i] = scenario.reset(&mut slot.env, slot.seed);
-            self.rewards[i] = 0.0;
-            self.terminated[i] = false;
-            self.truncated[i] = false;
+            slot.log.clear();
+            slot.next = None;
+        }
+        b.missing = b.slots.len();
+        // The first episodes' prefixes, batched, then the second ones'.
+        let seeds: Vec<u64> = b.slots.iter().map(|s| s.seed).collect();
+        let mut first = Vec::with_capacity(seeds.len());
+        SeedPrefix::for_each_batched(&seeds, |_, p| first.push(p));
+        let mut off = 0;
+        for g in &mut self.groups {
+            on_lanes!(&mut g.lanes, l => {
+                for k in 0..g.real {
+                    let i = off + k;
+                    let seed = b.slots[i].seed;
+                    b.obs[i] = reset_lane(l, k, scenario, seed, Some(first[i]));
+                    b.rewards[i] = 0.0;
+                    b.terminated[i] = false;
+                    b.truncated[i] = false;
+                }
+            });
+            off += g.real;
+        }
+        Self::prefetch(b, base, n, 1);
+    }
+
+    /// Computes the missing next-episode prefixes, batched, once enough are
+    /// missing to fill a batch (or all of a small chunk's are): an env that
+    /// ends again before that seeds on its own at the reset.
+    fn prefetch(b: &mut Bufs, base: u64, n: usize, min_missing: usize) {
+        if b.missing == 0 || b.missing < min_missing {
+            return;
+        }
+        b.missing = 0;
+        let mut seeds = [0u64; SEED_BATCH];
+        let mut at = [0usize; SEED_BATCH];
+        let mut m = 0;
+        fn flush(slots: &mut [Slot], seeds: &[u64], at: &[usize]) {
+            SeedPrefix::for_each_batched(seeds, |q, p| slots[at[q]].next = Some(p));
+        }
+        for i in 0..b.slots.len() {
+            let s = &b.slots[i];
+            if s.next.is_none() {
+                seeds[m] = episode_seed(base, n, b.start + i, s.episode + 1);
+                at[m] = i;
+                m += 1;
+                if m == SEED_BATCH {
+                    flush(&mut b.slots, &seeds, &at);
+                    m = 0;
+                }
+            }
+        }
+        if m > 0 {
+            flush(&mut b.slots, &seeds[..m], &at[..m]);
         }
     }
 
     fn step(&mut self, scenario: &Scenario, base: u64, n: usize) {
-        self.finished.clear();
-        for (i, slot) in self.slots.iter_mut().enumerate() {
-            let r = slot.env.step(self.actions[i]);
-            slot.ret += r.reward;
-            slot.len += 1;
-            self.rewards[i] = r.reward;
-            self.terminated[i] = r.failure.is_some();
-            self.truncated[i] = r.time_limit();
-            if r.done {
-                self.terminal_obs[i] = r.obs;
-                let s = slot.env.frame_state();
-                let t = slot.env.target();
-                self.finished.push(EpisodeStats {
-                    env: self.start + i,
-                    seed: slot.seed,
-                    ret: slot.ret,
-                    len: slot.len,
-                    end: r.failure.map_or(EpisodeEnd::TimeLimit, EpisodeEnd::Failure),
-                    final_distance_m: (s.x - t[0]).hypot(s.y - t[1]) / PX_PER_M,
-                });
-                slot.episode += 1;
-                slot.seed = episode_seed(base, n, self.start + i, slot.episode);
-                slot.ret = 0.0;
-                slot.len = 0;
-                self.obs[i] = scenario.reset(&mut slot.env, slot.seed);
-            } else {
-                self.obs[i] = r.obs;
-            }
+        self.b.finished.clear();
+        let mut off = 0;
+        for g in &mut self.groups {
+            let real = g.real;
+            on_lanes!(&mut g.lanes, l => step_group(l, real, &mut self.b, off, scenario, base, n));
+            off += real;
         }
+        let batch = SEED_BATCH.min(self.len());
+        Self::prefetch(&mut self.b, base, n, batch);
+    }
+
+    /// The group holding the chunk's env `i`, and its lane there.
+    fn lane_of(&self, i: usize) -> (&Group, usize) {
+        let mut off = 0;
+        for g in &self.groups {
+            if i < off + g.real {
+                return (g, i - off);
+            }
+            off += g.real;
+        }
+        unreachable!("groups cover every env of the chunk")
     }
 }
 
@@ -188,6 +447,8 @@ struct Shared {
     shutdown: AtomicBool,
     /// Set by a worker that panicked.
     failed: AtomicBool,
+    /// Workers that have started running.
+    started: AtomicUsize,
     spin: Duration,
 }
 
@@ -226,6 +487,7 @@ impl Drop for Done<'_> {
 }
 
 fn worker(shared: Arc<Shared>) {
+    shared.started.fetch_add(1, Ordering::AcqRel);
     // Workers start before the first step, at generation 0; loading the
     // counter here instead could miss a step published before this line.
     let mut seen = 0;
@@ -306,17 +568,21 @@ impl VecEnv {
         .min(n);
         // One chunk per thread would leave the caller waiting for a worker
         // the OS has not scheduled; a few per thread let it take over.
+        // Chunks hold whole lane groups, so a group is never split.
+        let widths = group_widths(n);
         let n_chunks = if threads == 1 {
             1
         } else {
-            (CHUNKS_PER_THREAD * threads).min(n)
+            (CHUNKS_PER_THREAD * threads).min(widths.len())
         };
         let mut chunks = Vec::with_capacity(n_chunks);
-        let mut start = 0;
+        let (mut start, mut g) = (0, 0);
         for c in 0..n_chunks {
-            let len = n / n_chunks + usize::from(c < n % n_chunks);
-            chunks.push(Padded(Mutex::new(Chunk::new(&scenario, start, len))));
-            start += len;
+            let count = widths.len() / n_chunks + usize::from(c < widths.len() % n_chunks);
+            let w = &widths[g..g + count];
+            chunks.push(Padded(Mutex::new(Chunk::new(&scenario, start, w))));
+            start += w.iter().map(|g| g.1).sum::<usize>();
+            g += count;
         }
         let shared = Arc::new(Shared {
             scenario,
@@ -328,6 +594,7 @@ impl VecEnv {
             done: AtomicUsize::new(0),
             shutdown: AtomicBool::new(false),
             failed: AtomicBool::new(false),
+            started: AtomicUsize::new(0),
             spin,
         });
         let workers = (1..threads)
@@ -338,7 +605,13 @@ impl VecEnv {
                     .spawn(move || worker(s))
                     .expect("spawning a VecEnv worker thread")
             })
-            .collect();
+            .collect::<Vec<_>>();
+        // A thread's start-up allocates (its name, thread-locals); waiting
+        // for it here keeps every allocation out of the steps, even when
+        // the OS schedules a worker late and the caller steps alone.
+        while shared.started.load(Ordering::Acquire) < workers.len() {
+            thread::yield_now();
+        }
         let mut v = VecEnv {
             shared,
             workers,
@@ -401,8 +674,8 @@ impl VecEnv {
         assert_eq!(actions.len(), self.shared.n, "one action per env");
         for c in 0..self.shared.chunks.len() {
             let mut ch = self.shared.lock(c);
-            let (s, l) = (ch.start, ch.slots.len());
-            ch.actions.copy_from_slice(&actions[s..s + l]);
+            let (s, l) = (ch.b.start, ch.len());
+            ch.b.actions.copy_from_slice(&actions[s..s + l]);
         }
         self.step_prepared();
     }
@@ -417,8 +690,8 @@ impl VecEnv {
         let shared = &*self.shared;
         for c in 0..shared.chunks.len() {
             let mut ch = shared.lock(c);
-            let s = ch.start;
-            for (i, a) in ch.actions.iter_mut().enumerate() {
+            let s = ch.b.start;
+            for (i, a) in ch.b.actions.iter_mut().enumerate() {
                 let k = (s + i) * ACT_DIM;
                 *a = [actions[k], actions[k + 1]];
             }
@@ -458,13 +731,14 @@ impl VecEnv {
         self.finished.clear();
         for c in 0..self.shared.chunks.len() {
             let ch = self.shared.lock(c);
-            let r = ch.start..ch.start + ch.slots.len();
-            self.obs[r.clone()].copy_from_slice(&ch.obs);
-            self.rewards[r.clone()].copy_from_slice(&ch.rewards);
-            self.terminated[r.clone()].copy_from_slice(&ch.terminated);
-            self.truncated[r.clone()].copy_from_slice(&ch.truncated);
-            self.terminal_obs[r].copy_from_slice(&ch.terminal_obs);
-            self.finished.extend_from_slice(&ch.finished);
+            let b = &ch.b;
+            let r = b.start..b.start + b.slots.len();
+            self.obs[r.clone()].copy_from_slice(&b.obs);
+            self.rewards[r.clone()].copy_from_slice(&b.rewards);
+            self.terminated[r.clone()].copy_from_slice(&b.terminated);
+            self.truncated[r.clone()].copy_from_slice(&b.truncated);
+            self.terminal_obs[r].copy_from_slice(&b.terminal_obs);
+            self.finished.extend_from_slice(&b.finished);
         }
     }
 
@@ -524,21 +798,32 @@ impl VecEnv {
     /// The seed of env `j`'s running episode.
     pub fn episode_seed(&self, j: usize) -> u64 {
         let (c, i) = self.locate(j);
-        self.shared.lock(c).slots[i].seed
+        self.shared.lock(c).b.slots[i].seed
     }
 
-    /// A copy of env `j` (for inspection, rendering or replay).
+    /// A copy of env `j` as a scalar [`Env`] (for inspection, rendering or
+    /// replay): it is rebuilt by replaying the running episode's actions,
+    /// so it costs one `Env::step` per step taken so far.
     pub fn env(&self, j: usize) -> Env {
         let (c, i) = self.locate(j);
-        self.shared.lock(c).slots[i].env.clone()
+        let ch = self.shared.lock(c);
+        let (g, lane) = ch.lane_of(i);
+        let (params, draws) = on_lanes!(&g.lanes, l => (*l.params(lane), *l.draws(lane)));
+        let slot = &ch.b.slots[i];
+        let mut env = Env::new(params);
+        env.reset_with(params, draws, slot.seed);
+        for &a in &slot.log {
+            env.step(a);
+        }
+        env
     }
 
     fn locate(&self, j: usize) -> (usize, usize) {
         assert!(j < self.shared.n, "env index {j} out of range");
         for c in 0..self.shared.chunks.len() {
             let ch = self.shared.lock(c);
-            if j < ch.start + ch.slots.len() {
-                return (c, j - ch.start);
+            if j < ch.b.start + ch.len() {
+                return (c, j - ch.b.start);
             }
         }
         unreachable!("chunks cover every env index")
@@ -643,6 +928,141 @@ mod tests {
             }
         }
         assert!(finished > n, "random actions end episodes quickly");
+    }
+
+    /// Every env of a lane-batched `VecEnv` (full groups of 8 and the
+    /// 4 + 2 + 1 remainder) runs exactly the scalar `Env` episode of its
+    /// seed, with per-episode randomised parameters; `env(j)` rebuilds it.
+    #[test]
+    fn lanes_equal_scalar_envs_for_a_randomized_scenario() {
+        let s = Scenario::shipped("randomized").unwrap();
+        assert!(s.is_randomized());
+        let n = 23;
+        assert_eq!(group_widths(n), vec![(8, 8), (8, 8), (8, 7)]);
+        let base = 5000;
+        let mut v = VecEnv::new(s.clone(), n, base, 2);
+        let mut singles: Vec<(Env, u64)> = (0..n)
+            .map(|j| {
+                let (e, o) = s.make_env(base + j as u64);
+                assert_eq!(v.obs()[j], o);
+                (e, 0)
+            })
+            .collect();
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let (mut finished, mut params_seen) = (0, std::collections::HashSet::new());
+        for step in 0..700 {
+            let a = actions(&mut rng, n);
+            v.step(&a);
+            let mut ended = v.finished().iter();
+            for (j, (env, k)) in singles.iter_mut().enumerate() {
+                let r = env.step(a[j]);
+                let what = format!("env {j} step {step}");
+                assert_eq!(v.rewards()[j].to_bits(), r.reward.to_bits(), "{what}");
+                assert_eq!(v.terminated()[j], r.failure.is_some(), "{what}");
+                assert_eq!(v.truncated()[j], r.time_limit(), "{what}");
+                if r.done {
+                    assert_eq!(v.terminal_obs(j), Some(&r.obs), "{what}");
+                    let e = ended.next().expect("an EpisodeStats per end");
+                    assert_eq!((e.env, e.seed), (j, base + *k * n as u64 + j as u64));
+                    params_seen.insert(env.params().dynamics.mass_scale.to_bits());
+                    *k += 1;
+                    let o = s.reset(env, base + *k * n as u64 + j as u64);
+                    assert_eq!(v.obs()[j], o, "{what}: reset obs");
+                    finished += 1;
+                } else {
+                    assert_eq!(v.obs()[j], r.obs, "{what}");
+                }
+            }
+            assert!(ended.next().is_none());
+            if step % 97 == 13 {
+                for j in [0, 9, 17, 20, 22] {
+                    let e = v.env(j);
+                    let (want, _) = &singles[j];
+                    assert_eq!(e.frame_state(), want.frame_state(), "env({j})");
+                    assert_eq!((e.steps(), e.phase()), (want.steps(), want.phase()));
+                    assert_eq!(e.params(), want.params());
+                    assert_eq!(e.true_obs(), want.true_obs());
+                }
+            }
+        }
+        assert!(finished > 3 * n, "{finished} episodes");
+        assert!(params_seen.len() > n, "parameters are drawn per episode");
+    }
+
+    #[test]
+    fn group_widths_cover_n() {
+        for n in 1..70 {
+            let w = group_widths(n);
+            assert_eq!(w.iter().map(|g| g.1).sum::<usize>(), n);
+            assert!(w
+                .iter()
+                .all(|&(w, r)| [1, 2, 4, 8].contains(&w) && 0 < r && r <= w));
+            assert!(w.iter().filter(|g| g.0 != LANES).count() <= 2);
+        }
+        assert_eq!(group_widths(5), [(4, 4), (1, 1)]);
+        assert_eq!(group_widths(11), [(8, 8), (4, 3)]);
+    }
+
+    /// Every remainder shape (exact narrow groups and padded ones) gives
+    /// the scalar env's episodes, and the padding lanes never surface.
+    #[test]
+    fn every_remainder_shape_matches_scalar_envs() {
+        let s = Scenario::shipped("laggy").unwrap();
+        for n in [1, 2, 3, 5, 6, 13] {
+            let mut v = VecEnv::new(s.clone(), n, 77, 1);
+            let mut singles: Vec<(Env, u64)> =
+                (0..n).map(|j| (s.make_env(77 + j as u64).0, 0)).collect();
+            let mut rng = ChaCha8Rng::seed_from_u64(n as u64);
+            let mut ends = 0;
+            for step in 0..300 {
+                let a = actions(&mut rng, n);
+                v.step(&a);
+                assert_eq!(v.obs().len(), n);
+                for (j, (env, k)) in singles.iter_mut().enumerate() {
+                    let r = env.step(a[j]);
+                    let o = if r.done {
+                        *k += 1;
+                        ends += 1;
+                        s.reset(env, 77 + *k * n as u64 + j as u64)
+                    } else {
+                        r.obs
+                    };
+                    assert_eq!(v.obs()[j], o, "n {n} env {j} step {step}");
+                    assert_eq!(v.rewards()[j], r.reward, "n {n} env {j} step {step}");
+                }
+                assert!(v.finished().iter().all(|e| e.env < n));
+            }
+            assert!(ends >= n, "n {n}: {ends} episode ends");
+        }
+    }
+
+    /// Resets seeded from prefetched prefixes and from scratch agree: a
+    /// chunk of 40 envs (prefetching in batches of 16) against the same
+    /// envs in 40 separate one-env `VecEnv`s can't tell them apart.
+    #[test]
+    fn prefetched_seeds_give_the_same_episodes() {
+        let s = Scenario::default();
+        let n = 40;
+        let mut v = VecEnv::new(s.clone(), n, 9, 1);
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let mut singles: Vec<(Env, u64)> =
+            (0..n).map(|j| (s.make_env(9 + j as u64).0, 0)).collect();
+        let mut ends = 0;
+        for _ in 0..400 {
+            let a = actions(&mut rng, n);
+            v.step(&a);
+            for (j, (env, k)) in singles.iter_mut().enumerate() {
+                let r = env.step(a[j]);
+                if r.done {
+                    *k += 1;
+                    ends += 1;
+                    let o = s.reset(env, 9 + *k * n as u64 + j as u64);
+                    assert_eq!(v.obs()[j], o);
+                    assert_eq!(env.draws(), v.env(j).draws());
+                }
+            }
+        }
+        assert!(ends > 4 * n);
     }
 
     #[test]
