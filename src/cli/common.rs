@@ -70,6 +70,34 @@ impl Csv {
     }
 }
 
+/// Creates the parent directory of `path` if it has one.
+pub fn ensure_parent(path: &Path) -> Result<()> {
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    Ok(())
+}
+
+/// Writes a trained policy atomically, creating its directory.
+pub fn save_policy(file: &metafly::policy::PolicyFile, out: &Path) -> Result<()> {
+    ensure_parent(out)?;
+    file.save_atomic(out)?;
+    Ok(())
+}
+
+/// Prints the final deterministic evaluation a trainer stores in provenance.
+pub fn print_final_eval(scenario: &str, e: &EvalSummary) {
+    eprintln!(
+        "deterministic eval on {} seeds 1000..{}: mean return {:.1}, median {:.1}, failures {:.1}%, arrival {:.1}%",
+        scenario,
+        999 + e.episodes,
+        e.mean_return,
+        e.median_return,
+        100.0 * e.failure_rate,
+        100.0 * e.arrival_rate
+    );
+}
+
 /// Where a learning curve goes by default: beside the output, `.curve.csv`.
 pub fn default_curve_path(out: &Path) -> std::path::PathBuf {
     out.with_extension("curve.csv")

@@ -15,7 +15,9 @@ use metafly::sim::scenario::Scenario;
 use metafly::sim::vec_env::VecEnv;
 
 use super::bench::scenario_arg;
-use super::common::{default_curve_path, provenance, steps_bar, Csv};
+use super::common::{
+    default_curve_path, print_final_eval, provenance, save_policy, steps_bar, Csv,
+};
 
 #[derive(Subcommand, Debug)]
 pub enum TrainCommand {
@@ -312,10 +314,7 @@ fn ppo(a: PpoArgs) -> Result<ExitCode> {
             e.insert("selected_at_env_steps".into(), steps_at.into());
         }
     }
-    if let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir)?;
-    }
-    file.save_atomic(&a.out)?;
+    save_policy(&file, &a.out)?;
     eprintln!(
         "trained {} env steps in {:.1} s ({:.0} steps/s); wrote {} and {}",
         ppo.env_steps,
@@ -324,16 +323,8 @@ fn ppo(a: PpoArgs) -> Result<ExitCode> {
         a.out.display(),
         curve_path.display()
     );
-    if let Some(e) = eval {
-        eprintln!(
-            "deterministic eval on {} seeds 1000..{}: mean return {:.1}, median {:.1}, failures {:.1}%, arrival {:.1}%",
-            eval_scenario.name,
-            999 + e.episodes,
-            e.mean_return,
-            e.median_return,
-            100.0 * e.failure_rate,
-            100.0 * e.arrival_rate
-        );
+    if let Some(e) = &eval {
+        print_final_eval(&eval_scenario.name, e);
     }
     Ok(ExitCode::SUCCESS)
 }
@@ -733,10 +724,7 @@ fn run_learner(
     });
     let mut file = file;
     file.provenance = provenance(a.seed, trained.env_steps, wall, eval.as_ref());
-    if let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir)?;
-    }
-    file.save_atomic(&a.out)?;
+    save_policy(&file, &a.out)?;
     eprintln!(
         "{}: trained {} env steps ({} episodes) in {:.1} s ({:.0} steps/s); wrote {} and {}",
         learner.name(),
@@ -747,16 +735,8 @@ fn run_learner(
         a.out.display(),
         curve_path.display()
     );
-    if let Some(e) = eval {
-        eprintln!(
-            "deterministic eval on {} seeds 1000..{}: mean return {:.1}, median {:.1}, failures {:.1}%, arrival {:.1}%",
-            scenario.name,
-            999 + e.episodes,
-            e.mean_return,
-            e.median_return,
-            100.0 * e.failure_rate,
-            100.0 * e.arrival_rate
-        );
+    if let Some(e) = &eval {
+        print_final_eval(&scenario.name, e);
     }
     Ok(ExitCode::SUCCESS)
 }
