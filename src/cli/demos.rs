@@ -8,16 +8,17 @@ use std::process::ExitCode;
 use anyhow::{Context, Result};
 use clap::Args;
 
-use metafly::learn::demos::{generate, DemoGenConfig, DemoHeader, DemoWriter};
-use metafly::policy::PolicyFile;
+use metafly::learn::demos::{generate, DemoGenConfig, DemoHeader, DemoWriter, Demonstrator};
+use metafly::policy::{MlpPolicy, PolicyFile};
 
 use super::bench::scenario_arg;
 
 #[derive(Args, Debug)]
 pub struct DemosArgs {
-    /// Policy file of the expert (flown deterministically).
+    /// The expert: a policy file (flown deterministically), or `auto` for the
+    /// model-based AUTO controller on each episode's true dynamics.
     #[arg(long)]
-    pub expert: PathBuf,
+    pub expert: ExpertArg,
     /// Scenario: a shipped name or a path to a .toml file.
     #[arg(long, default_value = "sitl/scenarios/default.toml")]
     pub scenario: String,
@@ -38,6 +39,63 @@ pub struct DemosArgs {
     pub epsilon: f64,
 }
 
+/// `--expert`: a policy file or `auto`.
+#[derive(Clone, Debug)]
+pub enum ExpertArg {
+    /// The model-based AUTO controller on each episode's true dynamics.
+    Auto,
+    /// A policy file.
+    File(PathBuf),
+}
+
+impl std::str::FromStr for ExpertArg {
+    type Err = std::convert::Infallible;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Ok(if s == "auto" {
+            ExpertArg::Auto
+        } else {
+            ExpertArg::File(PathBuf::from(s))
+        })
+    }
+}
+
+impl std::fmt::Display for ExpertArg {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            ExpertArg::Auto => f.write_str("the AUTO controller (true dynamics)"),
+            ExpertArg::File(p) => write!(f, "{}", p.display()),
+        }
+    }
+}
+
+/// A loaded `--expert`.
+pub enum LoadedExpert {
+    /// AUTO.
+    Auto,
+    /// A policy file's deterministic policy.
+    Policy(Box<MlpPolicy>),
+}
+
+impl ExpertArg {
+    /// Loads the policy file, if any.
+    pub fn load(&self) -> Result<LoadedExpert> {
+        Ok(match self {
+            ExpertArg::Auto => LoadedExpert::Auto,
+            ExpertArg::File(p) => LoadedExpert::Policy(Box::new(PolicyFile::load(p)?.policy())),
+        })
+    }
+}
+
+impl LoadedExpert {
+    /// The demonstrator flying it.
+    pub fn demonstrator(&mut self) -> Demonstrator<'_> {
+        match self {
+            LoadedExpert::Auto => Demonstrator::Auto,
+            LoadedExpert::Policy(p) => Demonstrator::Policy(&mut **p),
+        }
+    }
+}
+
 pub fn run(a: DemosArgs) -> Result<ExitCode> {
     let cfg = DemoGenConfig {
         pairs: a.pairs,
@@ -46,9 +104,9 @@ pub fn run(a: DemosArgs) -> Result<ExitCode> {
         epsilon: a.epsilon,
     };
     cfg.validate().map_err(anyhow::Error::msg)?;
-    let file = PolicyFile::load(&a.expert)?;
+    let mut expert = a.expert.load()?;
     let scenario = scenario_arg(&a.scenario).context("loading the scenario")?;
-    let mut source = format!("{} on scenario {}", a.expert.display(), scenario.name);
+    let mut source = format!("{} on scenario {}", a.expert, scenario.name);
     if cfg.action_noise > 0.0 || cfg.epsilon > 0.0 {
         source.push_str(&format!(
             ", degraded: action_noise {}, epsilon {}",
@@ -60,8 +118,7 @@ pub fn run(a: DemosArgs) -> Result<ExitCode> {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
     let mut w = DemoWriter::create(&a.out, &DemoHeader::new(source, command))?;
-    let mut policy = file.policy();
-    let s = generate(&mut policy, &scenario, &cfg, |p| w.push(p))?;
+    let s = generate(&mut expert.demonstrator(), &scenario, &cfg, |p| w.push(p))?;
     let path = w.finish()?;
     eprintln!(
         "wrote {} pairs from {} episodes (seeds {}..{}) to {}; {} complete episodes: mean return {:.1}, failures {:.1}%, {} random actions",

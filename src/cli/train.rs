@@ -377,9 +377,10 @@ pub struct DemoArgs {
     /// Demonstration file (metafly-demos/1 or a reference file).
     #[arg(long, conflicts_with = "expert")]
     pub demos: Option<PathBuf>,
-    /// Or: fly this policy file to record the demonstrations.
+    /// Or: fly this expert to record the demonstrations: a policy file, or
+    /// `auto` for the model-based AUTO controller on each episode's true dynamics.
     #[arg(long)]
-    pub expert: Option<PathBuf>,
+    pub expert: Option<super::demos::ExpertArg>,
     /// Episodes the expert flies per task (2 ≈ 1000 pairs, Table 2).
     #[arg(long, default_value_t = 2)]
     pub demo_episodes: usize,
@@ -537,7 +538,7 @@ fn apply_meta_args(cfg: &mut metafly::learn::reptile::ReptileConfig, m: &MetaArg
 fn gail(a: GailArgs) -> Result<ExitCode> {
     use metafly::experiments::runs::Learner;
     use metafly::learn::gail::{ExpertData, GailConfig};
-    use metafly::learn::meta::{demo_seed_base, fly_demos};
+    use metafly::learn::meta::{demo_seed_base, fly_demos_by};
     let scenario = scenario_arg(&a.run.scenario).context("loading the scenario")?;
     let cfg = read_overlay(
         GailRunConfig {
@@ -555,10 +556,10 @@ fn gail(a: GailArgs) -> Result<ExitCode> {
                 .with_context(|| format!("{}: unusable demonstrations", p.display()))?
         }
         (None, Some(p)) => {
-            let mut pol = PolicyFile::load(p)?.policy();
+            let mut pol = p.load()?;
             let first = demo_seed_base(a.run.seed);
-            let (mut pairs, out) = fly_demos(
-                &mut pol,
+            let (mut pairs, out) = fly_demos_by(
+                &mut pol.demonstrator(),
                 &scenario,
                 first,
                 a.demo.demo_episodes,
@@ -570,7 +571,7 @@ fn gail(a: GailArgs) -> Result<ExitCode> {
             }
             eprintln!(
                 "expert {} flew {} episodes ({} pairs, mean return {:.0})",
-                p.display(),
+                p,
                 out.len(),
                 pairs.len(),
                 out.iter().map(|o| o.ret).sum::<f64>() / out.len().max(1) as f64
@@ -616,10 +617,10 @@ fn reptile_gail(a: ReptileGailArgs) -> Result<ExitCode> {
         }
         (None, Some(p)) => {
             anyhow::ensure!(a.demo_tasks > 0, "--demo-tasks must be positive");
-            let mut pol = PolicyFile::load(p)?.policy();
+            let mut pol = p.load()?;
             let dist = TaskDistribution::new(scenario.clone(), cfg.zone_fraction);
             let mut pool = ExpertPool::collect(
-                &mut pol,
+                &mut pol.demonstrator(),
                 &dist,
                 a.demo_tasks,
                 a.demo.demo_episodes,
@@ -634,7 +635,7 @@ fn reptile_gail(a: ReptileGailArgs) -> Result<ExitCode> {
             }
             eprintln!(
                 "expert {} demonstrated {} tasks: {} episodes, {} pairs, mean return {:.0}",
-                p.display(),
+                p,
                 pool.tasks.len(),
                 pool.trajectories(),
                 pool.pairs(),

@@ -17,6 +17,7 @@ use std::path::{Path, PathBuf};
 use super::plot::{self, line_plot, quiver_plot, Series};
 use super::runs::{train, CurvePoint, EvalSpec, Learner, RunError, Trained, CURVE_EVAL_SEED};
 use super::stats::{arrow_coherence, band, linspace, mean_ci, moving_average, pca, project};
+use crate::learn::demos::Demonstrator;
 use crate::learn::gail::{ExpertData, GailConfig, GailError};
 use crate::learn::meta::{fly_demos, ExpertPool, TaskDistribution};
 use crate::learn::ppo::PpoConfig;
@@ -210,7 +211,7 @@ fn pool(
     let per_task = if trajectories >= 2 { 2 } else { 1 };
     let tasks = (trajectories / per_task).max(1);
     Ok(ExpertPool::collect(
-        expert,
+        &mut Demonstrator::Policy(expert),
         &dist(),
         tasks,
         per_task,

@@ -45,9 +45,11 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
+use crate::control::ObsPilot;
 use crate::frames::ACTION_MAPPING;
 use crate::policy::Policy;
 use crate::sim::env::Env;
+use crate::sim::params::TaskParams;
 use crate::sim::reference;
 use crate::sim::scenario::Scenario;
 use crate::sim::{Action, Obs, OBS_LAYOUT};
@@ -452,10 +454,35 @@ pub struct DemoGenSummary {
     pub random_actions: usize,
 }
 
-/// Flies `policy` on `scenario` as [`DemoGenConfig`] says and hands every
+/// Who flies the demonstrations.
+pub enum Demonstrator<'a> {
+    /// A policy (the same one on every episode and task).
+    Policy(&'a mut dyn Policy),
+    /// The model-based AUTO controller, rebuilt for every episode on that
+    /// episode's true parameters: what the SITL's AUTO mode flies when a
+    /// recorder asks it for demonstrations of a task.
+    Auto,
+}
+
+impl Demonstrator<'_> {
+    /// The policy that flies an episode with parameters `params`; `slot`
+    /// holds the AUTO controller built for it.
+    pub fn for_episode<'s>(
+        &'s mut self,
+        params: &TaskParams,
+        slot: &'s mut Option<ObsPilot>,
+    ) -> &'s mut dyn Policy {
+        match self {
+            Demonstrator::Policy(p) => &mut **p,
+            Demonstrator::Auto => slot.insert(ObsPilot::new(params)),
+        }
+    }
+}
+
+/// Flies `expert` on `scenario` as [`DemoGenConfig`] says and hands every
 /// pair to `sink` (e.g. [`DemoWriter::push`]); stops at the first sink error.
 pub fn generate<E>(
-    policy: &mut dyn Policy,
+    expert: &mut Demonstrator<'_>,
     scenario: &Scenario,
     cfg: &DemoGenConfig,
     mut sink: impl FnMut(&DemoPair) -> Result<(), E>,
@@ -469,6 +496,8 @@ pub fn generate<E>(
     while written < cfg.pairs {
         let seed = cfg.seed.wrapping_add(episode as u64);
         let mut obs = scenario.reset(&mut env, seed);
+        let mut pilot = None;
+        let policy = expert.for_episode(&scenario.episode_params(seed), &mut pilot);
         summary.episodes += 1;
         let mut ret = 0.0;
         let mut t = 0u32;
@@ -573,10 +602,15 @@ mod tests {
         let cfg = DemoGenConfig::clean(1200, 1000);
         let mut w = DemoWriter::create(&path, &DemoHeader::new("expert", "test")).unwrap();
         let mut kept = Vec::new();
-        let s = generate(&mut expert(), &scenario, &cfg, |p| {
-            kept.push(*p);
-            w.push(p)
-        })
+        let s = generate(
+            &mut Demonstrator::Policy(&mut expert()),
+            &scenario,
+            &cfg,
+            |p| {
+                kept.push(*p);
+                w.push(p)
+            },
+        )
         .unwrap();
         w.finish().unwrap();
         assert_eq!(s.pairs, 1200);
@@ -606,6 +640,31 @@ mod tests {
     }
 
     #[test]
+    fn auto_demos_are_the_controller_on_each_episodes_true_dynamics() {
+        let scenario = Scenario::shipped("heavy").unwrap();
+        let cfg = DemoGenConfig::clean(3 * 500, 1000);
+        let mut pairs = Vec::new();
+        let s = generate(&mut Demonstrator::Auto, &scenario, &cfg, |p| {
+            pairs.push(*p);
+            Ok::<(), DemoError>(())
+        })
+        .unwrap();
+        assert!(s.mean_return > 7000.0, "{s:?}");
+        // Episode by episode, the actions are those of a fresh AUTO
+        // controller built on the scenario's parameters.
+        let mut pilot = None;
+        for p in &pairs {
+            if p.t == 0 {
+                pilot = Some(ObsPilot::new(&scenario.params));
+            }
+            assert_eq!(pilot.as_mut().unwrap().act(&p.obs), p.a, "{p:?}");
+        }
+        // A policy built for the default dynamics would fly other actions.
+        let mut other = ObsPilot::new(&Scenario::default().params);
+        assert!(pairs.iter().take(100).any(|p| other.act(&p.obs) != p.a));
+    }
+
+    #[test]
     fn degraded_demos_score_lower() {
         let scenario = Scenario::default();
         let run = |noise: f64, eps: f64| {
@@ -615,10 +674,15 @@ mod tests {
                 ..DemoGenConfig::clean(20 * 500, 1000)
             };
             let mut pairs = Vec::new();
-            let s = generate(&mut expert(), &scenario, &cfg, |p| {
-                pairs.push(*p);
-                Ok::<(), DemoError>(())
-            })
+            let s = generate(
+                &mut Demonstrator::Policy(&mut expert()),
+                &scenario,
+                &cfg,
+                |p| {
+                    pairs.push(*p);
+                    Ok::<(), DemoError>(())
+                },
+            )
             .unwrap();
             (s, pairs)
         };

@@ -29,7 +29,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
-use super::demos::{DemoPair, Demos};
+use super::demos::{DemoPair, Demonstrator, Demos};
 use super::eval::EpisodeOutcome;
 use super::gail::{ExpertData, GailError};
 use crate::policy::normaliser::{Normaliser, RunningStats};
@@ -118,6 +118,25 @@ pub fn fly_demos(
     action_noise: f64,
     noise_seed: u64,
 ) -> (Vec<DemoPair>, Vec<EpisodeOutcome>) {
+    fly_demos_by(
+        &mut Demonstrator::Policy(policy),
+        scenario,
+        first_seed,
+        episodes,
+        action_noise,
+        noise_seed,
+    )
+}
+
+/// [`fly_demos`] with any [`Demonstrator`].
+pub fn fly_demos_by(
+    expert: &mut Demonstrator<'_>,
+    scenario: &Scenario,
+    first_seed: u64,
+    episodes: usize,
+    action_noise: f64,
+    noise_seed: u64,
+) -> (Vec<DemoPair>, Vec<EpisodeOutcome>) {
     let mut env = Env::new(scenario.params);
     let mut rng = ChaCha8Rng::seed_from_u64(noise_seed ^ 0x6e6f_6973);
     let noise = (action_noise > 0.0)
@@ -128,9 +147,11 @@ pub fn fly_demos(
     for e in 0..episodes {
         let seed = first_seed.wrapping_add(e as u64);
         let mut obs = scenario.reset(&mut env, seed);
+        let mut pilot = None;
+        let flier = expert.for_episode(&scenario.episode_params(seed), &mut pilot);
         let mut ret = 0.0;
         for t in 0u32.. {
-            let mut a = policy.act(&obs);
+            let mut a = flier.act(&obs);
             if let Some(n) = &noise {
                 for v in &mut a {
                     *v = (*v as f64 + n.sample(&mut rng)).clamp(-1.0, 1.0) as f32;
@@ -198,7 +219,7 @@ impl ExpertPool {
     /// demonstrated by `expert` over `episodes_per_task` episodes with
     /// `action_noise` (0 = the expert as is).
     pub fn collect(
-        expert: &mut dyn Policy,
+        expert: &mut Demonstrator<'_>,
         dist: &TaskDistribution,
         n_tasks: usize,
         episodes_per_task: usize,
@@ -211,7 +232,7 @@ impl ExpertPool {
             let sc = task.scenario();
             let first = demo_seed_base(seed).wrapping_add(i * episodes_per_task as u64);
             let (pairs, out) =
-                fly_demos(expert, &sc, first, episodes_per_task, action_noise, first);
+                fly_demos_by(expert, &sc, first, episodes_per_task, action_noise, first);
             let data = ExpertData::from_pairs(&pairs, task.params.mdp.max_steps)?;
             tasks.push(ExpertTask {
                 mean_return: out.iter().map(|o| o.ret).sum::<f64>() / out.len().max(1) as f64,
@@ -292,6 +313,7 @@ pub fn task_seed(seed: u64, i: u64) -> u64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::learn::demos::Demonstrator;
     use crate::sim::{Action, Obs};
 
     struct Hover;
@@ -350,7 +372,8 @@ mod tests {
     #[test]
     fn pool_collects_tasks_and_counts_failures() {
         let dist = TaskDistribution::new(Scenario::shipped("randomized").unwrap(), 0.5);
-        let pool = ExpertPool::collect(&mut Hover, &dist, 3, 2, 0.0, 9).unwrap();
+        let pool = ExpertPool::collect(&mut Demonstrator::Policy(&mut Hover), &dist, 3, 2, 0.0, 9)
+            .unwrap();
         assert_eq!(pool.tasks.len(), 3);
         assert_eq!(pool.trajectories(), 6);
         // Hovering always falls: every episode is a failure end.
