@@ -62,7 +62,7 @@ impl std::str::FromStr for ExpertArg {
 impl std::fmt::Display for ExpertArg {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
-            ExpertArg::Auto => f.write_str("the AUTO controller (true dynamics)"),
+            ExpertArg::Auto => f.write_str("auto"),
             ExpertArg::File(p) => write!(f, "{}", p.display()),
         }
     }

@@ -1,21 +1,24 @@
 //! `metafly eval`: deterministic evaluation of a policy file on a scenario.
 
-use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::{Context, Result};
 use clap::Args;
 
-use metafly::learn::eval::evaluate;
-use metafly::policy::PolicyFile;
+use metafly::control::ObsPilot;
+use metafly::learn::demos::Demonstrator;
+use metafly::learn::eval::{evaluate, run_episode, EvalSummary};
+use metafly::sim::env::{python_draws, Env};
 
 use super::bench::scenario_arg;
+use super::demos::ExpertArg;
 
 #[derive(Args, Debug)]
 pub struct EvalArgs {
-    /// Policy file to evaluate.
+    /// Policy file to evaluate, or `auto` for the model-based AUTO
+    /// controller on each episode's true dynamics (the second expert).
     #[arg(long)]
-    pub policy: PathBuf,
+    pub policy: ExpertArg,
     /// Scenario: a shipped name or a path to a .toml file.
     #[arg(long, default_value = "sitl/scenarios/default.toml")]
     pub scenario: String,
@@ -32,24 +35,45 @@ pub struct EvalArgs {
 
 pub fn run(a: EvalArgs) -> Result<ExitCode> {
     anyhow::ensure!(a.episodes > 0, "--episodes must be positive");
-    let file = PolicyFile::load(&a.policy)?;
+    let mut expert = a.policy.load()?;
     let scenario = scenario_arg(&a.scenario).context("loading the scenario")?;
-    let mut policy = file.policy();
-    let (s, _) = evaluate(
-        &mut policy,
-        |seed| scenario.episode_params(seed),
-        a.seed,
-        a.episodes,
-    );
+    let outcomes = match expert.demonstrator() {
+        Demonstrator::Policy(policy) => {
+            evaluate(
+                policy,
+                |seed| scenario.episode_params(seed),
+                a.seed,
+                a.episodes,
+            )
+            .1
+        }
+        Demonstrator::Auto => {
+            let mut env = Env::new(scenario.params);
+            (a.seed..a.seed + a.episodes as u64)
+                .map(|seed| {
+                    let p = scenario.episode_params(seed);
+                    let draws = python_draws(seed, &p.mdp);
+                    run_episode(&mut ObsPilot::new(&p), &mut env, p, draws, seed)
+                })
+                .collect()
+        }
+    };
+    let s = EvalSummary::from_outcomes(&outcomes);
+    let failed: Vec<u64> = outcomes
+        .iter()
+        .filter(|o| o.failure.is_some())
+        .map(|o| o.seed)
+        .collect();
     if a.json {
         let mut v = serde_json::to_value(&s)?;
-        v["policy"] = a.policy.display().to_string().into();
+        v["failed_seeds"] = failed.into();
+        v["policy"] = a.policy.to_string().into();
         v["scenario"] = scenario.name.clone().into();
         println!("{v}");
     } else {
         println!(
             "policy {} on scenario {} (seeds {}..{})",
-            a.policy.display(),
+            a.policy,
             scenario.name,
             a.seed,
             a.seed + a.episodes as u64 - 1
@@ -64,6 +88,7 @@ pub fn run(a: EvalArgs) -> Result<ExitCode> {
             "{:<22} {:>10.3}",
             "mean final distance m", s.mean_final_distance_m
         );
+        println!("{:<22} {:?}", "failed seeds", failed);
     }
     Ok(ExitCode::SUCCESS)
 }

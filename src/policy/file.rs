@@ -74,6 +74,14 @@ pub enum PolicyFileError {
         /// The I/O error.
         source: io::Error,
     },
+    /// A file's content was refused; `source` says why.
+    #[error("{path}: {source}")]
+    InFile {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong with its content.
+        source: Box<PolicyFileError>,
+    },
     /// The file could not be written (the target is left as it was).
     #[error("cannot write policy file {path}: {source}")]
     Write {
@@ -383,7 +391,10 @@ impl PolicyFile {
             path: path.to_path_buf(),
             source,
         })?;
-        PolicyFile::from_json(&bytes)
+        PolicyFile::from_json(&bytes).map_err(|e| PolicyFileError::InFile {
+            path: path.to_path_buf(),
+            source: Box::new(e),
+        })
     }
 
     /// Writes the file atomically: to a temporary file in the same

@@ -1,0 +1,129 @@
+//! Integration test of `metafly eval` and `metafly demos` through the real
+//! binary: the JSON keys the issues name, the shipped policies and the
+//! model-based expert scored on the same episodes, and clear refusals of
+//! bad files and flags.
+
+mod common;
+
+use common::{metafly, root};
+
+fn eval_json(args: &[&str]) -> serde_json::Value {
+    let out = metafly()
+        .current_dir(root())
+        .args(["eval", "--json"])
+        .args(args)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+#[test]
+fn eval_reports_the_named_keys_for_files_and_for_auto() {
+    for policy in ["policies/expert.json", "policies/meta.json", "auto"] {
+        let v = eval_json(&["--policy", policy, "--episodes", "12", "--seed", "1000"]);
+        for key in [
+            "episodes",
+            "mean_return",
+            "median_return",
+            "failure_rate",
+            "mean_length",
+            "arrival_rate",
+            "mean_final_distance_m",
+        ] {
+            assert!(v[key].is_number(), "{policy}: {key} missing in {v}");
+        }
+        assert_eq!(v["episodes"], 12);
+        for rate in ["failure_rate", "arrival_rate"] {
+            let r = v[rate].as_f64().unwrap();
+            assert!((0.0..=1.0).contains(&r), "{policy}: {rate} = {r}");
+        }
+        let failed = v["failed_seeds"].as_array().unwrap();
+        let rate = v["failure_rate"].as_f64().unwrap();
+        assert_eq!(failed.len() as f64, (rate * 12.0).round(), "{v}");
+        // Every one of these flies far better than hovering (268).
+        assert!(v["mean_return"].as_f64().unwrap() > 6000.0, "{policy}: {v}");
+    }
+    // AUTO knows the true dynamics of whichever scenario it flies.
+    let heavy = eval_json(&["--policy", "auto", "--scenario", "heavy", "--episodes", "6"]);
+    assert!(heavy["mean_return"].as_f64().unwrap() > 7000.0, "{heavy}");
+}
+
+#[test]
+fn auto_demos_are_written_and_read_back() {
+    let dir = common::tempdir();
+    let out = dir.path().join("auto.jsonl");
+    let st = metafly()
+        .current_dir(root())
+        .args([
+            "demos",
+            "--expert",
+            "auto",
+            "--scenario",
+            "windy",
+            "--pairs",
+            "600",
+        ])
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    let d = metafly::learn::demos::read(&out).unwrap();
+    assert_eq!(d.pairs.len(), 600);
+    assert!(
+        d.header.source.starts_with("auto on scenario windy"),
+        "{:?}",
+        d.header
+    );
+}
+
+#[test]
+fn bad_policy_files_and_flags_are_refused_clearly() {
+    let dir = common::tempdir();
+    let corrupt = dir.path().join("corrupt.json");
+    std::fs::write(
+        &corrupt,
+        b"{\"format\": \"metafly-policy/1\", \"weights\": [",
+    )
+    .unwrap();
+    let cases: [(Vec<String>, &str); 3] = [
+        (
+            vec!["--policy".into(), "no/such/file.json".into()],
+            "no/such/file.json",
+        ),
+        (
+            vec!["--policy".into(), corrupt.display().to_string()],
+            "corrupt.json",
+        ),
+        (
+            vec![
+                "--policy".into(),
+                "auto".into(),
+                "--episodes".into(),
+                "0".into(),
+            ],
+            "--episodes",
+        ),
+    ];
+    for (args, needle) in cases {
+        let out = metafly()
+            .current_dir(root())
+            .arg("eval")
+            .args(&args)
+            .output()
+            .unwrap();
+        assert!(!out.status.success(), "{args:?} should fail");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(needle), "{args:?}: {err}");
+        assert!(!err.contains("panicked"), "{args:?}: {err}");
+    }
+}
