@@ -29,6 +29,8 @@ pub enum TrainCommand {
     Reptile(Box<ReptileArgs>),
     /// Reptile + GAIL over demonstrated tasks (Algorithm 2).
     ReptileGail(Box<ReptileGailArgs>),
+    /// Distil a model-based teacher into an MLP: behaviour cloning, then DAgger.
+    Distill(Box<DistillArgs>),
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -159,6 +161,7 @@ pub fn run(cmd: TrainCommand) -> Result<ExitCode> {
         TrainCommand::Gail(a) => gail(*a),
         TrainCommand::Reptile(a) => reptile(*a),
         TrainCommand::ReptileGail(a) => reptile_gail(*a),
+        TrainCommand::Distill(a) => distill(*a),
     }
 }
 
@@ -320,6 +323,220 @@ fn ppo(a: PpoArgs) -> Result<ExitCode> {
         ppo.env_steps,
         wall,
         ppo.env_steps as f64 / wall,
+        a.out.display(),
+        curve_path.display()
+    );
+    if let Some(e) = &eval {
+        print_final_eval(&eval_scenario.name, e);
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+// ---------------------------------------------------------------------------
+// Distillation.
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum Teacher {
+    /// The AUTO controller (cascade + recovery planner on the true dynamics).
+    Auto,
+}
+
+#[derive(Args, Debug)]
+pub struct DistillArgs {
+    /// Scenario the teacher and student fly: a shipped name or a .toml path.
+    #[arg(long, default_value = "sitl/scenarios/default.toml")]
+    pub scenario: String,
+    /// The teacher whose actions label every visited observation.
+    #[arg(long, value_enum, default_value = "auto")]
+    pub teacher: Teacher,
+    /// Start from this policy file (its networks and normaliser; it needs a critic).
+    #[arg(long)]
+    pub init: Option<PathBuf>,
+    /// Env steps to collect (whole rounds; at least one).
+    #[arg(long, default_value_t = 1_000_000)]
+    pub steps: u64,
+    /// Training seed (network init, β-mixing, episode seeds far from evaluation seeds).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Output policy file.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// TOML file of distillation hyper-parameters (keys of `DistillConfig`).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Learning-curve CSV (default: beside --out, .curve.csv).
+    #[arg(long)]
+    pub curve: Option<PathBuf>,
+    /// Scenario of checkpoint selection and of the final evaluation (default: the training scenario).
+    #[arg(long)]
+    pub eval_scenario: Option<String>,
+    /// Checkpoint selection every this many rounds (0 = off: keep the last):
+    /// the deterministic student on validation seeds, the best (fewest
+    /// failures, then highest mean return) is written.
+    #[arg(long, default_value_t = 1)]
+    pub select_every: usize,
+    /// First validation seed of checkpoint selection (keep it apart from 1000..).
+    #[arg(long, default_value_t = 5000)]
+    pub select_seed: u64,
+    /// Validation episodes per checkpoint.
+    #[arg(long, default_value_t = 400)]
+    pub select_episodes: usize,
+    /// Only consider checkpoints after this many rounds.
+    #[arg(long, default_value_t = 0)]
+    pub select_after: usize,
+    /// Episodes of the final deterministic evaluation stored in the file's provenance (seeds 1000..).
+    #[arg(long, default_value_t = 200)]
+    pub eval_episodes: usize,
+    /// Threads (env stepping, labelling, evaluation).
+    #[arg(long, default_value_t = 2)]
+    pub threads: usize,
+}
+
+fn distill(a: DistillArgs) -> Result<ExitCode> {
+    use metafly::learn::distill::{DistillConfig, Distiller};
+    anyhow::ensure!(a.steps > 0, "--steps must be positive");
+    anyhow::ensure!(a.threads > 0, "--threads must be positive");
+    let Teacher::Auto = a.teacher;
+    let scenario = scenario_arg(&a.scenario).context("loading the scenario")?;
+    let eval_scenario = match &a.eval_scenario {
+        Some(s) => scenario_arg(s).context("loading the evaluation scenario")?,
+        None => scenario.clone(),
+    };
+    let cfg: DistillConfig = read_overlay(DistillConfig::default(), &a.config)?;
+    cfg.validate()?;
+    // Labelling runs on the rayon pool; size it to --threads (the first
+    // call wins, which is this one in a `train distill` process).
+    let _ = rayon::ThreadPoolBuilder::new()
+        .num_threads(a.threads)
+        .build_global();
+    let mut learner = match &a.init {
+        None => Distiller::new(cfg.clone(), scenario.clone(), a.seed, a.steps)?,
+        Some(p) => {
+            let f = PolicyFile::load(p)?;
+            Distiller::from_parts(
+                cfg.clone(),
+                scenario.clone(),
+                f.model().clone(),
+                f.params().to_vec(),
+                f.normaliser().clone(),
+                a.seed,
+                a.steps,
+            )
+            .with_context(|| format!("{}: cannot distil into it", p.display()))?
+        }
+    };
+    let curve_path = a
+        .curve
+        .clone()
+        .unwrap_or_else(|| default_curve_path(&a.out));
+    let mut curve = Csv::create(
+        &curve_path,
+        "env_steps,episodes,mean_return,mean_length,failure_rate,wall_time_s,\
+         round,beta,dataset,recovery_fraction,disagreement,bc_loss,value_loss,learning_rate,\
+         val_mean_return,val_failure_rate",
+    )?;
+    // Physics is cheap next to labelling: one env thread, the rest of the
+    // cores label on the rayon pool.
+    let mut venv = VecEnv::new(scenario.clone(), cfg.n_envs, training_seed_base(a.seed), 1);
+    learner.attach(&venv);
+    let bar = steps_bar(a.steps);
+    let t0 = Instant::now();
+    let snapshot = |l: &Distiller, wall: f64| {
+        PolicyFile::new(
+            l.model.clone(),
+            l.params.clone(),
+            l.normaliser.clone(),
+            provenance(a.seed, l.env_steps, wall, None),
+        )
+    };
+    let mut best: Option<(usize, f64, PolicyFile)> = None;
+    while learner.env_steps < a.steps {
+        let s = learner.round(&mut venv);
+        let last = learner.env_steps >= a.steps;
+        let mut val = (String::new(), String::new());
+        if a.select_every > 0
+            && s.round > a.select_after
+            && (s.round.is_multiple_of(a.select_every) || last)
+        {
+            let file = snapshot(&learner, t0.elapsed().as_secs_f64())?;
+            let v = evaluate_parallel(
+                &file,
+                &eval_scenario,
+                a.select_seed,
+                a.select_episodes,
+                a.threads,
+            );
+            let fails = (v.failure_rate * v.episodes as f64).round() as usize;
+            val = (
+                format!("{:.3}", v.mean_return),
+                format!("{:.4}", v.failure_rate),
+            );
+            let better = best
+                .as_ref()
+                .is_none_or(|(f, m, _)| fails < *f || (fails == *f && v.mean_return > *m));
+            if better {
+                best = Some((fails, v.mean_return, file));
+            }
+        }
+        curve.row(&[
+            s.env_steps.to_string(),
+            s.episodes.to_string(),
+            format!("{:.3}", s.mean_return),
+            format!("{:.2}", s.mean_length),
+            format!("{:.4}", s.failure_rate),
+            format!("{:.3}", t0.elapsed().as_secs_f64()),
+            s.round.to_string(),
+            format!("{:.4}", s.beta),
+            s.dataset.to_string(),
+            format!("{:.4}", s.recovery_fraction),
+            format!("{:.4}", s.disagreement),
+            format!("{:.5}", s.bc_loss),
+            format!("{:.5}", s.value_loss),
+            format!("{:.3e}", s.learning_rate),
+            val.0.clone(),
+            val.1.clone(),
+        ])?;
+        bar.set_position(s.env_steps.min(a.steps));
+        bar.set_message(format!(
+            "round {} β {:.2} fail {:.1}% | val {} fail {}",
+            s.round,
+            s.beta,
+            100.0 * s.failure_rate,
+            val.0,
+            val.1
+        ));
+    }
+    let wall = t0.elapsed().as_secs_f64();
+    bar.finish_and_clear();
+    drop(venv);
+    let file = match best {
+        Some((fails, mean, file)) => {
+            eprintln!(
+                "selected the checkpoint at {} env steps: {fails} failures in {} validation episodes from seed {}, mean return {mean:.1}",
+                file.provenance.env_steps, a.select_episodes, a.select_seed
+            );
+            file
+        }
+        None => snapshot(&learner, wall)?,
+    };
+    let steps_at = file.provenance.env_steps;
+    let eval = (a.eval_episodes > 0)
+        .then(|| evaluate_parallel(&file, &eval_scenario, 1000, a.eval_episodes, a.threads));
+    let mut file = file;
+    file.provenance = provenance(a.seed, learner.env_steps, wall, eval.as_ref());
+    if steps_at != learner.env_steps {
+        if let Some(e) = file.provenance.evaluation.as_mut() {
+            e.insert("selected_at_env_steps".into(), steps_at.into());
+        }
+    }
+    save_policy(&file, &a.out)?;
+    eprintln!(
+        "distilled {} env steps ({} labelled samples, {} rounds) in {:.1} s ({:.0} steps/s); wrote {} and {}",
+        learner.env_steps,
+        learner.data.len(),
+        learner.round,
+        wall,
+        learner.env_steps as f64 / wall,
         a.out.display(),
         curve_path.display()
     );

@@ -46,6 +46,20 @@ impl Auto {
     pub fn planned_steps(&self) -> u64 {
         self.planner.planned_steps()
     }
+
+    /// Shadow mode: the action AUTO would take from `s` towards `target`
+    /// [px], without assuming it is applied. The planner advances (its
+    /// warm-start plan and random stream, as in [`Controller::act`]); the
+    /// motor-filter copy does not, so the caller reports whatever actually
+    /// drove the motors with [`Controller::applied`]. `label` then
+    /// `applied(label)` is exactly `act`.
+    pub fn label(&mut self, s: &FrameState, target: [f64; 2]) -> Action {
+        // The cascade holds no heap data: saving it is a plain copy.
+        let cascade = self.cascade.clone();
+        let a = Controller::act(self, s, target);
+        self.cascade = cascade;
+        a
+    }
 }
 
 impl Controller for Auto {

@@ -74,6 +74,35 @@ impl ObsPilot {
     pub fn reset(&mut self) {
         self.auto.reset(&self.params);
     }
+
+    /// The task this pilot flies.
+    pub fn params(&self) -> &TaskParams {
+        &self.params
+    }
+
+    /// Shadow mode (DAgger labels): the action AUTO would take on `obs`
+    /// while someone else flies. Nothing is assumed applied: report the
+    /// action that did drive the motors with [`ObsPilot::applied`] before
+    /// the next call. `label` then `applied(label)` is exactly
+    /// [`Policy::act`]. Non-finite observations get the hover action.
+    pub fn label(&mut self, obs: &Obs) -> Action {
+        if obs.iter().any(|v| !v.is_finite()) {
+            return [0.0, 0.0];
+        }
+        let (s, target) = state_from_obs(obs, self.params.mdp.box_size);
+        self.auto.label(&s, target)
+    }
+
+    /// `action` drove the motors for the last step (see [`ObsPilot::label`]).
+    pub fn applied(&mut self, action: Action) {
+        self.auto.applied(action);
+    }
+
+    /// True while the recovery planner is flying (after the last
+    /// [`ObsPilot::label`] or [`Policy::act`]).
+    pub fn recovering(&self) -> bool {
+        self.auto.recovering()
+    }
 }
 
 impl Policy for ObsPilot {

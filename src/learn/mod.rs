@@ -2,6 +2,7 @@
 //!
 //! * [`demos`]: the demonstration file format, its reader (also for the
 //!   reference `expert_demos.jsonl`) and a streaming, atomic writer.
+//! * [`distill`]: behaviour cloning + DAgger of the AUTO controller into an MLP.
 //! * [`eval`]: deterministic evaluation over episode seeds.
 //! * [`ppo`]: PPO after SB3/CleanRL, over [`crate::sim::vec_env::VecEnv`].
 //! * [`gail`]: GAIL's discriminator, reward and learner over PPO.
@@ -10,6 +11,7 @@
 //! * [`reptile`]: Reptile (Algorithm 1) and Reptile + GAIL (Algorithm 2).
 
 pub mod demos;
+pub mod distill;
 pub mod eval;
 pub mod gail;
 pub mod meta;

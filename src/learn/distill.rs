@@ -1,0 +1,1082 @@
+//! Distillation of the model-based AUTO controller into an MLP policy:
+//! behaviour cloning on the teacher's own rollouts, then DAgger.
+//!
+//! A round rolls out the current mixture policy in a [`VecEnv`]: at every
+//! step each env flies the teacher's action with probability β and the
+//! student's deterministic action otherwise, and every visited observation
+//! is labelled with the teacher's action. The labelled samples join one
+//! aggregated data set (DAgger keeps every round's samples), and the student
+//! is retrained on all of it. Round 0 (and the first `bc_rounds` rounds) use
+//! β = 1: plain behaviour cloning on the teacher's own trajectories. Later
+//! rounds use `β_k = beta0 · beta_decay^(k − bc_rounds)`, so the data moves
+//! to the states the student itself reaches, including its own mistakes.
+//!
+//! **The teacher in shadow.** The teacher ([`ObsPilot`], the AUTO cascade
+//! plus its CEM recovery planner) is stateful: a copy of the motor filter, a
+//! warm-start plan and a random stream. Each env has its own teacher, reset
+//! at each episode start, fed the same observations the student sees;
+//! [`ObsPilot::label`] gives its action without assuming it is flown, and
+//! [`ObsPilot::applied`] then reports the action that did drive the motors.
+//! So off its own trajectory the motor-filter copy follows the motors that
+//! were really commanded, and the planner re-plans from the true state each
+//! step (its warm start is only a starting point of the search): the label
+//! is what AUTO would do from that state. On its own trajectory (β = 1) the
+//! labels are exactly its actions (tested).
+//!
+//! **Loss.** Weighted MSE between the actor's Gaussian mean and the label
+//! ([`bc_loss`]); a label at an action bound with the mean beyond it costs
+//! nothing, because flight clips the mean to [−1, 1] (the planner flies
+//! bang-bang, and chasing ±1 exactly would waste capacity). Samples in
+//! which the recovery planner is flying and samples early in an episode
+//! (where every failure happens) can be weighted up.
+//!
+//! **Normaliser.** As in PPO: the observation statistics of the aggregated
+//! data set are frozen into a [`Normaliser`] after the first round and every
+//! `normalise_every` rounds, folded into the first layers
+//! ([`fold_normaliser`]) so the networks' function is unchanged, and stored
+//! with the policy.
+//!
+//! **Value head.** The critic is fitted to the discounted returns of the
+//! rollouts (in PPO's scaled reward units, bootstrapped at time-limit
+//! truncation), so `metafly train ppo --init` can fine-tune the result.
+//!
+//! **Cost.** Labelling is the expensive part (the planner runs a CEM search
+//! during recoveries); it runs per env in parallel on the rayon pool, and
+//! each env's labels depend only on its own teacher, so results are the same
+//! for any thread count.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use super::ppo::fold_normaliser;
+use crate::control::ObsPilot;
+use crate::nn::{clip_grad_norm, Activation, ActorCritic, Adam, AdamConfig, Mlp, MlpWorkspace};
+use crate::nn::{clip_unit, Real};
+use crate::policy::normaliser::{Normaliser, RunningStats};
+use crate::policy::MlpPolicy;
+use crate::sim::scenario::Scenario;
+use crate::sim::vec_env::{EpisodeEnd, EpisodeStats, VecEnv};
+use crate::sim::{Action, Obs, ACT_DIM, OBS_DIM};
+
+/// Errors of the distillation learner's configuration and inputs.
+#[derive(Debug, thiserror::Error)]
+pub enum DistillError {
+    /// A hyper-parameter is out of range.
+    #[error("invalid distillation configuration: {0}")]
+    Config(String),
+    /// The starting model does not fit.
+    #[error("unusable starting model: {0}")]
+    Model(String),
+}
+
+/// Hyper-parameters of [`Distiller`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DistillConfig {
+    /// Parallel envs.
+    pub n_envs: usize,
+    /// Steps per env per round (a round labels `n_envs × round_steps` samples).
+    pub round_steps: usize,
+    /// Rounds flown by the teacher alone (β = 1: behaviour cloning).
+    pub bc_rounds: usize,
+    /// β of the first DAgger round (probability that a step flies the teacher).
+    pub beta0: f64,
+    /// β shrinks by this factor per DAgger round.
+    pub beta_decay: f64,
+    /// Minibatch gradient samples per collected sample: each round takes
+    /// `replay · new samples / batch_size` minibatch steps, minibatches
+    /// drawn uniformly from the whole aggregated data set.
+    pub replay: f64,
+    /// Minibatch size.
+    pub batch_size: usize,
+    /// Adam learning rate at the start.
+    pub learning_rate: f64,
+    /// The learning rate falls linearly to this fraction of the start over the run.
+    pub lr_final_frac: f64,
+    /// Adam ε.
+    pub adam_eps: f64,
+    /// L2 coefficient (Adam `weight_decay`).
+    pub weight_decay: f64,
+    /// Gradient-norm bound per network.
+    pub max_grad_norm: f64,
+    /// Hidden widths of actor and critic.
+    pub hidden: Vec<usize>,
+    /// Hidden activation.
+    pub activation: Activation,
+    /// Log standard deviation stored with the policy (not trained here; the
+    /// exploration a PPO fine-tune starts with).
+    pub log_std_init: f64,
+    /// Loss weight of samples in which the teacher's recovery planner flies.
+    pub recovery_weight: f64,
+    /// Samples within this many steps of an episode start get `early_weight`.
+    pub early_steps: u32,
+    /// Loss weight of early samples (multiplies `recovery_weight`).
+    pub early_weight: f64,
+    /// A label at ±1 with the mean beyond it costs nothing (flight clips).
+    pub saturation_aware: bool,
+    /// Refit the normaliser from the data set after round 0 and every this
+    /// many rounds (0 = only after round 0).
+    pub normalise_every: usize,
+    /// Fit the critic to the rollouts' discounted returns.
+    pub fit_value: bool,
+    /// Discount of the value targets.
+    pub gamma: f64,
+    /// Reward scale of the value targets (PPO's `reward_scale`, so that a
+    /// PPO fine-tune starts with a matching critic).
+    pub reward_scale: f64,
+}
+
+impl Default for DistillConfig {
+    fn default() -> Self {
+        DistillConfig {
+            n_envs: 64,
+            round_steps: 250,
+            bc_rounds: 1,
+            beta0: 0.5,
+            beta_decay: 0.5,
+            replay: 8.0,
+            batch_size: 512,
+            learning_rate: 1e-3,
+            lr_final_frac: 0.1,
+            adam_eps: 1e-8,
+            weight_decay: 0.0,
+            max_grad_norm: 1.0,
+            hidden: vec![128, 128],
+            activation: Activation::Relu,
+            log_std_init: -1.0,
+            recovery_weight: 4.0,
+            early_steps: 75,
+            early_weight: 2.0,
+            saturation_aware: true,
+            normalise_every: 0,
+            fit_value: true,
+            gamma: 0.99,
+            reward_scale: 0.05,
+        }
+    }
+}
+
+impl DistillConfig {
+    /// Samples labelled per round.
+    pub fn round_len(&self) -> usize {
+        self.n_envs * self.round_steps
+    }
+
+    /// Checks the values are usable.
+    pub fn validate(&self) -> Result<(), DistillError> {
+        let err = |m: String| Err(DistillError::Config(m));
+        if self.n_envs == 0 || self.round_steps == 0 || self.batch_size == 0 {
+            return err("n_envs, round_steps and batch_size must be positive".into());
+        }
+        for (k, v) in [
+            ("replay", self.replay),
+            ("learning_rate", self.learning_rate),
+            ("adam_eps", self.adam_eps),
+            ("max_grad_norm", self.max_grad_norm),
+            ("recovery_weight", self.recovery_weight),
+            ("early_weight", self.early_weight),
+            ("reward_scale", self.reward_scale),
+        ] {
+            if !(v > 0.0 && v.is_finite()) {
+                return err(format!("{k} must be positive and finite, got {v}"));
+            }
+        }
+        for (k, v) in [
+            ("beta0", self.beta0),
+            ("beta_decay", self.beta_decay),
+            ("lr_final_frac", self.lr_final_frac),
+            ("gamma", self.gamma),
+        ] {
+            if !(0.0..=1.0).contains(&v) {
+                return err(format!("{k} must lie in [0, 1], got {v}"));
+            }
+        }
+        if !(self.weight_decay >= 0.0 && self.weight_decay.is_finite()) {
+            return err(format!(
+                "weight_decay must be finite and >= 0, got {}",
+                self.weight_decay
+            ));
+        }
+        if !self.log_std_init.is_finite() {
+            return err("log_std_init must be finite".into());
+        }
+        if self.hidden.is_empty() || self.hidden.contains(&0) {
+            return err("hidden widths must be positive".into());
+        }
+        Ok(())
+    }
+
+    /// The actor-critic architecture of this configuration.
+    pub fn model(&self) -> ActorCritic {
+        let sizes = |out| {
+            let mut s = vec![OBS_DIM];
+            s.extend(&self.hidden);
+            s.push(out);
+            s
+        };
+        ActorCritic {
+            actor: Mlp::new(&sizes(ACT_DIM), self.activation).expect("validated widths"),
+            critic: Some(Mlp::new(&sizes(1), self.activation).expect("validated widths")),
+        }
+    }
+
+    /// β of round `round` (0-based).
+    pub fn beta(&self, round: usize) -> f64 {
+        if round < self.bc_rounds {
+            1.0
+        } else {
+            self.beta0 * self.beta_decay.powi((round - self.bc_rounds) as i32)
+        }
+    }
+}
+
+/// Weighted behaviour-cloning loss of Gaussian means against labels:
+/// `Σ_i w_i Σ_k e_ik² / Σ_i w_i` with `e = μ − a`, except that with
+/// `saturation_aware` a label at a bound (|a| ≥ 1) with the mean beyond it
+/// has `e = 0`. `means` and `labels` are `batch × ACT_DIM`, `weights` one per
+/// sample. Overwrites `d_means` with ∂loss/∂μ and returns the loss (0 for
+/// zero total weight).
+pub fn bc_loss<T: Real>(
+    means: &[T],
+    labels: &[T],
+    weights: &[T],
+    saturation_aware: bool,
+    d_means: &mut [T],
+) -> T {
+    assert!(
+        means.len() == labels.len()
+            && d_means.len() == means.len()
+            && means.len() == weights.len() * ACT_DIM,
+        "bc_loss: mismatched lengths"
+    );
+    let total = weights.iter().fold(T::ZERO, |s, &w| s + w);
+    if total <= T::ZERO {
+        d_means.iter_mut().for_each(|d| *d = T::ZERO);
+        return T::ZERO;
+    }
+    let inv = T::ONE / total;
+    let two = T::from_f64(2.0);
+    let mut loss = T::ZERO;
+    for (i, &w) in weights.iter().enumerate() {
+        for k in 0..ACT_DIM {
+            let j = i * ACT_DIM + k;
+            let (mu, a) = (means[j], labels[j]);
+            let beyond = (a >= T::ONE && mu > a) || (a <= -T::ONE && mu < a);
+            let e = if saturation_aware && beyond {
+                T::ZERO
+            } else {
+                mu - a
+            };
+            loss += w * e * e;
+            d_means[j] = two * w * e * inv;
+        }
+    }
+    loss * inv
+}
+
+/// Mean squared error over the samples whose target is finite (a NaN
+/// target is a return not known yet); writes ∂/∂v (0 for masked samples).
+pub fn masked_value_loss<T: Real>(values: &[T], targets: &[T], d_values: &mut [T]) -> T {
+    assert!(values.len() == targets.len() && d_values.len() == values.len());
+    let n = targets.iter().filter(|t| t.is_finite()).count();
+    if n == 0 {
+        d_values.iter_mut().for_each(|d| *d = T::ZERO);
+        return T::ZERO;
+    }
+    let inv = T::ONE / T::from_f64(n as f64);
+    let mut loss = T::ZERO;
+    for ((d, &v), &t) in d_values.iter_mut().zip(values).zip(targets) {
+        if t.is_finite() {
+            let e = v - t;
+            loss += e * e;
+            *d = T::from_f64(2.0) * e * inv;
+        } else {
+            *d = T::ZERO;
+        }
+    }
+    loss * inv
+}
+
+/// The aggregated DAgger data set: every labelled sample of every round.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Dataset {
+    /// Raw observations the labels were made on.
+    pub obs: Vec<Obs>,
+    /// The teacher's actions (labels), in [−1, 1]².
+    pub labels: Vec<Action>,
+    /// Loss weights.
+    pub weights: Vec<f32>,
+    /// Discounted scaled return from the sample on (NaN until its episode ends).
+    pub returns: Vec<f32>,
+    /// The round each sample was collected in.
+    pub round: Vec<u32>,
+}
+
+impl Dataset {
+    /// Samples held.
+    pub fn len(&self) -> usize {
+        self.obs.len()
+    }
+
+    /// True when empty.
+    pub fn is_empty(&self) -> bool {
+        self.obs.is_empty()
+    }
+
+    /// Appends one sample with an unknown return; returns its index.
+    pub fn push(&mut self, obs: Obs, label: Action, weight: f32, round: u32) -> usize {
+        self.obs.push(obs);
+        self.labels.push(label);
+        self.weights.push(weight);
+        self.returns.push(f32::NAN);
+        self.round.push(round);
+        self.obs.len() - 1
+    }
+
+    /// Per-dimension statistics of every observation held.
+    pub fn obs_stats(&self) -> RunningStats {
+        let mut s = RunningStats::new(OBS_DIM);
+        s.push_rows(self.obs.as_flattened());
+        s
+    }
+}
+
+/// Figures of one round, for progress bars and learning curves.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct RoundStats {
+    /// Rounds done.
+    pub round: usize,
+    /// β the round flew with.
+    pub beta: f64,
+    /// Env steps so far.
+    pub env_steps: u64,
+    /// Episodes finished so far.
+    pub episodes: u64,
+    /// Episodes finished in this round.
+    pub round_episodes: usize,
+    /// Their mean return (NaN if none finished).
+    pub mean_return: f64,
+    /// Their mean length.
+    pub mean_length: f64,
+    /// Their failure fraction.
+    pub failure_rate: f64,
+    /// Fraction of this round's labels made by the recovery planner.
+    pub recovery_fraction: f64,
+    /// Fraction of this round's steps on which student and teacher differ
+    /// by more than 0.1 in some action component.
+    pub disagreement: f64,
+    /// Samples in the aggregated data set.
+    pub dataset: usize,
+    /// Mean weighted BC loss over the round's minibatches.
+    pub bc_loss: f64,
+    /// Mean value loss over the round's minibatches.
+    pub value_loss: f64,
+    /// Learning rate of the round.
+    pub learning_rate: f64,
+    /// Minibatch steps of the round.
+    pub minibatches: usize,
+}
+
+/// One env's running episode.
+#[derive(Clone, Debug, Default)]
+struct Pending {
+    /// Data-set indices of the episode's samples and their env rewards.
+    steps: Vec<(usize, f64)>,
+}
+
+/// The DAgger learner: student model, teacher copies, aggregated data.
+pub struct Distiller {
+    /// Configuration.
+    pub cfg: DistillConfig,
+    /// Architecture.
+    pub model: ActorCritic,
+    /// Flat parameters `[actor | log_std | critic]`.
+    pub params: Vec<f32>,
+    /// The frozen normaliser applied to every network input.
+    pub normaliser: Normaliser,
+    /// Every labelled sample so far.
+    pub data: Dataset,
+    /// Env steps collected so far.
+    pub env_steps: u64,
+    /// Episodes finished so far.
+    pub episodes: u64,
+    /// Rounds done.
+    pub round: usize,
+    scenario: Scenario,
+    teachers: Vec<ObsPilot>,
+    pending: Vec<Pending>,
+    ep_step: Vec<u32>,
+    adam_actor: Adam<f32>,
+    adam_critic: Adam<f32>,
+    rng: ChaCha8Rng,
+    total_steps: u64,
+    ws_actor: MlpWorkspace<f32>,
+    ws_critic: MlpWorkspace<f32>,
+}
+
+/// What one env's teacher said at one step.
+#[derive(Clone, Copy, Debug, Default)]
+struct Label {
+    action: Action,
+    recovering: bool,
+}
+
+impl Distiller {
+    /// A fresh student (orthogonal init, identity normaliser) for the
+    /// teacher on `scenario`; `total_steps` sets the learning-rate schedule.
+    pub fn new(
+        cfg: DistillConfig,
+        scenario: Scenario,
+        seed: u64,
+        total_steps: u64,
+    ) -> Result<Self, DistillError> {
+        cfg.validate()?;
+        let model = cfg.model();
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let params = model.init::<f32, _>(cfg.log_std_init, &mut rng);
+        Self::from_parts(
+            cfg,
+            scenario,
+            model,
+            params,
+            Normaliser::identity(),
+            seed,
+            total_steps,
+        )
+    }
+
+    /// A learner continuing from a given model (it must have a critic).
+    pub fn from_parts(
+        cfg: DistillConfig,
+        scenario: Scenario,
+        model: ActorCritic,
+        params: Vec<f32>,
+        normaliser: Normaliser,
+        seed: u64,
+        total_steps: u64,
+    ) -> Result<Self, DistillError> {
+        cfg.validate()?;
+        if model.critic.is_none() {
+            return Err(DistillError::Model("it has no critic".into()));
+        }
+        if params.len() != model.n_params() {
+            return Err(DistillError::Model(format!(
+                "{} parameters for a model of {}",
+                params.len(),
+                model.n_params()
+            )));
+        }
+        let adam = |n| {
+            Adam::new(
+                n,
+                AdamConfig {
+                    lr: cfg.learning_rate,
+                    eps: cfg.adam_eps,
+                    weight_decay: cfg.weight_decay,
+                    ..AdamConfig::default()
+                },
+            )
+        };
+        let adam_actor = adam(model.actor.n_params());
+        let adam_critic = adam(model.critic.as_ref().map_or(0, |c| c.n_params()));
+        let n = cfg.n_envs;
+        let teachers = (0..n).map(|_| ObsPilot::new(&scenario.params)).collect();
+        Ok(Distiller {
+            model,
+            params,
+            normaliser,
+            data: Dataset::default(),
+            env_steps: 0,
+            episodes: 0,
+            round: 0,
+            scenario,
+            teachers,
+            pending: vec![Pending::default(); n],
+            ep_step: vec![0; n],
+            adam_actor,
+            adam_critic,
+            rng: ChaCha8Rng::seed_from_u64(seed ^ 0x6461_6767_6572),
+            total_steps,
+            ws_actor: MlpWorkspace::new(),
+            ws_critic: MlpWorkspace::new(),
+            cfg,
+        })
+    }
+
+    /// The deterministic flight policy of the current student.
+    pub fn policy(&self) -> MlpPolicy {
+        MlpPolicy::new(
+            &self.model.actor,
+            &self.params[self.model.actor_range()],
+            self.normaliser.clone(),
+        )
+    }
+
+    /// Starts the teachers on the running episodes of `venv` (call once
+    /// with a fresh `VecEnv`; [`Distiller::collect`] keeps them in step
+    /// afterwards).
+    pub fn attach(&mut self, venv: &VecEnv) {
+        assert_eq!(venv.len(), self.cfg.n_envs, "VecEnv size must equal n_envs");
+        for j in 0..venv.len() {
+            self.start_episode(j, venv.episode_seed(j));
+        }
+    }
+
+    fn start_episode(&mut self, j: usize, seed: u64) {
+        if self.scenario.is_randomized() {
+            self.teachers[j] = ObsPilot::new(&self.scenario.episode_params(seed));
+        }
+        self.teachers[j].reset();
+        self.pending[j].steps.clear();
+        self.ep_step[j] = 0;
+    }
+
+    /// The weight of a sample `t` steps into its episode.
+    fn weight(&self, t: u32, recovering: bool) -> f32 {
+        let mut w = 1.0;
+        if recovering {
+            w *= self.cfg.recovery_weight;
+        }
+        if t < self.cfg.early_steps {
+            w *= self.cfg.early_weight;
+        }
+        w as f32
+    }
+
+    /// One round of rollouts with teacher probability `beta`: every visited
+    /// observation is labelled by its env's teacher and added to the data
+    /// set. Returns the finished episodes' statistics, the recovery
+    /// fraction and the disagreement fraction.
+    pub fn collect(&mut self, venv: &mut VecEnv, beta: f64) -> (Vec<EpisodeStats>, f64, f64) {
+        let n = self.cfg.n_envs;
+        assert_eq!(venv.len(), n, "VecEnv size must equal n_envs");
+        let round = self.round as u32;
+        let mut finished = Vec::new();
+        let mut labels = vec![Label::default(); n];
+        let mut executed: Vec<Action> = vec![[0.0; 2]; n];
+        let mut x = vec![0.0f32; n * OBS_DIM];
+        let (mut recov, mut disagree) = (0usize, 0usize);
+        let gamma = self.cfg.gamma;
+        for _ in 0..self.cfg.round_steps {
+            let obs: Vec<Obs> = venv.obs().to_vec();
+            self.teachers
+                .par_iter_mut()
+                .zip(obs.par_iter())
+                .zip(labels.par_iter_mut())
+                .for_each(|((t, o), l)| {
+                    l.action = t.label(o);
+                    l.recovering = t.recovering();
+                });
+            // Student means for all envs in one batch (only needed when
+            // some step may fly the student, but always cheap).
+            self.normaliser.apply_rows(&obs, &mut x);
+            let means = self.model.actor.forward_batch(
+                &self.params[self.model.actor_range()],
+                &x,
+                &mut self.ws_actor,
+            );
+            for j in 0..n {
+                let student: Action = [clip_unit(means[2 * j]), clip_unit(means[2 * j + 1])];
+                let l = labels[j];
+                if (student[0] - l.action[0]).abs() > 0.1 || (student[1] - l.action[1]).abs() > 0.1
+                {
+                    disagree += 1;
+                }
+                let teacher_flies = beta >= 1.0 || (beta > 0.0 && self.rng.random::<f64>() < beta);
+                executed[j] = if teacher_flies { l.action } else { student };
+                recov += l.recovering as usize;
+            }
+            for j in 0..n {
+                self.teachers[j].applied(executed[j]);
+                let w = self.weight(self.ep_step[j], labels[j].recovering);
+                let idx = self.data.push(obs[j], labels[j].action, w, round);
+                self.pending[j].steps.push((idx, 0.0));
+            }
+            venv.step(&executed);
+            for j in 0..n {
+                let r = venv.rewards()[j];
+                if let Some(last) = self.pending[j].steps.last_mut() {
+                    last.1 = r;
+                }
+                self.ep_step[j] += 1;
+                if venv.done(j) {
+                    // Value target: discounted scaled return, bootstrapped
+                    // from the critic at a time-limit cut (as PPO does).
+                    let mut g = match venv.terminal_obs(j) {
+                        Some(term) if venv.truncated()[j] => self.value(term),
+                        _ => 0.0,
+                    };
+                    for &(idx, r) in self.pending[j].steps.iter().rev() {
+                        g = r * self.cfg.reward_scale + gamma * g;
+                        self.data.returns[idx] = g as f32;
+                    }
+                    let seed = venv.episode_seed(j);
+                    self.start_episode(j, seed);
+                }
+            }
+            finished.extend_from_slice(venv.finished());
+        }
+        let steps = (n * self.cfg.round_steps) as u64;
+        self.env_steps += steps;
+        self.episodes += finished.len() as u64;
+        (
+            finished,
+            recov as f64 / steps as f64,
+            disagree as f64 / steps as f64,
+        )
+    }
+
+    /// The critic's value of a raw observation (scaled reward units).
+    pub fn value(&mut self, obs: &Obs) -> f64 {
+        let x = self.normaliser.apply(obs);
+        let critic = self.model.critic.as_ref().expect("critic");
+        let p = &self.params[self.model.critic_range().expect("critic")];
+        critic.forward_batch(p, &x, &mut self.ws_critic)[0] as f64
+    }
+
+    /// Freezes the data set's observation statistics into a new normaliser
+    /// and folds the change into the first layers (function unchanged).
+    pub fn refit_normaliser(&mut self) {
+        if self.data.len() < 2 {
+            return;
+        }
+        let Ok(new) = Normaliser::from_stats(&self.data.obs_stats()) else {
+            return;
+        };
+        let old = std::mem::replace(&mut self.normaliser, new);
+        let a = self.model.actor_range();
+        fold_normaliser(
+            &self.model.actor,
+            &mut self.params[a],
+            &old,
+            &self.normaliser,
+        );
+        if let (Some(c), Some(r)) = (&self.model.critic, self.model.critic_range()) {
+            fold_normaliser(c, &mut self.params[r], &old, &self.normaliser);
+        }
+        // The first layers' moments refer to the old parameterisation.
+        self.adam_actor.reset();
+        self.adam_critic.reset();
+    }
+
+    /// The learning rate at the current point of the run.
+    pub fn learning_rate(&self) -> f64 {
+        let progress = if self.total_steps == 0 {
+            1.0
+        } else {
+            (self.env_steps as f64 / self.total_steps as f64).clamp(0.0, 1.0)
+        };
+        let f = self.cfg.lr_final_frac;
+        self.cfg.learning_rate * (1.0 - (1.0 - f) * progress)
+    }
+
+    /// `updates` minibatch steps on the aggregated data set (minibatches
+    /// drawn uniformly with replacement); returns the mean BC and value
+    /// losses.
+    pub fn train(&mut self, updates: usize) -> (f64, f64) {
+        if self.data.is_empty() || updates == 0 {
+            return (0.0, 0.0);
+        }
+        let lr = self.learning_rate();
+        self.adam_actor.config.lr = lr;
+        self.adam_critic.config.lr = lr;
+        let m = self.cfg.batch_size;
+        let n = self.data.len();
+        let mut idx = vec![0usize; m];
+        let mut mb_obs = vec![0.0f32; m * OBS_DIM];
+        let mut mb_lab = vec![0.0f32; m * ACT_DIM];
+        let mut mb_w = vec![0.0f32; m];
+        let mut mb_ret = vec![0.0f32; m];
+        let mut d_means = vec![0.0f32; m * ACT_DIM];
+        let mut d_values = vec![0.0f32; m];
+        let mut g_actor = vec![0.0f32; self.model.actor.n_params()];
+        let critic = self.model.critic.clone().expect("critic");
+        let mut g_critic = vec![0.0f32; critic.n_params()];
+        let (mut bc_sum, mut vl_sum) = (0.0, 0.0);
+        let fit_value = self.cfg.fit_value;
+        let sat = self.cfg.saturation_aware;
+        let max_norm = self.cfg.max_grad_norm;
+        for _ in 0..updates {
+            for i in idx.iter_mut() {
+                *i = self.rng.random_range(0..n);
+            }
+            for (k, &i) in idx.iter().enumerate() {
+                mb_obs[k * OBS_DIM..(k + 1) * OBS_DIM]
+                    .copy_from_slice(&self.normaliser.apply(&self.data.obs[i]));
+                mb_lab[k * ACT_DIM..(k + 1) * ACT_DIM].copy_from_slice(&self.data.labels[i]);
+                mb_w[k] = self.data.weights[i];
+                mb_ret[k] = self.data.returns[i];
+            }
+            let ar = self.model.actor_range();
+            let cr = self.model.critic_range().expect("critic");
+            let (head, tail) = self.params.split_at_mut(cr.start);
+            let actor_p = &mut head[ar];
+            let critic_p = tail;
+            let actor = &self.model.actor;
+            let (ws_a, ws_c) = (&mut self.ws_actor, &mut self.ws_critic);
+            let (adam_a, adam_c) = (&mut self.adam_actor, &mut self.adam_critic);
+            let (mb_obs, mb_lab, mb_w, mb_ret) = (&mb_obs, &mb_lab, &mb_w, &mb_ret);
+            let (d_means, d_values) = (&mut d_means, &mut d_values);
+            let (g_actor, g_critic) = (&mut g_actor, &mut g_critic);
+            let critic = &critic;
+            let actor_side = move || {
+                let means = actor.forward_batch(actor_p, mb_obs, ws_a);
+                let l = bc_loss(means, mb_lab, mb_w, sat, d_means);
+                g_actor.iter_mut().for_each(|g| *g = 0.0);
+                actor.backward_batch(actor_p, ws_a, d_means, g_actor, None);
+                clip_grad_norm(g_actor, max_norm);
+                adam_a.step(actor_p, g_actor);
+                l as f64
+            };
+            let critic_side = move || {
+                if !fit_value {
+                    return 0.0;
+                }
+                let values = critic.forward_batch(critic_p, mb_obs, ws_c);
+                let l = masked_value_loss(values, mb_ret, d_values);
+                g_critic.iter_mut().for_each(|g| *g = 0.0);
+                critic.backward_batch(critic_p, ws_c, d_values, g_critic, None);
+                clip_grad_norm(g_critic, max_norm);
+                adam_c.step(critic_p, g_critic);
+                l as f64
+            };
+            let (bl, vl) = rayon::join(actor_side, critic_side);
+            bc_sum += bl;
+            vl_sum += vl;
+        }
+        (bc_sum / updates as f64, vl_sum / updates as f64)
+    }
+
+    /// One DAgger round: collect with this round's β, refit the normaliser
+    /// when due, retrain on the aggregated data.
+    pub fn round(&mut self, venv: &mut VecEnv) -> RoundStats {
+        let beta = self.cfg.beta(self.round);
+        let before = self.data.len();
+        let (finished, recovery_fraction, disagreement) = self.collect(venv, beta);
+        let due = self.round == 0
+            || (self.cfg.normalise_every > 0
+                && self.round.is_multiple_of(self.cfg.normalise_every));
+        if due {
+            self.refit_normaliser();
+        }
+        let new = self.data.len() - before;
+        let updates = ((self.cfg.replay * new as f64) / self.cfg.batch_size as f64).ceil() as usize;
+        let learning_rate = self.learning_rate();
+        let (bc_loss, value_loss) = self.train(updates);
+        self.round += 1;
+        let k = finished.len();
+        let kk = k.max(1) as f64;
+        let nan_if_none = |v: f64| if k == 0 { f64::NAN } else { v };
+        RoundStats {
+            round: self.round,
+            beta,
+            env_steps: self.env_steps,
+            episodes: self.episodes,
+            round_episodes: k,
+            mean_return: nan_if_none(finished.iter().map(|e| e.ret).sum::<f64>() / kk),
+            mean_length: nan_if_none(finished.iter().map(|e| e.len as f64).sum::<f64>() / kk),
+            failure_rate: nan_if_none(
+                finished
+                    .iter()
+                    .filter(|e| !matches!(e.end, EpisodeEnd::TimeLimit))
+                    .count() as f64
+                    / kk,
+            ),
+            recovery_fraction,
+            disagreement,
+            dataset: self.data.len(),
+            bc_loss,
+            value_loss,
+            learning_rate,
+            minibatches: updates,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::control::eval::evaluate_policy;
+    use crate::learn::eval::evaluate;
+    use crate::policy::Policy;
+    use crate::sim::params::TaskParams;
+
+    fn fd_check(f: impl Fn(&[f64]) -> f64, x: &[f64], d: &[f64]) {
+        let h = 1e-6;
+        for i in 0..x.len() {
+            let (mut p, mut m) = (x.to_vec(), x.to_vec());
+            p[i] += h;
+            m[i] -= h;
+            let fd = (f(&p) - f(&m)) / (2.0 * h);
+            assert!(
+                (d[i] - fd).abs() <= 1e-7 * (1.0 + fd.abs()),
+                "component {i}: analytic {} vs fd {fd}",
+                d[i]
+            );
+        }
+    }
+
+    #[test]
+    fn bc_loss_value_and_gradient_on_every_branch() {
+        // Sample 0: plain; 1: label at +1, mean beyond (free) and at −1
+        // with the mean inside; 2: zero weight; 3: label −1, mean beyond.
+        let means = [0.3, -0.2, 1.4, -0.5, 0.7, 0.1, -1.3, 0.9];
+        let labels = [0.1, 0.4, 1.0, -1.0, -0.2, 0.5, -1.0, 1.0];
+        let w = [1.0, 2.0, 0.0, 0.5];
+        let mut d = [0.0; 8];
+        let l = bc_loss(&means, &labels, &w, true, &mut d);
+        let want =
+            (0.2f64.powi(2) + 0.6f64.powi(2) + 2.0 * 0.5f64.powi(2) + 0.5 * 0.1f64.powi(2)) / 3.5;
+        assert!((l - want).abs() < 1e-12, "{l} vs {want}");
+        assert_eq!((d[2], d[4], d[5], d[6]), (0.0, 0.0, 0.0, 0.0));
+        assert!(d[3] != 0.0 && d[7] != 0.0);
+        fd_check(|x| bc_loss(x, &labels, &w, true, &mut [0.0; 8]), &means, &d);
+        // Without saturation awareness every error counts.
+        let l2 = bc_loss(&means, &labels, &w, false, &mut d);
+        assert!(l2 > l);
+        assert!(d[2] != 0.0 && d[6] != 0.0);
+        fd_check(
+            |x| bc_loss(x, &labels, &w, false, &mut [0.0; 8]),
+            &means,
+            &d,
+        );
+        assert_eq!(bc_loss(&means, &labels, &[0.0; 4], true, &mut d), 0.0);
+    }
+
+    #[test]
+    fn masked_value_loss_skips_unknown_returns() {
+        let v = [0.5, -1.0, 2.0, 0.0];
+        let t = [1.0, f64::NAN, 0.5, 0.25];
+        let mut d = [0.0; 4];
+        let l = masked_value_loss(&v, &t, &mut d);
+        assert!((l - (0.25 + 2.25 + 0.0625) / 3.0).abs() < 1e-15);
+        assert_eq!(d[1], 0.0);
+        fd_check(|x| masked_value_loss(x, &t, &mut [0.0; 4]), &v, &d);
+    }
+
+    /// The BC loss through the actor network: ∂loss/∂params by backprop
+    /// against central differences in f64.
+    #[test]
+    fn bc_gradient_through_the_network_matches_central_differences() {
+        let mlp = Mlp::new(&[OBS_DIM, 9, 7, ACT_DIM], Activation::Tanh).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let params: Vec<f64> = (0..mlp.n_params())
+            .map(|_| rng.random_range(-0.8..0.8))
+            .collect();
+        let batch = 6;
+        let x: Vec<f64> = (0..batch * OBS_DIM)
+            .map(|_| rng.random_range(-1.5..1.5))
+            .collect();
+        // Labels inside and at the bounds; none within reach of a kink.
+        let labels: Vec<f64> = (0..batch * ACT_DIM)
+            .map(|i| match i % 4 {
+                0 => 1.0,
+                1 => -1.0,
+                _ => rng.random_range(-0.9..0.9),
+            })
+            .collect();
+        let w: Vec<f64> = (0..batch).map(|_| rng.random_range(0.5..3.0)).collect();
+        let loss = |p: &[f64]| {
+            let mut ws = MlpWorkspace::<f64>::new();
+            let means = mlp.forward_batch(p, &x, &mut ws).to_vec();
+            bc_loss(&means, &labels, &w, true, &mut vec![0.0; means.len()])
+        };
+        let mut ws = MlpWorkspace::<f64>::new();
+        let means = mlp.forward_batch(&params, &x, &mut ws).to_vec();
+        let mut d = vec![0.0; means.len()];
+        bc_loss(&means, &labels, &w, true, &mut d);
+        let mut g = vec![0.0; mlp.n_params()];
+        mlp.backward_batch(&params, &mut ws, &d, &mut g, None);
+        fd_check(loss, &params, &g);
+    }
+
+    fn tiny_cfg() -> DistillConfig {
+        DistillConfig {
+            n_envs: 8,
+            round_steps: 100,
+            hidden: vec![32, 32],
+            ..DistillConfig::default()
+        }
+    }
+
+    fn venv(cfg: &DistillConfig, base: u64) -> VecEnv {
+        VecEnv::new(Scenario::default(), cfg.n_envs, base, 1)
+    }
+
+    /// Records what the wrapped pilot did.
+    struct Recorder {
+        pilot: ObsPilot,
+        actions: Vec<Action>,
+    }
+
+    impl Policy for Recorder {
+        fn act(&mut self, obs: &Obs) -> Action {
+            let a = self.pilot.act(obs);
+            self.actions.push(a);
+            a
+        }
+    }
+
+    /// With β = 1 the student never flies: each env's labels must be the
+    /// actions the AUTO pilot takes flying that episode alone, including
+    /// the planner's recoveries.
+    #[test]
+    fn shadow_labels_equal_the_teachers_own_actions() {
+        let cfg = DistillConfig {
+            round_steps: 160,
+            ..tiny_cfg()
+        };
+        // Seeds 1036-1043 include throws the planner has to recover.
+        let base = 1036;
+        let mut v = venv(&cfg, base);
+        let mut d = Distiller::new(cfg.clone(), Scenario::default(), 1, 1).unwrap();
+        d.attach(&v);
+        let (_, recovery, _) = d.collect(&mut v, 1.0);
+        assert!(recovery > 0.0, "the planner must take part");
+        let p = TaskParams::default();
+        for j in 0..cfg.n_envs {
+            let mut rec = Recorder {
+                pilot: ObsPilot::new(&p),
+                actions: Vec::new(),
+            };
+            let seed = base + j as u64;
+            evaluate_policy(&mut rec, &p, seed..seed + 1, |r| r.pilot.reset());
+            // Env j's samples are every n_envs-th, in time order.
+            let labels: Vec<Action> = d
+                .data
+                .labels
+                .iter()
+                .skip(j)
+                .step_by(cfg.n_envs)
+                .copied()
+                .collect();
+            let k = rec.actions.len().min(labels.len());
+            assert!(k > 20);
+            assert_eq!(&labels[..k], &rec.actions[..k], "env {j}");
+        }
+    }
+
+    /// Off its own trajectory the motor-filter copy must follow what was
+    /// flown: with motor lag, whenever the cascade flies, the shadow's label
+    /// is the action of a cascade that heard exactly the flown actions.
+    #[test]
+    fn shadow_teacher_tracks_the_motors_the_student_drove() {
+        use crate::control::obs_pilot::state_from_obs;
+        use crate::control::{Cascade, Controller};
+        let mut p = TaskParams::default();
+        p.dynamics.motor_lag_s = 0.08;
+        let mut shadow = ObsPilot::new(&p);
+        shadow.reset();
+        let mut reference = Cascade::new(&p);
+        Controller::reset(&mut reference, &p);
+        let mut env = crate::sim::env::Env::new(p);
+        let mut obs = env.reset_seeded(7);
+        let (mut compared, mut differed) = (0, 0);
+        for t in 0..200 {
+            let label = shadow.label(&obs);
+            if !shadow.recovering() && t > 0 {
+                let (s, target) = state_from_obs(&obs, p.mdp.box_size);
+                assert_eq!(label, reference.clone().act(&s, target), "step {t}");
+                compared += 1;
+            }
+            // A student that flies something else: a damped copy plus a wobble.
+            let flown: Action = [
+                (0.7 * label[0] + 0.2 * (t as f32 * 0.3).sin()).clamp(-1.0, 1.0),
+                (0.7 * label[1] - 0.1).clamp(-1.0, 1.0),
+            ];
+            differed += (flown != label) as usize;
+            shadow.applied(flown);
+            reference.applied(flown);
+            let r = env.step(flown);
+            obs = r.obs;
+            if r.done {
+                break;
+            }
+        }
+        assert!(compared > 50 && differed > 50, "{compared} {differed}");
+    }
+
+    #[test]
+    fn dagger_aggregates_every_round_and_relabels_student_states() {
+        let cfg = DistillConfig {
+            beta0: 0.0,
+            round_steps: 60,
+            ..tiny_cfg()
+        };
+        let mut v = venv(&cfg, 1 << 40);
+        let mut d = Distiller::new(cfg.clone(), Scenario::default(), 2, 100_000).unwrap();
+        d.attach(&v);
+        let s0 = d.round(&mut v);
+        assert_eq!(s0.beta, 1.0);
+        let first = d.data.clone();
+        assert_eq!(first.len(), cfg.round_len());
+        // The frozen normaliser holds the data set's statistics.
+        let st = first.obs_stats();
+        for i in 0..OBS_DIM {
+            assert!((d.normaliser.mean()[i] - st.mean()[i]).abs() < 1e-12);
+        }
+        let s1 = d.round(&mut v);
+        assert_eq!(s1.beta, 0.0);
+        assert_eq!(d.data.len(), 2 * cfg.round_len());
+        // Round 0's samples are kept as they were.
+        assert_eq!(d.data.obs[..first.len()], first.obs[..]);
+        assert_eq!(d.data.labels[..first.len()], first.labels[..]);
+        assert!(d.data.round[first.len()..].iter().all(|&r| r == 1));
+        // Round 1 flew the (barely trained) student, whose actions differ
+        // from the labels on its states.
+        assert!(s1.disagreement > 0.0);
+        // Finished episodes have their returns; weights follow the rule.
+        assert!(d.data.returns.iter().any(|r| r.is_finite()));
+        assert!(d.data.weights.iter().all(|&w| w >= 1.0));
+        assert!(d.data.weights.iter().any(|&w| w > 2.0));
+    }
+
+    #[test]
+    fn a_tiny_distillation_improves_the_return() {
+        let cfg = DistillConfig {
+            n_envs: 16,
+            round_steps: 125,
+            ..tiny_cfg()
+        };
+        let total = 8 * cfg.round_len() as u64;
+        let mut v = venv(&cfg, 1 << 40);
+        let mut d = Distiller::new(cfg.clone(), Scenario::default(), 3, total).unwrap();
+        d.attach(&v);
+        let p = TaskParams::default();
+        let before = evaluate(&mut d.policy(), |_| p, 5000, 30).0;
+        while d.env_steps < total {
+            d.round(&mut v);
+        }
+        let after = evaluate(&mut d.policy(), |_| p, 5000, 30).0;
+        assert!(
+            after.mean_return > before.mean_return + 2000.0,
+            "{} -> {}",
+            before.mean_return,
+            after.mean_return
+        );
+    }
+
+    #[test]
+    fn refuses_bad_configuration_and_models() {
+        let bad = DistillConfig {
+            beta0: 1.5,
+            ..DistillConfig::default()
+        };
+        assert!(matches!(bad.validate(), Err(DistillError::Config(m)) if m.contains("beta0")));
+        let mut model = DistillConfig::default().model();
+        model.critic = None;
+        let n = model.n_params();
+        let e = Distiller::from_parts(
+            DistillConfig::default(),
+            Scenario::default(),
+            model,
+            vec![0.0; n],
+            Normaliser::identity(),
+            0,
+            1,
+        );
+        assert!(matches!(e, Err(DistillError::Model(_))));
+    }
+}
