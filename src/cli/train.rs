@@ -373,7 +373,7 @@ pub struct DistillArgs {
     /// Checkpoint selection every this many rounds (0 = off: keep the last):
     /// the deterministic student on validation seeds, the best (fewest
     /// failures, then highest mean return) is written.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 4)]
     pub select_every: usize,
     /// First validation seed of checkpoint selection (keep it apart from 1000..).
     #[arg(long, default_value_t = 5000)]
@@ -390,6 +390,11 @@ pub struct DistillArgs {
     /// Threads (env stepping, labelling, evaluation).
     #[arg(long, default_value_t = 2)]
     pub threads: usize,
+    /// More training scenarios (a curriculum): every round collects from
+    /// `--scenario` and from each of these, with its own envs, episode seeds
+    /// and teachers on its true dynamics.
+    #[arg(long)]
+    pub mix: Vec<String>,
 }
 
 fn distill(a: DistillArgs) -> Result<ExitCode> {
@@ -410,12 +415,11 @@ fn distill(a: DistillArgs) -> Result<ExitCode> {
         .num_threads(a.threads)
         .build_global();
     let mut learner = match &a.init {
-        None => Distiller::new(cfg.clone(), scenario.clone(), a.seed, a.steps)?,
+        None => Distiller::new(cfg.clone(), a.seed, a.steps)?,
         Some(p) => {
             let f = PolicyFile::load(p)?;
             Distiller::from_parts(
                 cfg.clone(),
-                scenario.clone(),
                 f.model().clone(),
                 f.params().to_vec(),
                 f.normaliser().clone(),
@@ -437,8 +441,22 @@ fn distill(a: DistillArgs) -> Result<ExitCode> {
     )?;
     // Physics is cheap next to labelling: one env thread, the rest of the
     // cores label on the rayon pool.
-    let mut venv = VecEnv::new(scenario.clone(), cfg.n_envs, training_seed_base(a.seed), 1);
-    learner.attach(&venv);
+    let mut venvs = vec![VecEnv::new(
+        scenario.clone(),
+        cfg.n_envs,
+        training_seed_base(a.seed),
+        1,
+    )];
+    for (k, m) in a.mix.iter().enumerate() {
+        let sc = scenario_arg(m).with_context(|| format!("loading the --mix scenario {m}"))?;
+        // 2^20 episode seeds per scenario, inside this seed's 2^24 block.
+        let base = training_seed_base(a.seed) + ((k as u64 + 1) << 20);
+        venvs.push(VecEnv::new(sc, cfg.n_envs, base, 1));
+    }
+    anyhow::ensure!(venvs.len() <= 16, "at most 15 --mix scenarios");
+    for v in &venvs {
+        learner.attach(v);
+    }
     let bar = steps_bar(a.steps);
     let t0 = Instant::now();
     let snapshot = |l: &Distiller, wall: f64| {
@@ -451,7 +469,7 @@ fn distill(a: DistillArgs) -> Result<ExitCode> {
     };
     let mut best: Option<(usize, f64, PolicyFile)> = None;
     while learner.env_steps < a.steps {
-        let s = learner.round(&mut venv);
+        let s = learner.round(&mut venvs);
         let last = learner.env_steps >= a.steps;
         let mut val = (String::new(), String::new());
         if a.select_every > 0
@@ -508,7 +526,7 @@ fn distill(a: DistillArgs) -> Result<ExitCode> {
     }
     let wall = t0.elapsed().as_secs_f64();
     bar.finish_and_clear();
-    drop(venv);
+    drop(venvs);
     let file = match best {
         Some((fails, mean, file)) => {
             eprintln!(

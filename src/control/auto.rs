@@ -47,6 +47,14 @@ impl Auto {
         self.planner.planned_steps()
     }
 
+    /// Drops the recovery plan and restarts the planner's random stream, so
+    /// that the next action depends on the current state alone (not on the
+    /// plan warm-started along the way): a memoryless teacher, whose
+    /// labels an observation-only student can reproduce.
+    pub fn forget_plan(&mut self) {
+        self.planner.reset();
+    }
+
     /// Shadow mode: the action AUTO would take from `s` towards `target`
     /// [px], without assuming it is applied. The planner advances (its
     /// warm-start plan and random stream, as in [`Controller::act`]); the

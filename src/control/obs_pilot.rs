@@ -9,6 +9,8 @@
 //! controller then acts on that, which is still the right direction.
 
 use super::auto::Auto;
+use super::cascade::CascadeGains;
+use super::planner::PlannerConfig;
 use super::Controller;
 use crate::policy::Policy;
 use crate::sim::obs::FrameState;
@@ -67,6 +69,19 @@ impl ObsPilot {
             auto: Auto::new(params),
             params: *params,
         }
+    }
+
+    /// A pilot with an explicit recovery-planner tuning (default cascade gains).
+    pub fn with_planner(params: &TaskParams, planner: PlannerConfig) -> Self {
+        ObsPilot {
+            auto: Auto::with_config(params, CascadeGains::default(), planner),
+            params: *params,
+        }
+    }
+
+    /// See [`Auto::forget_plan`].
+    pub fn forget_plan(&mut self) {
+        self.auto.forget_plan();
     }
 
     /// Starts a new episode: the motors are at rest. Without this call the

@@ -386,6 +386,25 @@ struct Pending {
     steps: Vec<(usize, f64)>,
 }
 
+/// The teachers and running episodes of one attached [`VecEnv`].
+struct Stream {
+    scenario: Scenario,
+    teachers: Vec<ObsPilot>,
+    pending: Vec<Pending>,
+    ep_step: Vec<u32>,
+}
+
+impl Stream {
+    fn start_episode(&mut self, j: usize, seed: u64) {
+        if self.scenario.is_randomized() {
+            self.teachers[j] = ObsPilot::new(&self.scenario.episode_params(seed));
+        }
+        self.teachers[j].reset();
+        self.pending[j].steps.clear();
+        self.ep_step[j] = 0;
+    }
+}
+
 /// The DAgger learner: student model, teacher copies, aggregated data.
 pub struct Distiller {
     /// Configuration.
@@ -404,10 +423,7 @@ pub struct Distiller {
     pub episodes: u64,
     /// Rounds done.
     pub round: usize,
-    scenario: Scenario,
-    teachers: Vec<ObsPilot>,
-    pending: Vec<Pending>,
-    ep_step: Vec<u32>,
+    streams: Vec<Stream>,
     adam_actor: Adam<f32>,
     adam_critic: Adam<f32>,
     rng: ChaCha8Rng,
@@ -424,21 +440,15 @@ struct Label {
 }
 
 impl Distiller {
-    /// A fresh student (orthogonal init, identity normaliser) for the
-    /// teacher on `scenario`; `total_steps` sets the learning-rate schedule.
-    pub fn new(
-        cfg: DistillConfig,
-        scenario: Scenario,
-        seed: u64,
-        total_steps: u64,
-    ) -> Result<Self, DistillError> {
+    /// A fresh student (orthogonal init, identity normaliser);
+    /// `total_steps` sets the learning-rate schedule.
+    pub fn new(cfg: DistillConfig, seed: u64, total_steps: u64) -> Result<Self, DistillError> {
         cfg.validate()?;
         let model = cfg.model();
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let params = model.init::<f32, _>(cfg.log_std_init, &mut rng);
         Self::from_parts(
             cfg,
-            scenario,
             model,
             params,
             Normaliser::identity(),
@@ -450,7 +460,6 @@ impl Distiller {
     /// A learner continuing from a given model (it must have a critic).
     pub fn from_parts(
         cfg: DistillConfig,
-        scenario: Scenario,
         model: ActorCritic,
         params: Vec<f32>,
         normaliser: Normaliser,
@@ -481,8 +490,6 @@ impl Distiller {
         };
         let adam_actor = adam(model.actor.n_params());
         let adam_critic = adam(model.critic.as_ref().map_or(0, |c| c.n_params()));
-        let n = cfg.n_envs;
-        let teachers = (0..n).map(|_| ObsPilot::new(&scenario.params)).collect();
         Ok(Distiller {
             model,
             params,
@@ -491,10 +498,7 @@ impl Distiller {
             env_steps: 0,
             episodes: 0,
             round: 0,
-            scenario,
-            teachers,
-            pending: vec![Pending::default(); n],
-            ep_step: vec![0; n],
+            streams: Vec::new(),
             adam_actor,
             adam_critic,
             rng: ChaCha8Rng::seed_from_u64(seed ^ 0x6461_6767_6572),
@@ -514,23 +518,25 @@ impl Distiller {
         )
     }
 
-    /// Starts the teachers on the running episodes of `venv` (call once
-    /// with a fresh `VecEnv`; [`Distiller::collect`] keeps them in step
-    /// afterwards).
-    pub fn attach(&mut self, venv: &VecEnv) {
+    /// Starts teachers (one per env, on the true dynamics of `venv`'s
+    /// scenario) on the running episodes of a fresh `venv` and returns the
+    /// stream index to collect it with; [`Distiller::collect`] keeps them in
+    /// step afterwards. Attach several `VecEnv`s for a curriculum.
+    pub fn attach(&mut self, venv: &VecEnv) -> usize {
         assert_eq!(venv.len(), self.cfg.n_envs, "VecEnv size must equal n_envs");
-        for j in 0..venv.len() {
-            self.start_episode(j, venv.episode_seed(j));
+        let n = venv.len();
+        let scenario = venv.scenario().clone();
+        let mut st = Stream {
+            teachers: (0..n).map(|_| ObsPilot::new(&scenario.params)).collect(),
+            scenario,
+            pending: vec![Pending::default(); n],
+            ep_step: vec![0; n],
+        };
+        for j in 0..n {
+            st.start_episode(j, venv.episode_seed(j));
         }
-    }
-
-    fn start_episode(&mut self, j: usize, seed: u64) {
-        if self.scenario.is_randomized() {
-            self.teachers[j] = ObsPilot::new(&self.scenario.episode_params(seed));
-        }
-        self.teachers[j].reset();
-        self.pending[j].steps.clear();
-        self.ep_step[j] = 0;
+        self.streams.push(st);
+        self.streams.len() - 1
     }
 
     /// The weight of a sample `t` steps into its episode.
@@ -545,13 +551,28 @@ impl Distiller {
         w as f32
     }
 
-    /// One round of rollouts with teacher probability `beta`: every visited
-    /// observation is labelled by its env's teacher and added to the data
-    /// set. Returns the finished episodes' statistics, the recovery
-    /// fraction and the disagreement fraction.
-    pub fn collect(&mut self, venv: &mut VecEnv, beta: f64) -> (Vec<EpisodeStats>, f64, f64) {
+    /// One round of rollouts in `venv` (attached as `stream`) with teacher
+    /// probability `beta`: every visited observation is labelled by its
+    /// env's teacher and added to the data set. Returns the finished
+    /// episodes' statistics, the recovery fraction and the disagreement
+    /// fraction.
+    pub fn collect(
+        &mut self,
+        venv: &mut VecEnv,
+        stream: usize,
+        beta: f64,
+    ) -> (Vec<EpisodeStats>, f64, f64) {
         let n = self.cfg.n_envs;
         assert_eq!(venv.len(), n, "VecEnv size must equal n_envs");
+        let mut st = std::mem::replace(
+            &mut self.streams[stream],
+            Stream {
+                scenario: Scenario::default(),
+                teachers: Vec::new(),
+                pending: Vec::new(),
+                ep_step: Vec::new(),
+            },
+        );
         let round = self.round as u32;
         let mut finished = Vec::new();
         let mut labels = vec![Label::default(); n];
@@ -561,7 +582,7 @@ impl Distiller {
         let gamma = self.cfg.gamma;
         for _ in 0..self.cfg.round_steps {
             let obs: Vec<Obs> = venv.obs().to_vec();
-            self.teachers
+            st.teachers
                 .par_iter_mut()
                 .zip(obs.par_iter())
                 .zip(labels.par_iter_mut())
@@ -589,18 +610,18 @@ impl Distiller {
                 recov += l.recovering as usize;
             }
             for j in 0..n {
-                self.teachers[j].applied(executed[j]);
-                let w = self.weight(self.ep_step[j], labels[j].recovering);
+                st.teachers[j].applied(executed[j]);
+                let w = self.weight(st.ep_step[j], labels[j].recovering);
                 let idx = self.data.push(obs[j], labels[j].action, w, round);
-                self.pending[j].steps.push((idx, 0.0));
+                st.pending[j].steps.push((idx, 0.0));
             }
             venv.step(&executed);
             for j in 0..n {
                 let r = venv.rewards()[j];
-                if let Some(last) = self.pending[j].steps.last_mut() {
+                if let Some(last) = st.pending[j].steps.last_mut() {
                     last.1 = r;
                 }
-                self.ep_step[j] += 1;
+                st.ep_step[j] += 1;
                 if venv.done(j) {
                     // Value target: discounted scaled return, bootstrapped
                     // from the critic at a time-limit cut (as PPO does).
@@ -608,16 +629,16 @@ impl Distiller {
                         Some(term) if venv.truncated()[j] => self.value(term),
                         _ => 0.0,
                     };
-                    for &(idx, r) in self.pending[j].steps.iter().rev() {
+                    for &(idx, r) in st.pending[j].steps.iter().rev() {
                         g = r * self.cfg.reward_scale + gamma * g;
                         self.data.returns[idx] = g as f32;
                     }
-                    let seed = venv.episode_seed(j);
-                    self.start_episode(j, seed);
+                    st.start_episode(j, venv.episode_seed(j));
                 }
             }
             finished.extend_from_slice(venv.finished());
         }
+        self.streams[stream] = st;
         let steps = (n * self.cfg.round_steps) as u64;
         self.env_steps += steps;
         self.episodes += finished.len() as u64;
@@ -749,12 +770,22 @@ impl Distiller {
         (bc_sum / updates as f64, vl_sum / updates as f64)
     }
 
-    /// One DAgger round: collect with this round's β, refit the normaliser
-    /// when due, retrain on the aggregated data.
-    pub fn round(&mut self, venv: &mut VecEnv) -> RoundStats {
+    /// One DAgger round: collect from every attached `VecEnv` (stream `k`
+    /// is `venvs[k]`) with this round's β, refit the normaliser when due,
+    /// retrain on the aggregated data.
+    pub fn round(&mut self, venvs: &mut [VecEnv]) -> RoundStats {
+        assert_eq!(venvs.len(), self.streams.len(), "one VecEnv per stream");
         let beta = self.cfg.beta(self.round);
         let before = self.data.len();
-        let (finished, recovery_fraction, disagreement) = self.collect(venv, beta);
+        let mut finished = Vec::new();
+        let (mut recovery_fraction, mut disagreement) = (0.0, 0.0);
+        let streams = venvs.len() as f64;
+        for (k, v) in venvs.iter_mut().enumerate() {
+            let (f, r, d) = self.collect(v, k, beta);
+            finished.extend(f);
+            recovery_fraction += r / streams;
+            disagreement += d / streams;
+        }
         let due = self.round == 0
             || (self.cfg.normalise_every > 0
                 && self.round.is_multiple_of(self.cfg.normalise_every));
@@ -931,9 +962,9 @@ mod tests {
         // Seeds 1036-1043 include throws the planner has to recover.
         let base = 1036;
         let mut v = venv(&cfg, base);
-        let mut d = Distiller::new(cfg.clone(), Scenario::default(), 1, 1).unwrap();
+        let mut d = Distiller::new(cfg.clone(), 1, 1).unwrap();
         d.attach(&v);
-        let (_, recovery, _) = d.collect(&mut v, 1.0);
+        let (_, recovery, _) = d.collect(&mut v, 0, 1.0);
         assert!(recovery > 0.0, "the planner must take part");
         let p = TaskParams::default();
         for j in 0..cfg.n_envs {
@@ -998,6 +1029,44 @@ mod tests {
         assert!(compared > 50 && differed > 50, "{compared} {differed}");
     }
 
+    /// Why an observation-only student falls short of its teacher: the
+    /// planner's warm-start plan is memory. The same AUTO with its plan
+    /// dropped before every step (labels a function of the state alone)
+    /// loses recoverable throws the real one saves.
+    #[test]
+    fn the_planners_memory_saves_throws_a_memoryless_teacher_loses() {
+        let p = TaskParams::default();
+        let fails = |memoryless: bool| {
+            let mut pilot = ObsPilot::new(&p);
+            let mut env = crate::sim::env::Env::new(p);
+            let mut failed = Vec::new();
+            // Seeds with the hard recoveries (1046, 1092) among them.
+            for seed in 1040..1100 {
+                pilot.reset();
+                let mut obs = env.reset_seeded(seed);
+                loop {
+                    if memoryless {
+                        pilot.forget_plan();
+                    }
+                    let r = env.step(pilot.act(&obs));
+                    obs = r.obs;
+                    if r.done {
+                        if r.failure.is_some() {
+                            failed.push(seed);
+                        }
+                        break;
+                    }
+                }
+            }
+            failed
+        };
+        let (with, without) = (fails(false), fails(true));
+        assert!(
+            without.len() > with.len() && with.iter().all(|s| without.contains(s)),
+            "with memory {with:?}, memoryless {without:?}"
+        );
+    }
+
     #[test]
     fn dagger_aggregates_every_round_and_relabels_student_states() {
         let cfg = DistillConfig {
@@ -1006,9 +1075,9 @@ mod tests {
             ..tiny_cfg()
         };
         let mut v = venv(&cfg, 1 << 40);
-        let mut d = Distiller::new(cfg.clone(), Scenario::default(), 2, 100_000).unwrap();
+        let mut d = Distiller::new(cfg.clone(), 2, 100_000).unwrap();
         d.attach(&v);
-        let s0 = d.round(&mut v);
+        let s0 = d.round(std::slice::from_mut(&mut v));
         assert_eq!(s0.beta, 1.0);
         let first = d.data.clone();
         assert_eq!(first.len(), cfg.round_len());
@@ -1017,7 +1086,7 @@ mod tests {
         for i in 0..OBS_DIM {
             assert!((d.normaliser.mean()[i] - st.mean()[i]).abs() < 1e-12);
         }
-        let s1 = d.round(&mut v);
+        let s1 = d.round(std::slice::from_mut(&mut v));
         assert_eq!(s1.beta, 0.0);
         assert_eq!(d.data.len(), 2 * cfg.round_len());
         // Round 0's samples are kept as they were.
@@ -1042,12 +1111,12 @@ mod tests {
         };
         let total = 8 * cfg.round_len() as u64;
         let mut v = venv(&cfg, 1 << 40);
-        let mut d = Distiller::new(cfg.clone(), Scenario::default(), 3, total).unwrap();
+        let mut d = Distiller::new(cfg.clone(), 3, total).unwrap();
         d.attach(&v);
         let p = TaskParams::default();
         let before = evaluate(&mut d.policy(), |_| p, 5000, 30).0;
         while d.env_steps < total {
-            d.round(&mut v);
+            d.round(std::slice::from_mut(&mut v));
         }
         let after = evaluate(&mut d.policy(), |_| p, 5000, 30).0;
         assert!(
@@ -1070,7 +1139,6 @@ mod tests {
         let n = model.n_params();
         let e = Distiller::from_parts(
             DistillConfig::default(),
-            Scenario::default(),
             model,
             vec![0.0; n],
             Normaliser::identity(),
