@@ -9,6 +9,8 @@
 //! controller then acts on that, which is still the right direction.
 
 use super::auto::Auto;
+use super::cascade::CascadeGains;
+use super::planner::PlannerConfig;
 use super::Controller;
 use crate::policy::Policy;
 use crate::sim::obs::FrameState;
@@ -69,10 +71,52 @@ impl ObsPilot {
         }
     }
 
+    /// A pilot with an explicit recovery-planner tuning (default cascade gains).
+    pub fn with_planner(params: &TaskParams, planner: PlannerConfig) -> Self {
+        ObsPilot {
+            auto: Auto::with_config(params, CascadeGains::default(), planner),
+            params: *params,
+        }
+    }
+
+    /// See [`Auto::forget_plan`].
+    pub fn forget_plan(&mut self) {
+        self.auto.forget_plan();
+    }
+
     /// Starts a new episode: the motors are at rest. Without this call the
     /// motor-filter copy carries over, which only matters with motor lag.
     pub fn reset(&mut self) {
         self.auto.reset(&self.params);
+    }
+
+    /// The task this pilot flies.
+    pub fn params(&self) -> &TaskParams {
+        &self.params
+    }
+
+    /// Shadow mode (DAgger labels): the action AUTO would take on `obs`
+    /// while someone else flies. Nothing is assumed applied: report the
+    /// action that did drive the motors with [`ObsPilot::applied`] before
+    /// the next call. `label` then `applied(label)` is exactly
+    /// [`Policy::act`]. Non-finite observations get the hover action.
+    pub fn label(&mut self, obs: &Obs) -> Action {
+        if obs.iter().any(|v| !v.is_finite()) {
+            return [0.0, 0.0];
+        }
+        let (s, target) = state_from_obs(obs, self.params.mdp.box_size);
+        self.auto.label(&s, target)
+    }
+
+    /// `action` drove the motors for the last step (see [`ObsPilot::label`]).
+    pub fn applied(&mut self, action: Action) {
+        self.auto.applied(action);
+    }
+
+    /// True while the recovery planner is flying (after the last
+    /// [`ObsPilot::label`] or [`Policy::act`]).
+    pub fn recovering(&self) -> bool {
+        self.auto.recovering()
     }
 }
 
