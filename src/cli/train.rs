@@ -604,6 +604,19 @@ pub struct RunArgs {
     /// Env threads.
     #[arg(long, default_value_t = 2)]
     pub threads: usize,
+    /// Checkpoint selection: every this many env steps (0 = off) evaluate the
+    /// deterministic policy (θ for the meta-learners) on validation seeds and
+    /// write the best checkpoint (fewest failures, then highest mean return)
+    /// instead of the last one.
+    #[arg(long, default_value_t = 0)]
+    pub select_every: u64,
+    /// First validation seed of checkpoint selection (keep it apart from the
+    /// evaluation seeds 1000..).
+    #[arg(long, default_value_t = 5000)]
+    pub select_seed: u64,
+    /// Validation episodes per checkpoint.
+    #[arg(long, default_value_t = 400)]
+    pub select_episodes: usize,
 }
 
 /// Where GAIL's demonstrations come from.
@@ -890,9 +903,19 @@ fn run_learner(
     learner: metafly::experiments::runs::Learner,
     scenario: metafly::sim::scenario::Scenario,
 ) -> Result<ExitCode> {
-    use metafly::experiments::runs::{train, CurvePoint, EvalSpec, CURVE_EVAL_SEED};
+    use metafly::experiments::runs::{train_selecting, CurvePoint, EvalSpec, CURVE_EVAL_SEED};
     anyhow::ensure!(a.steps > 0, "--steps must be positive");
     anyhow::ensure!(a.threads > 0, "--threads must be positive");
+    anyhow::ensure!(
+        a.select_every == 0 || a.select_episodes > 0,
+        "--select-episodes must be positive with --select-every"
+    );
+    anyhow::ensure!(
+        a.select_every == 0
+            || a.select_seed >= 1200
+            || a.select_seed + (a.select_episodes as u64) <= 1000,
+        "--select-seed: validation episodes must not overlap the evaluation seeds 1000..1199"
+    );
     let init = load_init(&a.init)?;
     let curve_path = a
         .curve
@@ -908,17 +931,24 @@ fn run_learner(
         episodes: a.curve_eval_episodes,
         every_steps: a.curve_eval_every.max(1),
     });
+    let select = (a.select_every > 0).then(|| EvalSpec {
+        scenario: scenario.clone(),
+        first_seed: a.select_seed,
+        episodes: a.select_episodes,
+        every_steps: a.select_every,
+    });
     let bar = steps_bar(a.steps);
     let t0 = Instant::now();
     let mut io_err = None;
     let mut last_eval = f64::NAN;
-    let trained = train(
+    let trained = train_selecting(
         &learner,
         init,
         a.seed,
         a.steps,
         a.threads,
         eval.as_ref(),
+        select.as_ref(),
         &mut |p| {
             let mut row = p.csv_row();
             row.push(format!("{:.3}", t0.elapsed().as_secs_f64()));
@@ -942,10 +972,24 @@ fn run_learner(
     }
     let wall = t0.elapsed().as_secs_f64();
     bar.finish_and_clear();
+    let (params, normaliser, steps_at) = match &trained.selected {
+        Some(c) => {
+            eprintln!(
+                "selected the checkpoint at {} env steps: {} failures in {} validation episodes from seed {}, mean return {:.1}",
+                c.env_steps,
+                (c.validation.failure_rate * c.validation.episodes as f64).round(),
+                c.validation.episodes,
+                a.select_seed,
+                c.validation.mean_return
+            );
+            (&c.params, &c.normaliser, c.env_steps)
+        }
+        None => (&trained.params, &trained.normaliser, trained.env_steps),
+    };
     let file = PolicyFile::new(
         trained.model.clone(),
-        trained.params.clone(),
-        trained.normaliser.clone(),
+        params.clone(),
+        normaliser.clone(),
         provenance(a.seed, trained.env_steps, wall, None),
     )?;
     let eval = (a.eval_episodes > 0).then(|| {
@@ -960,6 +1004,11 @@ fn run_learner(
     });
     let mut file = file;
     file.provenance = provenance(a.seed, trained.env_steps, wall, eval.as_ref());
+    if steps_at != trained.env_steps {
+        if let Some(e) = file.provenance.evaluation.as_mut() {
+            e.insert("selected_at_env_steps".into(), steps_at.into());
+        }
+    }
     save_policy(&file, &a.out)?;
     eprintln!(
         "{}: trained {} env steps ({} episodes) in {:.1} s ({:.0} steps/s); wrote {} and {}",

@@ -185,6 +185,30 @@ pub struct Trained {
     pub curve: Vec<CurvePoint>,
     /// The final meta-discriminator (Reptile + GAIL) or discriminator (GAIL).
     pub disc: Option<Vec<f32>>,
+    /// The checkpoint chosen on validation episodes, with [`train_selecting`].
+    pub selected: Option<Checkpoint>,
+}
+
+/// A checkpoint of a run, scored on validation episodes.
+#[derive(Clone, Debug)]
+pub struct Checkpoint {
+    /// Env steps when it was taken.
+    pub env_steps: u64,
+    /// Its parameters (θ for the meta-learners).
+    pub params: Vec<f32>,
+    /// Its normaliser.
+    pub normaliser: Normaliser,
+    /// Its validation figures.
+    pub validation: EvalSummary,
+}
+
+impl Checkpoint {
+    /// Ordering of checkpoints: fewer failures first, then higher mean return.
+    fn better_than(&self, other: &Checkpoint) -> bool {
+        let (a, b) = (&self.validation, &other.validation);
+        a.failure_rate < b.failure_rate
+            || (a.failure_rate == b.failure_rate && a.mean_return > b.mean_return)
+    }
 }
 
 impl Trained {
@@ -252,6 +276,9 @@ struct Sink<'a, 'b> {
     next: u64,
     on_point: &'b mut dyn FnMut(&CurvePoint),
     curve: Vec<CurvePoint>,
+    select: Option<&'a EvalSpec>,
+    next_select: u64,
+    best: Option<Checkpoint>,
 }
 
 impl Sink<'_, '_> {
@@ -282,6 +309,21 @@ impl Sink<'_, '_> {
             p.eval_return = r.mean_return;
             p.eval_failure = r.failure_rate;
         }
+        if let Some(v) = self.select {
+            if p.env_steps > 0 && (p.env_steps >= self.next_select || last) {
+                let every = v.every_steps.max(1);
+                self.next_select = (p.env_steps / every + 1) * every;
+                let c = Checkpoint {
+                    env_steps: p.env_steps,
+                    params: params.to_vec(),
+                    normaliser: norm.clone(),
+                    validation: eval_policy(model, params, norm, v),
+                };
+                if self.best.as_ref().is_none_or(|b| c.better_than(b)) {
+                    self.best = Some(c);
+                }
+            }
+        }
         (self.on_point)(&p);
         self.curve.push(p);
     }
@@ -311,6 +353,25 @@ pub fn train(
     eval: Option<&EvalSpec>,
     on_point: &mut dyn FnMut(&CurvePoint),
 ) -> Result<Trained, RunError> {
+    train_selecting(learner, init, seed, steps, threads, eval, None, on_point)
+}
+
+/// [`train`], also scoring a checkpoint on the validation episodes of
+/// `select` whenever the run crosses a multiple of its `every_steps` (and at
+/// the end), and returning the best in [`Trained::selected`] (fewest
+/// failures, then highest mean return). Keep `select`'s seeds apart from
+/// the reporting set 1000–1199.
+#[allow(clippy::too_many_arguments)]
+pub fn train_selecting(
+    learner: &Learner,
+    init: Option<Start>,
+    seed: u64,
+    steps: u64,
+    threads: usize,
+    eval: Option<&EvalSpec>,
+    select: Option<&EvalSpec>,
+    on_point: &mut dyn FnMut(&CurvePoint),
+) -> Result<Trained, RunError> {
     let model = learner.model();
     if let Some(s) = &init {
         if s.model != model {
@@ -326,6 +387,9 @@ pub fn train(
         next: 0,
         on_point,
         curve: Vec::new(),
+        select,
+        next_select: select.map_or(0, |v| v.every_steps.max(1)),
+        best: None,
     };
     let threads = threads.max(1);
     match learner {
@@ -458,6 +522,7 @@ fn run_ppo(
         episodes: p.episodes + cfg.n_envs as u64,
         curve: std::mem::take(&mut sink.curve),
         disc,
+        selected: sink.best.take(),
     })
 }
 
@@ -521,5 +586,54 @@ fn run_meta(
         episodes: meta.episodes + meta.tasks_done * cfg.ppo.n_envs as u64,
         curve: std::mem::take(&mut sink.curve),
         disc: meta.disc_theta,
+        selected: sink.best.take(),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn selection_keeps_the_best_validated_checkpoint() {
+        let scenario = Scenario::default();
+        let learner = Learner::Ppo {
+            cfg: PpoConfig::fast(),
+            scenario: scenario.clone(),
+        };
+        let select = EvalSpec {
+            scenario: scenario.clone(),
+            first_seed: 5000,
+            episodes: 8,
+            every_steps: 40_000,
+        };
+        let t = train_selecting(
+            &learner,
+            None,
+            3,
+            200_000,
+            1,
+            None,
+            Some(&select),
+            &mut |_| {},
+        )
+        .unwrap();
+        let c = t.selected.expect("a checkpoint was scored");
+        assert!(c.env_steps > 0 && c.env_steps <= t.env_steps);
+        // Its figures are those of its parameters on the validation episodes.
+        let again = eval_policy(&t.model, &c.params, &c.normaliser, &select);
+        assert_eq!(again.mean_return, c.validation.mean_return);
+        // No scored checkpoint is better, the final one included.
+        let last = Checkpoint {
+            env_steps: t.env_steps,
+            validation: eval_policy(&t.model, &t.params, &t.normaliser, &select),
+            params: t.params.clone(),
+            normaliser: t.normaliser.clone(),
+        };
+        assert!(!last.better_than(&c));
+        // Without selection nothing is chosen, and the run is the same.
+        let plain = train(&learner, None, 3, 200_000, 1, None, &mut |_| {}).unwrap();
+        assert!(plain.selected.is_none());
+        assert_eq!(plain.params, t.params);
+    }
 }
