@@ -1,5 +1,7 @@
 //! Learners: rollout buffers, PPO, GAIL, Reptile and demonstrations.
 //!
+//! * [`adapt`]: on-site few-shot adaptation (Algorithm 2's inner loop,
+//!   sans-IO: the caller flies a sampler and hands back segments).
 //! * [`demos`]: the demonstration file format, its reader (also for the
 //!   reference `expert_demos.jsonl`) and a streaming, atomic writer.
 //! * [`eval`]: deterministic evaluation over episode seeds.
@@ -9,6 +11,7 @@
 //!   sub-zone), flying a policy to record demonstrations, the expert pool.
 //! * [`reptile`]: Reptile (Algorithm 1) and Reptile + GAIL (Algorithm 2).
 
+pub mod adapt;
 pub mod demos;
 pub mod eval;
 pub mod gail;

@@ -1,0 +1,1319 @@
+//! On-site few-shot adaptation: the inner loop of the paper's Algorithm 2
+//! run on a vehicle (or the in-process SITL core), sans-IO.
+//!
+//! # API
+//!
+//! ```text
+//! let mut ad = Adapter::new(&policy_file, &demos, AdaptConfig::default(), seed)?;
+//! for k in 0..ad.config().steps {
+//!     let sampler = ad.sampler(seed_k);      // a Policy: fly it, record Segments
+//!     let segments: Vec<Segment> = fly(sampler);
+//!     let report = ad.inner_step(&segments)?; // D update, PPO on −log D, BC
+//! }
+//! let adapted: PolicyFile = ad.policy();     // deterministic in flight
+//! match choose(&eval(original), &eval(adapted)) { Choice::Original => .., Choice::Adapted => .. }
+//! ```
+//!
+//! The [`Adapter`] never flies anything: the caller (the companion in
+//! `metafly adapt`, or [`collect_offline`] / [`adapt_offline`] here) flies a
+//! [`Sampler`] and hands back [`Segment`]s, contiguous pieces of flight each
+//! ending either in a failure ([`SegmentEnd::Terminal`], absorbing: no value
+//! after it) or anything else ([`SegmentEnd::Truncated`]: time limit, safety
+//! hand-back to AUTO, link loss, the end of the data budget; the learner
+//! bootstraps from the critic's value of `last_obs`).
+//!
+//! # Actions: what is flown is what is recorded
+//!
+//! [`Sampler::act`] returns `clip(μ(s) + σ ε, −1, 1)`: the policy's Gaussian
+//! sample clipped to the action bounds, so it honours the [`Policy`] contract
+//! wherever it is flown (the companion's `action_to_thrust` clamps too, the
+//! in-process env does not). `Segment::actions` must hold exactly what `act`
+//! returned. The learner uses the exact likelihood of such a clipped
+//! ("censored") Gaussian: a density inside (−1, 1), and the probability mass
+//! `Φ((μ − 1)/σ)` (resp. `Φ((−1 − μ)/σ)`) for a component at the bound
+//! (Fujita & Maeda 2018, clipped action policy gradient). Recording the raw
+//! unclipped sample instead would need a side channel past the companion's
+//! `Step` event, and training on the clipped value with the plain density
+//! would bias the importance ratios exactly where the policy saturates (the
+//! recovery after the throw).
+//!
+//! # One inner step
+//!
+//! Algorithm 2's inner iteration is: imitate E_s (line 10), roll out, train
+//! `D_s` (line 11), update π_s on `D_s`'s score (line 12). Here
+//! [`Adapter::new`] runs line 10 of the first iteration (the first rollout
+//! already flies the behaviour-cloned policy, at no flight cost) and
+//! [`Adapter::inner_step`] runs, on the rollout it is given:
+//!
+//! 1. **discriminator** (line 11): `disc_steps` minibatch steps of eq. (2)
+//!    ([`super::gail`]) of demo pairs against rollout pairs; the
+//!    discriminator is pretrained in [`Adapter::new`] on demo pairs against
+//!    the *unadapted policy's own actions at the demo states* (free: no
+//!    flight needed), so it already tells the expert's actions from the
+//!    meta-policy's when the first rollout arrives;
+//! 2. **PPO on the GAIL reward** (line 12): `r = −log D(s, a)` on every
+//!    rollout pair, GAE(γ, λ) with the critic, then `ppo_epochs` epochs of
+//!    the clipped surrogate in minibatches, critic regression and a
+//!    behaviour-cloning term `bc_weight · ½‖μ(s_E) − a_E‖²` on a demo
+//!    minibatch in the same gradient (a regulariser that keeps the few PPO
+//!    steps on a handful of samples anchored to the demonstrations);
+//! 3. **line 10 of the next iteration**: `bc_steps` Adam steps of
+//!    behaviour cloning on the demos.
+//!
+//! # Divergence
+//!
+//! After an update the adapter checks every loss, gradient norm and
+//! parameter for finiteness, the mean approximate KL of the PPO epochs
+//! against `max_kl` and the behaviour-cloning loss against `max_bc_loss`.
+//! A diverged update is **rolled back** (policy, critic, discriminator and
+//! optimiser states restored to before the step) and reported with
+//! `rolled_back = true` and the reason; the step still counts (its flight
+//! data is spent). `max_rollbacks` consecutive rollbacks end adaptation with
+//! [`AdaptError::Diverged`].
+//!
+//! # Demonstrations
+//!
+//! Demos come from [`super::demos::read`], which already refuses files whose
+//! observation layout or action mapping differ from this build's; a policy
+//! file is refused on load for the same reasons. [`Adapter::new`] still
+//! checks the in-memory header (demos may be built without the reader) so
+//! that demos and policy provably share layout and mapping.
+
+use std::time::Instant;
+
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+use serde::{Deserialize, Serialize};
+
+use super::demos::Demos;
+use super::eval::EvalSummary;
+use super::gail::{Discriminator, ExpertData, GailConfig, GailError, DISC_IN};
+use super::ppo::gae;
+use crate::frames::ACTION_MAPPING;
+use crate::nn::{clip_grad_norm, Adam, AdamConfig, InitGains, Mlp, MlpWorkspace};
+use crate::policy::{MlpPolicy, Normaliser, Policy, PolicyFile, PolicyFileError};
+use crate::sim::env::Env;
+use crate::sim::scenario::Scenario;
+use crate::sim::{Action, Obs, ACT_DIM, OBS_DIM, OBS_LAYOUT};
+
+/// Adaptation hyper-parameters. [`Default`] is what the held-out targets
+/// of issue 6 were measured with (`docs/adaptation.md`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AdaptConfig {
+    /// Inner steps K.
+    pub steps: u32,
+    /// Discount.
+    pub gamma: f64,
+    /// GAE λ.
+    pub gae_lambda: f64,
+    /// PPO surrogate clip range.
+    pub clip_range: f64,
+    /// PPO epochs over each rollout.
+    pub ppo_epochs: usize,
+    /// PPO minibatch size (rollout pairs).
+    pub ppo_batch: usize,
+    /// Adam learning rate of actor, log-std and critic.
+    pub policy_lr: f64,
+    /// Value-loss coefficient.
+    pub vf_coef: f64,
+    /// Entropy coefficient.
+    pub ent_coef: f64,
+    /// Global gradient-norm bound of the PPO step.
+    pub max_grad_norm: f64,
+    /// Multiplies `−log D` in GAE.
+    pub reward_scale: f64,
+    /// Critic-only epochs before the PPO epochs of a step (the policy
+    /// file's critic was fitted to the env reward, not to `−log D`).
+    pub critic_warmup_epochs: usize,
+    /// The sampler's log σ is at least this (the meta-policy's own σ is
+    /// tiny, ≈ 0.02, and would explore nothing).
+    pub min_log_std: f64,
+    /// Weight of the behaviour-cloning term inside each PPO minibatch.
+    pub bc_weight: f64,
+    /// Behaviour-cloning Adam steps per inner step (Algorithm 2 line 10).
+    pub bc_steps: usize,
+    /// Demo pairs per behaviour-cloning minibatch.
+    pub bc_batch: usize,
+    /// Behaviour-cloning learning rate.
+    pub bc_lr: f64,
+    /// The discriminator (its `bc_*` and `absorbing` fields are unused:
+    /// behaviour cloning is configured above, failure ends cut GAE).
+    pub disc: GailConfig,
+    /// Discriminator pretraining steps in [`Adapter::new`] (demo pairs
+    /// against the unadapted policy's actions at the demo states).
+    pub disc_pretrain_steps: usize,
+    /// Roll back an update whose mean approximate KL exceeds this.
+    pub max_kl: f64,
+    /// Roll back an update whose behaviour-cloning loss exceeds this
+    /// (actions live in [-1, 1]: a loss of 2 is worse than any constant).
+    pub max_bc_loss: f64,
+    /// Consecutive rollbacks before [`AdaptError::Diverged`].
+    pub max_rollbacks: u32,
+}
+
+impl Default for AdaptConfig {
+    fn default() -> Self {
+        AdaptConfig {
+            steps: 5,
+            gamma: 0.99,
+            gae_lambda: 0.95,
+            clip_range: 0.2,
+            ppo_epochs: 10,
+            ppo_batch: 64,
+            policy_lr: 3e-4,
+            vf_coef: 0.5,
+            ent_coef: 0.0,
+            max_grad_norm: 0.5,
+            reward_scale: 1.0,
+            critic_warmup_epochs: 5,
+            min_log_std: -2.0,
+            bc_weight: 1.0,
+            bc_steps: 200,
+            bc_batch: 256,
+            bc_lr: 1e-3,
+            disc: GailConfig {
+                disc_steps: 50,
+                disc_max_accuracy: 1.0,
+                ..GailConfig::default()
+            },
+            disc_pretrain_steps: 200,
+            max_kl: 0.5,
+            max_bc_loss: 2.0,
+            max_rollbacks: 3,
+        }
+    }
+}
+
+impl AdaptConfig {
+    /// Checks the values are usable.
+    pub fn validate(&self) -> Result<(), AdaptError> {
+        let bad = |m: String| Err(AdaptError::Config(m));
+        if self.steps == 0 {
+            return bad("steps must be positive".into());
+        }
+        if self.ppo_epochs == 0 || self.ppo_batch == 0 || self.bc_batch == 0 {
+            return bad("ppo_epochs, ppo_batch and bc_batch must be positive".into());
+        }
+        if !(0.0..=1.0).contains(&self.gamma) || !(0.0..=1.0).contains(&self.gae_lambda) {
+            return bad("gamma and gae_lambda must lie in [0, 1]".into());
+        }
+        for (k, v) in [
+            ("clip_range", self.clip_range),
+            ("policy_lr", self.policy_lr),
+            ("max_grad_norm", self.max_grad_norm),
+            ("reward_scale", self.reward_scale),
+            ("bc_lr", self.bc_lr),
+            ("max_kl", self.max_kl),
+            ("max_bc_loss", self.max_bc_loss),
+        ] {
+            if !(v > 0.0 && v.is_finite()) {
+                return bad(format!("{k} must be positive and finite, got {v}"));
+            }
+        }
+        for (k, v) in [
+            ("vf_coef", self.vf_coef),
+            ("ent_coef", self.ent_coef),
+            ("bc_weight", self.bc_weight),
+        ] {
+            if !(v >= 0.0 && v.is_finite()) {
+                return bad(format!("{k} must be finite and >= 0, got {v}"));
+            }
+        }
+        if !self.min_log_std.is_finite() {
+            return bad(format!(
+                "min_log_std must be finite, got {}",
+                self.min_log_std
+            ));
+        }
+        if self.max_rollbacks == 0 {
+            return bad("max_rollbacks must be positive".into());
+        }
+        self.disc.validate()?;
+        Ok(())
+    }
+}
+
+/// Why adaptation could not start or go on.
+#[derive(Debug, thiserror::Error)]
+pub enum AdaptError {
+    /// An unusable hyper-parameter.
+    #[error("invalid adaptation configuration: {0}")]
+    Config(String),
+    /// The demos' observation layout is not the policy's.
+    #[error("demonstrations use observation layout {found:?}, the policy uses {expected:?}")]
+    ObsLayout {
+        /// The demos' layout.
+        found: String,
+        /// The policy's (this build's) layout.
+        expected: String,
+    },
+    /// The demos' action mapping is not the policy's.
+    #[error("demonstrations use action mapping {found:?}, the policy uses {expected:?}")]
+    ActionMapping {
+        /// The demos' mapping.
+        found: String,
+        /// The policy's (this build's) mapping.
+        expected: String,
+    },
+    /// The demonstrations are unusable (empty, non-finite).
+    #[error("demonstrations: {0}")]
+    Demos(#[from] GailError),
+    /// The rollout holds no pair.
+    #[error("inner step {step}: the rollout holds no state-action pair")]
+    NoSamples {
+        /// 1-based inner step.
+        step: u32,
+    },
+    /// A segment is malformed.
+    #[error("inner step {step}, segment {segment}: {what}")]
+    BadSegment {
+        /// 1-based inner step.
+        step: u32,
+        /// Index of the segment in the rollout.
+        segment: usize,
+        /// What is wrong.
+        what: String,
+    },
+    /// `max_rollbacks` consecutive updates diverged.
+    #[error("inner step {step}: update diverged ({what}) {count} times in a row; the policy was kept as before the first of them")]
+    Diverged {
+        /// 1-based inner step.
+        step: u32,
+        /// Why the last one was rejected.
+        what: String,
+        /// Consecutive rollbacks.
+        count: u32,
+    },
+    /// The policy file cannot be adapted.
+    #[error("policy: {0}")]
+    Policy(String),
+    /// The adapted policy could not be bundled.
+    #[error(transparent)]
+    PolicyFile(#[from] PolicyFileError),
+}
+
+/// One contiguous piece of flight flown by a [`Sampler`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct Segment {
+    /// Observations acted on, in order.
+    pub obs: Vec<Obs>,
+    /// Exactly what [`Sampler::act`] returned for each observation.
+    pub actions: Vec<Action>,
+    /// How the piece ended.
+    pub end: SegmentEnd,
+}
+
+/// How a [`Segment`] ended.
+#[derive(Clone, Debug, PartialEq)]
+pub enum SegmentEnd {
+    /// Crashed or failed: absorbing, no value after the last step.
+    Terminal,
+    /// Anything else (time limit, safety hand-back to AUTO, link loss, the
+    /// data budget): the episode would have gone on from `last_obs`, the
+    /// observation after the last action; the learner bootstraps from it.
+    Truncated {
+        /// The observation after the last recorded action.
+        last_obs: Obs,
+    },
+}
+
+/// The stochastic rollout policy of the next inner step:
+/// `clip(μ(s) + σ ε, −1, 1)` with the adapter's current actor and σ.
+#[derive(Clone, Debug)]
+pub struct Sampler {
+    policy: MlpPolicy,
+    std: [f32; ACT_DIM],
+    rng: ChaCha8Rng,
+    step: u32,
+}
+
+impl Sampler {
+    /// The inner step (0-based) whose rollout this sampler flies.
+    pub fn step(&self) -> u32 {
+        self.step
+    }
+
+    /// The standard deviations of the Gaussian [action units].
+    pub fn std(&self) -> [f32; ACT_DIM] {
+        self.std
+    }
+}
+
+impl Policy for Sampler {
+    fn act(&mut self, obs: &Obs) -> Action {
+        let mu = self.policy.mean(obs);
+        std::array::from_fn(|k| {
+            let e: f64 = self.rng.sample(StandardNormal);
+            let a = mu[k] + self.std[k] * e as f32;
+            // A NaN mean (only from a NaN observation) flies hover thrust.
+            if a.is_nan() {
+                0.0
+            } else {
+                a.clamp(-1.0, 1.0)
+            }
+        })
+    }
+}
+
+/// Figures of one inner step.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct InnerStepReport {
+    /// 1-based inner step.
+    pub step: u32,
+    /// Rollout pairs used.
+    pub samples: usize,
+    /// Segments in the rollout.
+    pub segments: usize,
+    /// Segments that ended in failure.
+    pub terminal_segments: usize,
+    /// Mean discriminator loss over the step's discriminator updates.
+    pub disc_loss: f64,
+    /// Fraction of demo pairs classified expert (last discriminator minibatch).
+    pub disc_expert_acc: f64,
+    /// Fraction of rollout pairs classified policy (last discriminator minibatch).
+    pub disc_policy_acc: f64,
+    /// Mean clipped-surrogate loss over the PPO minibatches.
+    pub policy_loss: f64,
+    /// Mean value loss.
+    pub value_loss: f64,
+    /// Mean behaviour-cloning loss (`½‖μ − a_E‖²`) of the line-10 steps.
+    pub bc_loss: f64,
+    /// Mean approximate KL between the rollout policy and the updated one.
+    pub approx_kl: f64,
+    /// Fraction of rollout pairs whose ratio was clipped.
+    pub clip_fraction: f64,
+    /// Mean unscaled GAIL reward `−log D` over the rollout.
+    pub mean_gail_reward: f64,
+    /// The update diverged and was undone.
+    pub rolled_back: bool,
+    /// Why it was rolled back.
+    pub rollback_reason: Option<String>,
+    /// Wall-clock compute of this step [s] (reporting only).
+    pub compute_s: f64,
+}
+
+/// Keep-the-better decision after adaptation.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+pub enum Choice {
+    /// Keep the input policy.
+    Original,
+    /// Use the adapted policy.
+    Adapted,
+}
+
+/// The better of two policies evaluated on the same episodes: the adapted
+/// one only if its mean return is strictly higher (the env return already
+/// charges failures: a failed episode stops earning and pays −10), and
+/// only if both evaluations are non-empty and of the same size; otherwise
+/// the original.
+pub fn choose(original: &EvalSummary, adapted: &EvalSummary) -> Choice {
+    let comparable = original.episodes > 0
+        && original.episodes == adapted.episodes
+        && adapted.mean_return.is_finite();
+    if comparable && adapted.mean_return > original.mean_return {
+        Choice::Adapted
+    } else {
+        Choice::Original
+    }
+}
+
+/// `ln Φ(x)` of the standard normal CDF, accurate for all `x` (no
+/// underflow in the far left tail).
+fn ln_norm_cdf(x: f64) -> f64 {
+    // Φ(x) = erfc(−x/√2)/2.
+    ln_erfc(-x * std::f64::consts::FRAC_1_SQRT_2) - std::f64::consts::LN_2
+}
+
+/// `ln erfc(z)`: Chebyshev fit of Numerical Recipes' `erfcc` (fractional
+/// error of `erfc` below 1.2·10⁻⁷ everywhere), written in log form for
+/// `z ≥ 0` so that the far tail neither underflows nor loses precision.
+fn ln_erfc(z: f64) -> f64 {
+    if z < 0.0 {
+        // erfc(z) = 2 − erfc(−z) ∈ (1, 2]: no precision issue.
+        return (2.0 - ln_erfc(-z).exp()).ln();
+    }
+    let t = 1.0 / (1.0 + 0.5 * z);
+    let poly = -1.265_512_23
+        + t * (1.000_023_68
+            + t * (0.374_091_96
+                + t * (0.096_784_18
+                    + t * (-0.186_288_06
+                        + t * (0.278_868_07
+                            + t * (-1.135_203_98
+                                + t * (1.488_515_87 + t * (-0.822_152_23 + t * 0.170_872_77))))))));
+    t.ln() - z * z + poly
+}
+
+/// `ln N(x; 0, 1)`.
+fn ln_norm_pdf(x: f64) -> f64 {
+    -0.5 * x * x - 0.918_938_533_204_672_8
+}
+
+/// Log-likelihood of one flown (clipped) action component under
+/// `N(μ, σ²)` clipped to [−1, 1], with ∂/∂μ and ∂/∂log σ.
+fn censored_log_prob(mu: f64, log_std: f64, a: f64) -> (f64, f64, f64) {
+    let sigma = log_std.exp();
+    if a >= 1.0 || a <= -1.0 {
+        // P(sample beyond the bound) = Φ(x), x = s(μ − s)/σ with s = ±1.
+        let s = if a >= 1.0 { 1.0 } else { -1.0 };
+        let x = s * (mu - s) / sigma;
+        let lp = ln_norm_cdf(x);
+        // Inverse Mills ratio φ(x)/Φ(x), stable in both tails.
+        let m = (ln_norm_pdf(x) - lp).exp();
+        (lp, s * m / sigma, -m * x)
+    } else {
+        let z = (a - mu) / sigma;
+        let lp = ln_norm_pdf(z) - log_std;
+        (lp, z / sigma, z * z - 1.0)
+    }
+}
+
+/// First episode seed of inner step `k` of an offline run with `seed`:
+/// above training (2⁴⁰..), meta-task (2⁴¹..) and demo (2⁴²..) seeds and far
+/// from evaluation seeds (1000.., 5000..), 2¹⁶ episodes per step.
+pub fn adapt_episode_base(seed: u64, k: u64) -> u64 {
+    (1u64 << 43)
+        .wrapping_add(seed.wrapping_mul(1 << 24))
+        .wrapping_add(k << 16)
+}
+
+/// State saved before an update, restored on rollback.
+#[derive(Clone)]
+struct Snapshot {
+    params: Vec<f32>,
+    adam: Adam<f32>,
+    bc_adam: Adam<f32>,
+    disc: Discriminator,
+}
+
+/// The on-site adaptation learner (see the module docs).
+pub struct Adapter {
+    cfg: AdaptConfig,
+    actor: Mlp,
+    critic: Mlp,
+    /// `[actor | log_std | critic]`.
+    params: Vec<f32>,
+    normaliser: Normaliser,
+    disc: Discriminator,
+    expert: ExpertData,
+    /// Demo observations normalised by the policy's normaliser.
+    expert_x: Vec<f32>,
+    expert_rows: Vec<f32>,
+    adam: Adam<f32>,
+    bc_adam: Adam<f32>,
+    rng: ChaCha8Rng,
+    base: PolicyFile,
+    steps_done: u32,
+    samples_used: u64,
+    rollbacks_in_a_row: u32,
+    pretrain: (f64, f64),
+}
+
+/// Rollout tensors of one inner step.
+struct Batch {
+    x: Vec<f32>,
+    actions: Vec<f32>,
+    logp: Vec<f32>,
+    values: Vec<f32>,
+    rows: Vec<f32>,
+    bootstrap: Vec<f32>,
+    dones: Vec<bool>,
+    terminal: usize,
+}
+
+/// Figures of one update (before the divergence checks).
+#[derive(Default)]
+struct UpdateFigures {
+    policy_loss: f64,
+    value_loss: f64,
+    approx_kl: f64,
+    clip_fraction: f64,
+    grad_norm: f64,
+}
+
+impl Adapter {
+    /// An adapter for `policy` on the task `demos` demonstrates. A policy
+    /// file without a critic gets a fresh one (orthogonal init from `seed`)
+    /// of the actor's hidden widths. Runs the discriminator's pretraining
+    /// and the first behaviour-cloning steps (no flight needed).
+    pub fn new(
+        policy: &PolicyFile,
+        demos: &Demos,
+        cfg: AdaptConfig,
+        seed: u64,
+    ) -> Result<Adapter, AdaptError> {
+        cfg.validate()?;
+        if demos.header.obs_layout != OBS_LAYOUT {
+            return Err(AdaptError::ObsLayout {
+                found: demos.header.obs_layout.clone(),
+                expected: OBS_LAYOUT.into(),
+            });
+        }
+        if demos.header.action_mapping != ACTION_MAPPING {
+            return Err(AdaptError::ActionMapping {
+                found: demos.header.action_mapping.clone(),
+                expected: ACTION_MAPPING.into(),
+            });
+        }
+        // Failure ends only matter for DAC's absorbing rows, which are off.
+        let expert = ExpertData::from_pairs(&demos.pairs, u32::MAX)?;
+        let model = policy.model();
+        let actor = model.actor.clone();
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x6164_6170);
+        let critic_params: Vec<f32>;
+        let critic = match (&model.critic, policy.critic_params()) {
+            (Some(c), Some(p)) => {
+                critic_params = p.to_vec();
+                c.clone()
+            }
+            _ => {
+                let mut sizes = actor.sizes().to_vec();
+                *sizes.last_mut().expect("validated actor") = 1;
+                let c = Mlp::new(&sizes, actor.activation())
+                    .map_err(|e| AdaptError::Policy(e.to_string()))?;
+                let mut p = vec![0.0f32; c.n_params()];
+                c.init_orthogonal(&mut p, InitGains::VALUE, &mut rng);
+                critic_params = p;
+                c
+            }
+        };
+        let mut params = policy.actor_params().to_vec();
+        params.extend(
+            policy
+                .log_std()
+                .iter()
+                .map(|&l| l.max(cfg.min_log_std as f32)),
+        );
+        params.extend(critic_params);
+        let normaliser = policy.normaliser().clone();
+        let disc = Discriminator::new(&cfg.disc, expert.normaliser(), seed)?;
+        let expert_rows = expert.rows(&disc, false);
+        let mut expert_x = vec![0.0f32; expert.len() * OBS_DIM];
+        normaliser.apply_rows(&expert.obs, &mut expert_x);
+        let adam = Adam::new(
+            params.len(),
+            AdamConfig {
+                lr: cfg.policy_lr,
+                ..AdamConfig::default()
+            },
+        );
+        let bc_adam = Adam::new(
+            actor.n_params(),
+            AdamConfig {
+                lr: cfg.bc_lr,
+                ..AdamConfig::default()
+            },
+        );
+        let mut ad = Adapter {
+            cfg,
+            actor,
+            critic,
+            params,
+            normaliser,
+            disc,
+            expert,
+            expert_x,
+            expert_rows,
+            adam,
+            bc_adam,
+            rng,
+            base: policy.clone(),
+            steps_done: 0,
+            samples_used: 0,
+            rollbacks_in_a_row: 0,
+            pretrain: (f64::NAN, f64::NAN),
+        };
+        let d = ad.pretrain_discriminator();
+        let bc = ad.behaviour_cloning();
+        ad.pretrain = (d, bc);
+        Ok(ad)
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &AdaptConfig {
+        &self.cfg
+    }
+
+    /// Inner steps done (rolled-back ones included: their data is spent).
+    pub fn steps_done(&self) -> u32 {
+        self.steps_done
+    }
+
+    /// Rollout pairs consumed so far.
+    pub fn samples_used(&self) -> u64 {
+        self.samples_used
+    }
+
+    /// (discriminator loss, behaviour-cloning loss) of the work done in
+    /// [`Adapter::new`].
+    pub fn pretrain_losses(&self) -> (f64, f64) {
+        self.pretrain
+    }
+
+    fn a_len(&self) -> usize {
+        self.actor.n_params()
+    }
+
+    fn log_std(&self) -> [f32; ACT_DIM] {
+        let a = self.a_len();
+        std::array::from_fn(|k| self.params[a + k])
+    }
+
+    /// The rollout policy for the next inner step, its noise from `seed`.
+    pub fn sampler(&self, seed: u64) -> Sampler {
+        let a = self.a_len();
+        Sampler {
+            policy: MlpPolicy::new(&self.actor, &self.params[..a], self.normaliser.clone()),
+            std: self.log_std().map(f32::exp),
+            rng: ChaCha8Rng::seed_from_u64(seed ^ 0x7361_6d70),
+            step: self.steps_done,
+        }
+    }
+
+    /// The current adapted policy (deterministic in flight) as a policy
+    /// file: the input's architecture, normaliser and log-std, this
+    /// adapter's actor and critic, provenance extended by the adaptation.
+    pub fn policy(&self) -> PolicyFile {
+        let a = self.a_len();
+        let mut params = self.params[..a].to_vec();
+        // The file keeps its own σ: the sampler's floor is an exploration
+        // choice of adaptation, not part of the flight policy.
+        params.extend_from_slice(self.base.log_std());
+        if self.base.model().critic.is_some() {
+            params.extend_from_slice(&self.params[a + ACT_DIM..]);
+        }
+        let mut prov = self.base.provenance.clone();
+        prov.env_steps += self.samples_used;
+        let mut ev = serde_json::Map::new();
+        ev.insert(
+            "adaptation".into(),
+            serde_json::json!({
+                "inner_steps": self.steps_done,
+                "rollout_pairs": self.samples_used,
+                "demo_pairs": self.expert.len(),
+            }),
+        );
+        if let Some(old) = &prov.evaluation {
+            ev.insert(
+                "before_adaptation".into(),
+                serde_json::Value::Object(old.clone()),
+            );
+        }
+        prov.evaluation = Some(ev);
+        PolicyFile::new(
+            self.base.model().clone(),
+            params,
+            self.normaliser.clone(),
+            prov,
+        )
+        .expect("the input's architecture with finite parameters (rollbacks keep them finite)")
+    }
+
+    /// One inner step of Algorithm 2 on `rollout` (flown by the sampler of
+    /// this step): discriminator update, PPO on the GAIL reward, then the
+    /// next iteration's behaviour cloning. A diverged update is rolled back
+    /// and reported; see the module docs.
+    pub fn inner_step(&mut self, rollout: &[Segment]) -> Result<InnerStepReport, AdaptError> {
+        let t0 = Instant::now();
+        let step = self.steps_done + 1;
+        let batch = self.build_batch(rollout, step)?;
+        let n = batch.dones.len();
+        let snapshot = Snapshot {
+            params: self.params.clone(),
+            adam: self.adam.clone(),
+            bc_adam: self.bc_adam.clone(),
+            disc: self.disc.clone(),
+        };
+        let (disc_loss, acc_e, acc_p) = self.train_discriminator(&batch.rows);
+        let mut rewards = vec![0.0f32; n];
+        self.disc.rewards(&batch.rows, &mut rewards);
+        let mean_reward = rewards.iter().map(|&r| r as f64).sum::<f64>() / n as f64;
+        let mut adv = vec![0.0f32; n];
+        let figs = self.ppo_update(&batch, &rewards, &mut adv);
+        let bc_loss = self.behaviour_cloning();
+        self.steps_done = step;
+        self.samples_used += n as u64;
+        let reason = self.divergence(&figs, disc_loss, bc_loss);
+        let rolled_back = reason.is_some();
+        if rolled_back {
+            self.params = snapshot.params;
+            self.adam = snapshot.adam;
+            self.bc_adam = snapshot.bc_adam;
+            self.disc = snapshot.disc;
+            self.rollbacks_in_a_row += 1;
+            if self.rollbacks_in_a_row >= self.cfg.max_rollbacks {
+                return Err(AdaptError::Diverged {
+                    step,
+                    what: reason.unwrap_or_default(),
+                    count: self.rollbacks_in_a_row,
+                });
+            }
+        } else {
+            self.rollbacks_in_a_row = 0;
+        }
+        Ok(InnerStepReport {
+            step,
+            samples: n,
+            segments: rollout.len(),
+            terminal_segments: batch.terminal,
+            disc_loss,
+            disc_expert_acc: acc_e,
+            disc_policy_acc: acc_p,
+            policy_loss: figs.policy_loss,
+            value_loss: figs.value_loss,
+            bc_loss,
+            approx_kl: figs.approx_kl,
+            clip_fraction: figs.clip_fraction,
+            mean_gail_reward: mean_reward,
+            rolled_back,
+            rollback_reason: reason,
+            compute_s: t0.elapsed().as_secs_f64(),
+        })
+    }
+
+    fn divergence(&self, f: &UpdateFigures, disc_loss: f64, bc_loss: f64) -> Option<String> {
+        for (k, v) in [
+            ("policy loss", f.policy_loss),
+            ("value loss", f.value_loss),
+            ("approximate KL", f.approx_kl),
+            ("gradient norm", f.grad_norm),
+            ("discriminator loss", disc_loss),
+            ("behaviour-cloning loss", bc_loss),
+        ] {
+            if v.is_nan() || v.is_infinite() {
+                return Some(format!("{k} is {v}"));
+            }
+        }
+        if let Some(i) = self.params.iter().position(|p| !p.is_finite()) {
+            return Some(format!("policy parameter {i} is {}", self.params[i]));
+        }
+        if let Some(i) = self.disc.params.iter().position(|p| !p.is_finite()) {
+            return Some(format!(
+                "discriminator parameter {i} is {}",
+                self.disc.params[i]
+            ));
+        }
+        if f.approx_kl > self.cfg.max_kl {
+            return Some(format!(
+                "approximate KL {:.3} > max_kl {}",
+                f.approx_kl, self.cfg.max_kl
+            ));
+        }
+        if bc_loss > self.cfg.max_bc_loss {
+            return Some(format!(
+                "behaviour-cloning loss {bc_loss:.3} > max_bc_loss {}",
+                self.cfg.max_bc_loss
+            ));
+        }
+        None
+    }
+
+    /// Segments → normalised observations, actions, log-probabilities and
+    /// values under the current (rollout) policy, discriminator rows, and
+    /// the GAE bookkeeping: every segment's last step cuts the recursion;
+    /// a truncated one adds `γ V(last_obs)` there, a terminal one nothing.
+    fn build_batch(&mut self, rollout: &[Segment], step: u32) -> Result<Batch, AdaptError> {
+        let bad = |segment: usize, what: String| AdaptError::BadSegment {
+            step,
+            segment,
+            what,
+        };
+        let mut n = 0;
+        for (i, s) in rollout.iter().enumerate() {
+            if s.obs.len() != s.actions.len() {
+                return Err(bad(
+                    i,
+                    format!(
+                        "{} observations but {} actions",
+                        s.obs.len(),
+                        s.actions.len()
+                    ),
+                ));
+            }
+            if let Some(k) = s.obs.iter().position(|o| o.iter().any(|v| !v.is_finite())) {
+                return Err(bad(i, format!("observation {k} is not finite")));
+            }
+            if let Some(k) = s
+                .actions
+                .iter()
+                .position(|a| a.iter().any(|v| !v.is_finite()))
+            {
+                return Err(bad(i, format!("action {k} is not finite")));
+            }
+            if let SegmentEnd::Truncated { last_obs } = &s.end {
+                if last_obs.iter().any(|v| !v.is_finite()) {
+                    return Err(bad(i, "last_obs is not finite".into()));
+                }
+            }
+            n += s.obs.len();
+        }
+        if n == 0 {
+            return Err(AdaptError::NoSamples { step });
+        }
+        let mut obs: Vec<Obs> = Vec::with_capacity(n);
+        let mut actions = Vec::with_capacity(n * ACT_DIM);
+        let mut dones = vec![false; n];
+        let mut bootstrap = vec![0.0f32; n];
+        let mut truncated: Vec<(usize, Obs)> = Vec::new();
+        let mut terminal = 0;
+        for s in rollout.iter().filter(|s| !s.obs.is_empty()) {
+            obs.extend_from_slice(&s.obs);
+            for a in &s.actions {
+                actions.extend(a.iter().map(|v| v.clamp(-1.0, 1.0)));
+            }
+            let last = obs.len() - 1;
+            dones[last] = true;
+            match &s.end {
+                SegmentEnd::Terminal => terminal += 1,
+                SegmentEnd::Truncated { last_obs } => truncated.push((last, *last_obs)),
+            }
+        }
+        let mut x = vec![0.0f32; n * OBS_DIM];
+        self.normaliser.apply_rows(&obs, &mut x);
+        let a = self.a_len();
+        let mut ws = MlpWorkspace::new();
+        let means = self.actor.forward_batch(&self.params[..a], &x, &mut ws);
+        let ls = self.log_std();
+        let logp: Vec<f32> = (0..n)
+            .map(|i| {
+                (0..ACT_DIM)
+                    .map(|k| {
+                        censored_log_prob(
+                            means[i * ACT_DIM + k] as f64,
+                            ls[k] as f64,
+                            actions[i * ACT_DIM + k] as f64,
+                        )
+                        .0
+                    })
+                    .sum::<f64>() as f32
+            })
+            .collect();
+        let cp = &self.params[a + ACT_DIM..];
+        let values = self.critic.forward_batch(cp, &x, &mut ws).to_vec();
+        if !truncated.is_empty() {
+            let last: Vec<Obs> = truncated.iter().map(|t| t.1).collect();
+            let mut lx = vec![0.0f32; last.len() * OBS_DIM];
+            self.normaliser.apply_rows(&last, &mut lx);
+            let v = self.critic.forward_batch(cp, &lx, &mut ws);
+            for ((i, _), &v) in truncated.iter().zip(v) {
+                bootstrap[*i] = self.cfg.gamma as f32 * v;
+            }
+        }
+        let mut rows = Vec::with_capacity(n * DISC_IN);
+        for (i, o) in obs.iter().enumerate() {
+            rows.extend_from_slice(
+                &self
+                    .disc
+                    .pair_row(o, &actions[i * ACT_DIM..(i + 1) * ACT_DIM]),
+            );
+        }
+        Ok(Batch {
+            x,
+            actions,
+            logp,
+            values,
+            rows,
+            bootstrap,
+            dones,
+            terminal,
+        })
+    }
+
+    /// Discriminator pretraining: demo pairs against the unadapted
+    /// policy's deterministic actions at the same states (with the
+    /// sampler's noise, so that the negatives look like rollout pairs).
+    fn pretrain_discriminator(&mut self) -> f64 {
+        if self.cfg.disc_pretrain_steps == 0 {
+            return f64::NAN;
+        }
+        let a = self.a_len();
+        let mut ws = MlpWorkspace::new();
+        let means = self
+            .actor
+            .forward_batch(&self.params[..a], &self.expert_x, &mut ws)
+            .to_vec();
+        let std = self.log_std().map(f32::exp);
+        let mut rows = Vec::with_capacity(self.expert.len() * DISC_IN);
+        for (i, o) in self.expert.obs.iter().enumerate() {
+            let act: [f32; ACT_DIM] = std::array::from_fn(|k| {
+                let e: f64 = self.rng.sample(StandardNormal);
+                (means[i * ACT_DIM + k] + std[k] * e as f32).clamp(-1.0, 1.0)
+            });
+            rows.extend_from_slice(&self.disc.pair_row(o, &act));
+        }
+        let steps = self.cfg.disc_pretrain_steps;
+        self.disc_steps(&rows, steps).0
+    }
+
+    fn train_discriminator(&mut self, policy_rows: &[f32]) -> (f64, f64, f64) {
+        self.disc_steps(policy_rows, self.cfg.disc.disc_steps)
+    }
+
+    /// Up to `steps` minibatch steps of eq. (2), stopping early once a
+    /// minibatch is classified with `disc_max_accuracy`; returns the mean
+    /// loss and the last minibatch's accuracies.
+    fn disc_steps(&mut self, policy_rows: &[f32], steps: usize) -> (f64, f64, f64) {
+        if steps == 0 {
+            return (f64::NAN, f64::NAN, f64::NAN);
+        }
+        let m = self.cfg.disc.disc_batch;
+        let n_e = self.expert_rows.len() / DISC_IN;
+        let n_p = policy_rows.len() / DISC_IN;
+        let (mut be, mut bp) = (
+            Vec::with_capacity(m * DISC_IN),
+            Vec::with_capacity(m * DISC_IN),
+        );
+        let (mut loss, mut last, mut done) = (0.0, Default::default(), 0usize);
+        for _ in 0..steps {
+            be.clear();
+            bp.clear();
+            for _ in 0..m {
+                let i = self.rng.random_range(0..n_e);
+                be.extend_from_slice(&self.expert_rows[i * DISC_IN..(i + 1) * DISC_IN]);
+                let j = self.rng.random_range(0..n_p);
+                bp.extend_from_slice(&policy_rows[j * DISC_IN..(j + 1) * DISC_IN]);
+            }
+            let s: super::gail::DiscStep =
+                self.disc
+                    .train_step(&be, &bp, self.cfg.disc.disc_entropy_coef);
+            loss += s.loss;
+            last = s;
+            done += 1;
+            if 0.5 * (s.acc_expert + s.acc_policy) >= self.cfg.disc.disc_max_accuracy {
+                break;
+            }
+        }
+        (loss / done as f64, last.acc_expert, last.acc_policy)
+    }
+
+    /// Algorithm 2 line 10: `bc_steps` Adam steps of `½‖μ(s_E) − a_E‖²`
+    /// on the actor; returns the mean loss.
+    fn behaviour_cloning(&mut self) -> f64 {
+        if self.cfg.bc_steps == 0 {
+            return 0.0;
+        }
+        let a = self.a_len();
+        let m = self.cfg.bc_batch;
+        let mut ws = MlpWorkspace::new();
+        let mut xb = Vec::with_capacity(m * OBS_DIM);
+        let mut ab = Vec::with_capacity(m * ACT_DIM);
+        let mut d = vec![0.0f32; m * ACT_DIM];
+        let mut g = vec![0.0f32; a];
+        let mut total = 0.0;
+        for _ in 0..self.cfg.bc_steps {
+            self.demo_minibatch(m, &mut xb, &mut ab);
+            let mu = self.actor.forward_batch(&self.params[..a], &xb, &mut ws);
+            total += bc_loss_grad(mu, &ab, 1.0, &mut d);
+            g.fill(0.0);
+            self.actor
+                .backward_batch(&self.params[..a], &mut ws, &d, &mut g, None);
+            self.bc_adam.step(&mut self.params[..a], &g);
+        }
+        total / self.cfg.bc_steps as f64
+    }
+
+    fn demo_minibatch(&mut self, m: usize, xb: &mut Vec<f32>, ab: &mut Vec<f32>) {
+        xb.clear();
+        ab.clear();
+        for _ in 0..m {
+            let k = self.rng.random_range(0..self.expert.len());
+            xb.extend_from_slice(&self.expert_x[k * OBS_DIM..(k + 1) * OBS_DIM]);
+            ab.extend_from_slice(&self.expert.actions[k]);
+        }
+    }
+
+    /// GAE on the scaled GAIL reward, critic warm-up, then the PPO epochs
+    /// (clipped surrogate on the censored likelihood + value loss + the
+    /// behaviour-cloning term) on actor, log σ and critic.
+    fn ppo_update(&mut self, b: &Batch, rewards: &[f32], adv: &mut [f32]) -> UpdateFigures {
+        let n = b.dones.len();
+        let cfg = self.cfg.clone();
+        let a = self.a_len();
+        let c0 = a + ACT_DIM;
+        let mut ws_a = MlpWorkspace::new();
+        let mut ws_c = MlpWorkspace::new();
+        let mut grads = vec![0.0f32; self.params.len()];
+        let mut returns = vec![0.0f32; n];
+        let gae_run = |values: &[f32], adv: &mut [f32], returns: &mut [f32]| {
+            gae(
+                rewards,
+                &b.bootstrap,
+                values,
+                &b.dones,
+                &[0.0],
+                1,
+                cfg.gamma as f32,
+                cfg.gae_lambda as f32,
+                cfg.reward_scale as f32,
+                adv,
+            );
+            for ((r, a), v) in returns.iter_mut().zip(adv.iter()).zip(values) {
+                *r = a + v;
+            }
+        };
+        gae_run(&b.values, adv, &mut returns);
+        let mut perm: Vec<usize> = (0..n).collect();
+        let bs = cfg.ppo_batch.min(n);
+        let mut xb = Vec::with_capacity(bs * OBS_DIM);
+        let mut rb = Vec::with_capacity(bs);
+        let mut dv = vec![0.0f32; bs];
+        // Critic warm-up: regress on the λ-returns, then recompute them
+        // with the refitted values (GAE with a critic of the wrong reward
+        // is mostly noise).
+        if cfg.critic_warmup_epochs > 0 {
+            for _ in 0..cfg.critic_warmup_epochs {
+                perm.shuffle(&mut self.rng);
+                for chunk in perm.chunks(bs) {
+                    xb.clear();
+                    rb.clear();
+                    for &i in chunk {
+                        xb.extend_from_slice(&b.x[i * OBS_DIM..(i + 1) * OBS_DIM]);
+                        rb.push(returns[i]);
+                    }
+                    let v = self
+                        .critic
+                        .forward_batch(&self.params[c0..], &xb, &mut ws_c);
+                    dv.resize(chunk.len(), 0.0);
+                    crate::nn::value_loss(v, &rb, &mut dv);
+                    grads.fill(0.0);
+                    self.critic.backward_batch(
+                        &self.params[c0..],
+                        &mut ws_c,
+                        &dv,
+                        &mut grads[c0..],
+                        None,
+                    );
+                    clip_grad_norm(&mut grads[c0..], cfg.max_grad_norm);
+                    self.adam.step(&mut self.params, &grads);
+                }
+            }
+            let values = self
+                .critic
+                .forward_batch(&self.params[c0..], &b.x, &mut ws_c)
+                .to_vec();
+            gae_run(&values, adv, &mut returns);
+        }
+        let mut f = UpdateFigures::default();
+        let mut count = 0usize;
+        let mut ab = Vec::with_capacity(bs * ACT_DIM);
+        let mut lpo = Vec::with_capacity(bs);
+        let mut advb = Vec::with_capacity(bs);
+        let mut d_means = vec![0.0f32; bs * ACT_DIM];
+        let mut bc_x = Vec::new();
+        let mut bc_a = Vec::new();
+        let mut bc_d = vec![0.0f32; cfg.bc_batch * ACT_DIM];
+        let clip = cfg.clip_range;
+        for _ in 0..cfg.ppo_epochs {
+            perm.shuffle(&mut self.rng);
+            for chunk in perm.chunks(bs) {
+                let m = chunk.len();
+                xb.clear();
+                ab.clear();
+                lpo.clear();
+                advb.clear();
+                rb.clear();
+                for &i in chunk {
+                    xb.extend_from_slice(&b.x[i * OBS_DIM..(i + 1) * OBS_DIM]);
+                    ab.extend_from_slice(&b.actions[i * ACT_DIM..(i + 1) * ACT_DIM]);
+                    lpo.push(b.logp[i]);
+                    advb.push(adv[i]);
+                    rb.push(returns[i]);
+                }
+                if m > 1 {
+                    normalise(&mut advb);
+                }
+                grads.fill(0.0);
+                let ls = self.log_std();
+                let means = self.actor.forward_batch(&self.params[..a], &xb, &mut ws_a);
+                d_means.resize(m * ACT_DIM, 0.0);
+                let (mut pl, mut cf, mut kl) = (0.0f64, 0.0f64, 0.0f64);
+                let mut g_ls = [0.0f64; ACT_DIM];
+                let inv_m = 1.0 / m as f64;
+                for j in 0..m {
+                    let mut lp = 0.0;
+                    let mut dmu = [0.0f64; ACT_DIM];
+                    let mut dls = [0.0f64; ACT_DIM];
+                    for k in 0..ACT_DIM {
+                        let (l, gm, gs) = censored_log_prob(
+                            means[j * ACT_DIM + k] as f64,
+                            ls[k] as f64,
+                            ab[j * ACT_DIM + k] as f64,
+                        );
+                        lp += l;
+                        dmu[k] = gm;
+                        dls[k] = gs;
+                    }
+                    let log_ratio = lp - lpo[j] as f64;
+                    let ratio = log_ratio.exp();
+                    let ad = advb[j] as f64;
+                    let s1 = ratio * ad;
+                    let s2 = ratio.clamp(1.0 - clip, 1.0 + clip) * ad;
+                    pl -= s1.min(s2);
+                    let d_lp = if s1 <= s2 { -ad * ratio * inv_m } else { 0.0 };
+                    if (ratio - 1.0).abs() > clip {
+                        cf += 1.0;
+                    }
+                    kl += (ratio - 1.0) - log_ratio;
+                    for k in 0..ACT_DIM {
+                        d_means[j * ACT_DIM + k] = (d_lp * dmu[k]) as f32;
+                        g_ls[k] += d_lp * dls[k];
+                    }
+                }
+                for k in 0..ACT_DIM {
+                    // Entropy bonus: ∂H/∂log σ = 1 (of the unclipped Gaussian).
+                    grads[a + k] = (g_ls[k] - cfg.ent_coef) as f32;
+                }
+                self.actor.backward_batch(
+                    &self.params[..a],
+                    &mut ws_a,
+                    &d_means,
+                    &mut grads[..a],
+                    None,
+                );
+                if cfg.bc_weight > 0.0 {
+                    self.demo_minibatch(cfg.bc_batch, &mut bc_x, &mut bc_a);
+                    let mu = self
+                        .actor
+                        .forward_batch(&self.params[..a], &bc_x, &mut ws_a);
+                    bc_loss_grad(mu, &bc_a, cfg.bc_weight as f32, &mut bc_d);
+                    self.actor.backward_batch(
+                        &self.params[..a],
+                        &mut ws_a,
+                        &bc_d,
+                        &mut grads[..a],
+                        None,
+                    );
+                }
+                let v = self
+                    .critic
+                    .forward_batch(&self.params[c0..], &xb, &mut ws_c);
+                dv.resize(m, 0.0);
+                let vl = crate::nn::value_loss(v, &rb, &mut dv);
+                dv.iter_mut().for_each(|d| *d *= cfg.vf_coef as f32);
+                self.critic.backward_batch(
+                    &self.params[c0..],
+                    &mut ws_c,
+                    &dv,
+                    &mut grads[c0..],
+                    None,
+                );
+                let gn = clip_grad_norm(&mut grads, cfg.max_grad_norm);
+                self.adam.step(&mut self.params, &grads);
+                f.policy_loss += pl * inv_m;
+                f.value_loss += vl as f64;
+                f.approx_kl += kl * inv_m;
+                f.clip_fraction += cf * inv_m;
+                f.grad_norm += gn;
+                count += 1;
+            }
+        }
+        let c = count.max(1) as f64;
+        f.policy_loss /= c;
+        f.value_loss /= c;
+        f.approx_kl /= c;
+        f.clip_fraction /= c;
+        f.grad_norm /= c;
+        f
+    }
+}
+
+/// `w · mean_i ½‖μ_i − a_i‖²` over a minibatch; writes its gradient with
+/// respect to μ into `d` and returns the unweighted loss.
+fn bc_loss_grad(mu: &[f32], target: &[f32], w: f32, d: &mut Vec<f32>) -> f64 {
+    let m = (mu.len() / ACT_DIM).max(1);
+    d.resize(mu.len(), 0.0);
+    let inv = w / m as f32;
+    let mut loss = 0.0f64;
+    for ((d, &u), &a) in d.iter_mut().zip(mu).zip(target) {
+        let e = u - a;
+        loss += 0.5 * (e * e) as f64;
+        *d = e * inv;
+    }
+    loss / m as f64
+}
+
+fn normalise(x: &mut [f32]) {
+    let n = x.len() as f64;
+    let mean = x.iter().map(|&v| v as f64).sum::<f64>() / n;
+    let var = x.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0);
+    let inv = 1.0 / (var.sqrt() + 1e-8);
+    for v in x {
+        *v = ((*v as f64 - mean) * inv) as f32;
+    }
+}
+
+/// Flies `sampler` on episodes of `scenario` (seeds `seed, seed + 1, …`)
+/// for exactly `steps` env steps (0 → no segment) and returns the pieces:
+/// failures end [`SegmentEnd::Terminal`], time limits and the budget's cut
+/// [`SegmentEnd::Truncated`].
+pub fn collect_offline(
+    scenario: &Scenario,
+    sampler: &mut Sampler,
+    steps: usize,
+    seed: u64,
+) -> Vec<Segment> {
+    let mut env = Env::new(scenario.params);
+    let mut out = Vec::new();
+    let mut left = steps;
+    let mut episode = 0u64;
+    while left > 0 {
+        let mut obs = scenario.reset(&mut env, seed.wrapping_add(episode));
+        episode += 1;
+        let mut seg = Segment {
+            obs: Vec::new(),
+            actions: Vec::new(),
+            end: SegmentEnd::Terminal,
+        };
+        loop {
+            let a = sampler.act(&obs);
+            let r = env.step(a);
+            seg.obs.push(obs);
+            seg.actions.push(a);
+            left -= 1;
+            obs = r.obs;
+            if r.done || left == 0 {
+                seg.end = if r.failure.is_some() {
+                    SegmentEnd::Terminal
+                } else {
+                    SegmentEnd::Truncated { last_obs: obs }
+                };
+                break;
+            }
+        }
+        out.push(seg);
+    }
+    out
+}
+
+/// Offline adaptation in the in-process SITL core: K inner steps, each
+/// flying the step's sampler for `flight_steps_per_inner` env steps on
+/// episodes [`adapt_episode_base`]`(seed, k)..` of `scenario`; `on_step`
+/// sees each report. Returns the adapted policy and the reports.
+pub fn adapt_offline(
+    policy: &PolicyFile,
+    demos: &Demos,
+    scenario: &Scenario,
+    cfg: &AdaptConfig,
+    flight_steps_per_inner: usize,
+    seed: u64,
+    mut on_step: impl FnMut(&InnerStepReport),
+) -> Result<(PolicyFile, Vec<InnerStepReport>), AdaptError> {
+    let mut ad = Adapter::new(policy, demos, cfg.clone(), seed)?;
+    let mut reports = Vec::with_capacity(cfg.steps as usize);
+    for k in 0..cfg.steps as u64 {
+        let mut sampler = ad.sampler(seed ^ (k << 32));
+        let segs = collect_offline(
+            scenario,
+            &mut sampler,
+            flight_steps_per_inner,
+            adapt_episode_base(seed, k),
+        );
+        let r = ad.inner_step(&segs)?;
+        on_step(&r);
+        reports.push(r);
+    }
+    Ok((ad.policy(), reports))
+}
