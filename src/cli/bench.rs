@@ -76,6 +76,18 @@ pub enum BenchCommand {
     },
     /// Network kernels: single-observation inference latency, batched GFLOP/s, a PPO minibatch.
     Nn,
+    /// On-site adaptation compute for K inner steps (issue 6 budget: 10 s for K = 5).
+    Adapt {
+        /// Policy file to adapt.
+        #[arg(long, default_value = "policies/meta.json")]
+        policy: std::path::PathBuf,
+        /// Scenario: a shipped name or a path to a .toml file.
+        #[arg(long, default_value = "heavy")]
+        scenario: String,
+        /// Repeats.
+        #[arg(long, default_value_t = 5)]
+        repeats: usize,
+    },
 }
 
 /// A shipped scenario name, or a file path (anything with a `/` or `.toml`).
@@ -203,6 +215,19 @@ pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
             } else {
                 print!("{report}");
             }
+            Ok(ExitCode::SUCCESS)
+        }
+        BenchCommand::Adapt {
+            policy,
+            scenario,
+            repeats,
+        } => {
+            let p = metafly::policy::PolicyFile::load(&policy)?;
+            let cfg = metafly::learn::adapt::AdaptConfig::default();
+            print!(
+                "{}",
+                metafly::bench::adapt::run(&p, &scenario_arg(&scenario)?, &cfg, repeats)?
+            );
             Ok(ExitCode::SUCCESS)
         }
         BenchCommand::Nn => {

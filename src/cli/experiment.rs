@@ -13,7 +13,7 @@ use metafly::experiments::figures::{self, Options, NAMES};
 
 #[derive(Args, Debug)]
 pub struct ExperimentArgs {
-    /// fig9 (with fig10), fig11, fig12, table3, fig13, fig14, or all.
+    /// fig9 (with fig10), fig11, fig12, table3, fig13, fig14, adapt, or all (the paper's).
     pub name: String,
     /// Tiny budgets (all experiments together in under two minutes); assert learning.
     #[arg(long)]
@@ -60,9 +60,12 @@ pub fn run(a: ExperimentArgs) -> Result<ExitCode> {
     let mut failed = false;
     for name in names {
         let t0 = Instant::now();
-        let report = figures::run(name, &o, &mut |l| {
-            eprintln!("[{:7.1} s] {l}", t0.elapsed().as_secs_f64())
-        })?;
+        let mut log = |l: &str| eprintln!("[{:7.1} s] {l}", t0.elapsed().as_secs_f64());
+        let report = if name == "adapt" {
+            metafly::experiments::adapt::run(&o, &mut log)?
+        } else {
+            figures::run(name, &o, &mut log)?
+        };
         println!(
             "## {} ({:.1} s{})",
             report.name,

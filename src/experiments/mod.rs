@@ -2,6 +2,7 @@
 //! (`metafly experiment <name>`), and the run driver behind them and behind
 //! `metafly train gail|reptile|reptile-gail`.
 //!
+//! * [`adapt`]: the held-out evaluation of on-site adaptation (issue 6).
 //! * [`figures`]: Fig. 9/10 (PCA of visited states with action arrows),
 //!   Fig. 11 (the four learners), Fig. 12 (tasks per meta-iteration),
 //!   Table 3 (tasks × expert trajectories), Fig. 13/14 (few and noisy
@@ -13,6 +14,7 @@
 //!   its learning curve (training-episode returns and periodic
 //!   deterministic evaluations of the current policy).
 
+pub mod adapt;
 pub mod figures;
 pub mod plot;
 pub mod runs;

@@ -98,6 +98,26 @@ use crate::sim::env::Env;
 use crate::sim::scenario::Scenario;
 use crate::sim::{Action, Obs, ACT_DIM, OBS_DIM, OBS_LAYOUT};
 
+/// Which actor parameters adaptation may change (log σ and the critic
+/// always learn).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Trainable {
+    /// Every actor weight.
+    All,
+    /// The output layer's weights and biases.
+    LastLayer,
+    /// The output layer's biases: a learned action offset per motor.
+    OutputBias,
+    /// The first and the output layer's biases: offsets of the features
+    /// (how the policy reads the state, e.g. the tilt it holds against a
+    /// steady wind) and of the actions (e.g. the hover thrust).
+    InOutBiases,
+    /// Every layer's biases (BitFit): offsets of the features, the hidden
+    /// set-points and the actions, 130 numbers for a 64×64 actor.
+    Biases,
+}
+
 /// Adaptation hyper-parameters. [`Default`] is what the held-out targets
 /// of issue 6 were measured with (`docs/adaptation.md`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -105,6 +125,8 @@ use crate::sim::{Action, Obs, ACT_DIM, OBS_DIM, OBS_LAYOUT};
 pub struct AdaptConfig {
     /// Inner steps K.
     pub steps: u32,
+    /// Which actor parameters adapt.
+    pub trainable: Trainable,
     /// Discount.
     pub gamma: f64,
     /// GAE λ.
@@ -139,6 +161,10 @@ pub struct AdaptConfig {
     pub bc_batch: usize,
     /// Behaviour-cloning learning rate.
     pub bc_lr: f64,
+    /// Huber threshold δ of the behaviour-cloning loss per action component
+    /// (0 = plain ½e²): beyond δ the loss grows linearly, so the few
+    /// saturated recovery actions of the demos do not dominate the fit.
+    pub bc_huber: f64,
     /// The discriminator (its `bc_*` and `absorbing` fields are unused:
     /// behaviour cloning is configured above, failure ends cut GAE).
     pub disc: GailConfig,
@@ -158,6 +184,7 @@ impl Default for AdaptConfig {
     fn default() -> Self {
         AdaptConfig {
             steps: 5,
+            trainable: Trainable::InOutBiases,
             gamma: 0.99,
             gae_lambda: 0.95,
             clip_range: 0.2,
@@ -173,7 +200,8 @@ impl Default for AdaptConfig {
             bc_weight: 1.0,
             bc_steps: 200,
             bc_batch: 256,
-            bc_lr: 1e-3,
+            bc_lr: 3e-4,
+            bc_huber: 0.02,
             disc: GailConfig {
                 disc_steps: 50,
                 disc_max_accuracy: 1.0,
@@ -496,6 +524,8 @@ pub struct Adapter {
     critic: Mlp,
     /// `[actor | log_std | critic]`.
     params: Vec<f32>,
+    /// The actor parameters that may change (ranges of the actor's).
+    trainable: Vec<std::ops::Range<usize>>,
     normaliser: Normaliser,
     disc: Discriminator,
     expert: ExpertData,
@@ -607,7 +637,26 @@ impl Adapter {
                 ..AdamConfig::default()
             },
         );
+        let last = *actor.layers().last().expect("validated actor");
+        let trainable = match cfg.trainable {
+            Trainable::All => vec![0..actor.n_params()],
+            Trainable::LastLayer => vec![last.w_offset..last.b_offset + last.outputs],
+            Trainable::OutputBias => vec![last.b_offset..last.b_offset + last.outputs],
+            Trainable::InOutBiases => {
+                let first = actor.layers()[0];
+                vec![
+                    first.b_offset..first.b_offset + first.outputs,
+                    last.b_offset..last.b_offset + last.outputs,
+                ]
+            }
+            Trainable::Biases => actor
+                .layers()
+                .iter()
+                .map(|l| l.b_offset..l.b_offset + l.outputs)
+                .collect(),
+        };
         let mut ad = Adapter {
+            trainable,
             cfg,
             actor,
             critic,
@@ -1006,13 +1055,25 @@ impl Adapter {
         for _ in 0..self.cfg.bc_steps {
             self.demo_minibatch(m, &mut xb, &mut ab);
             let mu = self.actor.forward_batch(&self.params[..a], &xb, &mut ws);
-            total += bc_loss_grad(mu, &ab, 1.0, &mut d);
+            total += bc_loss_grad(mu, &ab, 1.0, self.cfg.bc_huber as f32, &mut d);
             g.fill(0.0);
             self.actor
                 .backward_batch(&self.params[..a], &mut ws, &d, &mut g, None);
+            self.mask_actor(&mut g);
             self.bc_adam.step(&mut self.params[..a], &g);
         }
         total / self.cfg.bc_steps as f64
+    }
+
+    /// Zeroes the actor gradients outside the trainable range (Adam then
+    /// leaves those parameters exactly where they are).
+    fn mask_actor(&self, g: &mut [f32]) {
+        let mut from = 0;
+        for r in &self.trainable {
+            g[from..r.start].fill(0.0);
+            from = r.end;
+        }
+        g[from..].fill(0.0);
     }
 
     fn demo_minibatch(&mut self, m: usize, xb: &mut Vec<f32>, ab: &mut Vec<f32>) {
@@ -1178,7 +1239,13 @@ impl Adapter {
                     let mu = self
                         .actor
                         .forward_batch(&self.params[..a], &bc_x, &mut ws_a);
-                    bc_loss_grad(mu, &bc_a, cfg.bc_weight as f32, &mut bc_d);
+                    bc_loss_grad(
+                        mu,
+                        &bc_a,
+                        cfg.bc_weight as f32,
+                        cfg.bc_huber as f32,
+                        &mut bc_d,
+                    );
                     self.actor.backward_batch(
                         &self.params[..a],
                         &mut ws_a,
@@ -1200,6 +1267,7 @@ impl Adapter {
                     &mut grads[c0..],
                     None,
                 );
+                self.mask_actor(&mut grads[..a]);
                 let gn = clip_grad_norm(&mut grads, cfg.max_grad_norm);
                 self.adam.step(&mut self.params, &grads);
                 f.policy_loss += pl * inv_m;
@@ -1220,17 +1288,23 @@ impl Adapter {
     }
 }
 
-/// `w · mean_i ½‖μ_i − a_i‖²` over a minibatch; writes its gradient with
-/// respect to μ into `d` and returns the unweighted loss.
-fn bc_loss_grad(mu: &[f32], target: &[f32], w: f32, d: &mut Vec<f32>) -> f64 {
+/// `w · mean_i Σ_k h(μ_ik − a_ik)` over a minibatch with `h(e) = ½e²`, or
+/// Huber's `h` with threshold `delta > 0`; writes its gradient with respect
+/// to μ into `d` and returns the unweighted loss.
+fn bc_loss_grad(mu: &[f32], target: &[f32], w: f32, delta: f32, d: &mut Vec<f32>) -> f64 {
     let m = (mu.len() / ACT_DIM).max(1);
     d.resize(mu.len(), 0.0);
     let inv = w / m as f32;
     let mut loss = 0.0f64;
     for ((d, &u), &a) in d.iter_mut().zip(mu).zip(target) {
         let e = u - a;
-        loss += 0.5 * (e * e) as f64;
-        *d = e * inv;
+        if delta > 0.0 && e.abs() > delta {
+            loss += (delta * (e.abs() - 0.5 * delta)) as f64;
+            *d = delta * e.signum() * inv;
+        } else {
+            loss += 0.5 * (e * e) as f64;
+            *d = e * inv;
+        }
     }
     loss / m as f64
 }
@@ -1316,4 +1390,313 @@ pub fn adapt_offline(
         reports.push(r);
     }
     Ok((ad.policy(), reports))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::experiments::adapt::{auto_demos, evaluate_on};
+    use crate::learn::demos::DemoHeader;
+    use crate::learn::meta::demo_seed_base;
+    use crate::nn::{Activation, ActorCritic};
+    use crate::policy::Provenance;
+
+    fn small_policy(seed: u64) -> PolicyFile {
+        let model = ActorCritic::mlp_64x64(OBS_DIM, ACT_DIM, Activation::Tanh);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let params = model.init::<f32, _>(-0.5, &mut rng);
+        PolicyFile::new(model, params, Normaliser::identity(), Provenance::default()).unwrap()
+    }
+
+    fn meta() -> PolicyFile {
+        PolicyFile::load(concat!(env!("CARGO_MANIFEST_DIR"), "/policies/meta.json")).unwrap()
+    }
+
+    fn demos(sc: &str, episodes: usize) -> Demos {
+        auto_demos(&Scenario::shipped(sc).unwrap(), demo_seed_base(0), episodes)
+    }
+
+    fn fast_cfg() -> AdaptConfig {
+        AdaptConfig {
+            bc_steps: 20,
+            disc_pretrain_steps: 20,
+            ..AdaptConfig::default()
+        }
+    }
+
+    #[test]
+    fn censored_likelihood_matches_finite_differences_and_known_values() {
+        assert!((ln_norm_cdf(0.0) - 0.5f64.ln()).abs() < 1e-7);
+        assert!((ln_norm_cdf(-1.0) - 0.158_655_253_931_457f64.ln()).abs() < 1e-6);
+        assert!((ln_norm_cdf(2.0) - 0.977_249_868_051_821f64.ln()).abs() < 1e-7);
+        // Far tail: ln Φ(−10) = −53.2312852…, no underflow.
+        assert!((ln_norm_cdf(-10.0) + 53.231_285_2).abs() < 1e-5);
+        for &(mu, ls, a) in &[
+            (0.3, -1.0, 0.1),
+            (0.9, -2.0, 1.0),
+            (-0.7, -0.5, -1.0),
+            (1.6, -3.0, 1.0),
+            (0.2, -1.5, -1.0),
+        ] {
+            let (_, gm, gs) = censored_log_prob(mu, ls, a);
+            let h = 1e-5;
+            let fm = (censored_log_prob(mu + h, ls, a).0 - censored_log_prob(mu - h, ls, a).0)
+                / (2.0 * h);
+            let fs = (censored_log_prob(mu, ls + h, a).0 - censored_log_prob(mu, ls - h, a).0)
+                / (2.0 * h);
+            assert!(
+                (fm - gm).abs() < 1e-4 * (1.0 + gm.abs()),
+                "{mu} {ls} {a}: {fm} vs {gm}"
+            );
+            assert!(
+                (fs - gs).abs() < 1e-4 * (1.0 + gs.abs()),
+                "{mu} {ls} {a}: {fs} vs {gs}"
+            );
+        }
+        // The clipped mass at the bound is a probability: Φ((μ−1)/σ) ≤ 1.
+        let (lp, _, _) = censored_log_prob(3.0, -1.0, 1.0);
+        assert!(lp <= 0.0 && lp > -1e-6);
+    }
+
+    #[test]
+    fn segments_become_a_batch_with_terminal_and_truncated_ends() {
+        let policy = small_policy(1);
+        let mut ad = Adapter::new(&policy, &demos("default", 1), fast_cfg(), 3).unwrap();
+        let o = |v: f64| -> Obs { std::array::from_fn(|d| v + 0.01 * d as f64) };
+        let last = o(0.4);
+        let rollout = vec![
+            Segment {
+                obs: vec![o(0.1), o(0.2), o(0.3)],
+                actions: vec![[0.1, 0.2], [1.0, -1.0], [0.0, 0.5]],
+                end: SegmentEnd::Terminal,
+            },
+            Segment {
+                obs: vec![],
+                actions: vec![],
+                end: SegmentEnd::Terminal,
+            },
+            Segment {
+                obs: vec![o(-0.1), o(-0.2)],
+                actions: vec![[0.3, 0.3], [2.0, -0.2]],
+                end: SegmentEnd::Truncated { last_obs: last },
+            },
+        ];
+        let b = ad.build_batch(&rollout, 1).unwrap();
+        assert_eq!(b.dones, vec![false, false, true, false, true]);
+        assert_eq!(b.terminal, 1);
+        assert_eq!(b.bootstrap[..4], [0.0; 4]);
+        // γ V(last_obs) from the critic, independently.
+        let a = ad.a_len();
+        let x = ad.normaliser.apply(&last);
+        let mut ws = MlpWorkspace::new();
+        let v = ad
+            .critic
+            .forward_batch(&ad.params[a + ACT_DIM..], &x, &mut ws)[0];
+        assert!((b.bootstrap[4] - 0.99 * v).abs() < 1e-6);
+        // What was flown beyond the bound is taken as clipped.
+        assert_eq!(&b.actions[8..10], &[1.0, -0.2]);
+        assert_eq!(b.rows.len(), 5 * DISC_IN);
+        // GAE stops at each segment's end: the terminal step's advantage is
+        // r − V(s), the truncated one's r + γV(last) − V(s).
+        let r = [1.0f32; 5];
+        let mut adv = [0.0f32; 5];
+        gae(
+            &r,
+            &b.bootstrap,
+            &b.values,
+            &b.dones,
+            &[0.0],
+            1,
+            0.99,
+            0.95,
+            1.0,
+            &mut adv,
+        );
+        assert!((adv[2] - (1.0 - b.values[2])).abs() < 1e-6);
+        assert!((adv[4] - (1.0 + b.bootstrap[4] - b.values[4])).abs() < 1e-6);
+        // Malformed rollouts are refused with the segment named.
+        let mut bad = rollout.clone();
+        bad[2].actions.pop();
+        assert!(matches!(
+            ad.build_batch(&bad, 1),
+            Err(AdaptError::BadSegment { segment: 2, .. })
+        ));
+        let mut bad = rollout.clone();
+        bad[0].obs[1][3] = f64::NAN;
+        assert!(matches!(
+            ad.inner_step(&bad),
+            Err(AdaptError::BadSegment { segment: 0, .. })
+        ));
+        assert!(matches!(
+            ad.inner_step(&rollout[1..2]),
+            Err(AdaptError::NoSamples { step: 1 })
+        ));
+        assert_eq!(ad.steps_done(), 0);
+    }
+
+    #[test]
+    fn mismatched_or_empty_demos_are_refused() {
+        let policy = small_policy(2);
+        let good = demos("default", 1);
+        let mut d = good.clone();
+        d.header.obs_layout = "drone2d-obs/0".into();
+        assert!(matches!(
+            Adapter::new(&policy, &d, fast_cfg(), 0),
+            Err(AdaptError::ObsLayout { .. })
+        ));
+        let mut d = good.clone();
+        d.header = DemoHeader {
+            action_mapping: "a -> u = a".into(),
+            ..d.header
+        };
+        let e = Adapter::new(&policy, &d, fast_cfg(), 0).err().unwrap();
+        assert!(matches!(e, AdaptError::ActionMapping { .. }));
+        assert!(e.to_string().contains("a -> u = a"), "{e}");
+        let mut d = good.clone();
+        d.pairs.clear();
+        assert!(matches!(
+            Adapter::new(&policy, &d, fast_cfg(), 0),
+            Err(AdaptError::Demos(GailError::NoExpertPairs))
+        ));
+        let bad_cfg = AdaptConfig {
+            steps: 0,
+            ..AdaptConfig::default()
+        };
+        assert!(matches!(
+            Adapter::new(&policy, &good, bad_cfg, 0),
+            Err(AdaptError::Config(_))
+        ));
+    }
+
+    #[test]
+    fn diverging_updates_are_rolled_back_then_refused() {
+        let policy = small_policy(4);
+        let sc = Scenario::shipped("heavy").unwrap();
+        let cfg = AdaptConfig {
+            policy_lr: 1e4,
+            bc_lr: 1e4,
+            max_rollbacks: 2,
+            ..fast_cfg()
+        };
+        let mut ad = Adapter::new(&policy, &demos("heavy", 1), cfg, 5).unwrap();
+        let before = ad.params.clone();
+        let disc_before = ad.disc.params.clone();
+        let mut s = ad.sampler(1);
+        let segs = collect_offline(&sc, &mut s, 300, 77);
+        let r = ad.inner_step(&segs).unwrap();
+        assert!(r.rolled_back, "{r:?}");
+        assert!(r.rollback_reason.is_some());
+        assert_eq!(ad.params, before, "policy restored");
+        assert_eq!(ad.disc.params, disc_before, "discriminator restored");
+        assert_eq!(ad.steps_done(), 1);
+        match ad.inner_step(&segs) {
+            Err(AdaptError::Diverged {
+                step: 2, count: 2, ..
+            }) => {}
+            other => panic!("expected Diverged, got {other:?}"),
+        }
+        assert_eq!(ad.params, before);
+        // A sane configuration on the same data does not roll back.
+        let mut ok = Adapter::new(&policy, &demos("heavy", 1), fast_cfg(), 5).unwrap();
+        let r = ok.inner_step(&segs).unwrap();
+        assert!(!r.rolled_back, "{r:?}");
+        assert_ne!(ok.params, before);
+    }
+
+    #[test]
+    fn offline_collection_flies_exactly_the_budget_within_bounds() {
+        let policy = small_policy(6);
+        let sc = Scenario::shipped("default").unwrap();
+        let ad = Adapter::new(&policy, &demos("default", 1), fast_cfg(), 0).unwrap();
+        let mut s = ad.sampler(9);
+        let segs = collect_offline(&sc, &mut s, 1234, 5000);
+        assert_eq!(segs.iter().map(|s| s.obs.len()).sum::<usize>(), 1234);
+        assert!(segs.iter().all(|s| s.obs.len() == s.actions.len()));
+        assert!(segs
+            .iter()
+            .flat_map(|s| &s.actions)
+            .all(|a| a.iter().all(|v| (-1.0..=1.0).contains(v))));
+        assert!(matches!(
+            segs.last().unwrap().end,
+            SegmentEnd::Truncated { .. }
+        ));
+        // Exploration: the sampler does not fly the deterministic action.
+        let mut det = policy.policy();
+        let o = segs[0].obs[3];
+        assert_ne!(det.act(&o), segs[0].actions[3]);
+        assert!(collect_offline(&sc, &mut s, 0, 1).is_empty());
+    }
+
+    #[test]
+    fn adaptation_is_deterministic_for_a_seed() {
+        let policy = small_policy(7);
+        let sc = Scenario::shipped("windy").unwrap();
+        let d = demos("windy", 1);
+        let cfg = AdaptConfig {
+            steps: 2,
+            ..fast_cfg()
+        };
+        let run = |seed| adapt_offline(&policy, &d, &sc, &cfg, 200, seed, |_| {}).unwrap();
+        let (a, ra) = run(3);
+        let (b, rb) = run(3);
+        assert_eq!(a.params(), b.params());
+        assert_eq!(ra.len(), 2);
+        assert_eq!(
+            ra.iter().map(|r| r.policy_loss).collect::<Vec<_>>(),
+            rb.iter().map(|r| r.policy_loss).collect::<Vec<_>>()
+        );
+        let (c, _) = run(4);
+        assert_ne!(a.params(), c.params());
+        // The input policy's σ and architecture are kept; provenance records the adaptation.
+        assert_eq!(a.log_std(), policy.log_std());
+        let ev = a.provenance.evaluation.as_ref().unwrap();
+        assert_eq!(ev["adaptation"]["inner_steps"], 2);
+        assert_eq!(ev["adaptation"]["rollout_pairs"], 400);
+        assert_eq!(a.provenance.env_steps, policy.provenance.env_steps + 400);
+    }
+
+    #[test]
+    fn a_tiny_budget_adaptation_improves_the_meta_policy_on_a_shifted_task() {
+        // Wind: the meta-policy (trained on default-like dynamics) drifts;
+        // 3 inner steps of 720 flight steps on 4 AUTO demo episodes.
+        let sc = Scenario::shipped("windy").unwrap();
+        let meta = meta();
+        let cfg = AdaptConfig {
+            steps: 3,
+            ..AdaptConfig::default()
+        };
+        let (adapted, reports) =
+            adapt_offline(&meta, &demos("windy", 4), &sc, &cfg, 720, 1, |_| {}).unwrap();
+        assert!(reports.iter().all(|r| !r.rolled_back && r.samples == 720));
+        let before = evaluate_on(&mut meta.policy(), &sc, 1000, 40, |_| {});
+        let after = evaluate_on(&mut adapted.policy(), &sc, 1000, 40, |_| {});
+        assert!(
+            after.mean_return > before.mean_return * 1.05,
+            "{:.1} -> {:.1}",
+            before.mean_return,
+            after.mean_return
+        );
+        assert_eq!(choose(&before, &after), Choice::Adapted);
+        assert_eq!(choose(&after, &before), Choice::Original);
+    }
+
+    #[test]
+    fn choose_keeps_the_original_unless_strictly_better_on_the_same_episodes() {
+        let s = |ret: f64, n: usize| EvalSummary {
+            episodes: n,
+            mean_return: ret,
+            median_return: ret,
+            std_return: 0.0,
+            failure_rate: 0.0,
+            mean_length: 500.0,
+            arrival_rate: 1.0,
+            mean_final_distance_m: 0.1,
+            first_seed: 1000,
+        };
+        assert_eq!(choose(&s(100.0, 5), &s(101.0, 5)), Choice::Adapted);
+        assert_eq!(choose(&s(100.0, 5), &s(100.0, 5)), Choice::Original);
+        assert_eq!(choose(&s(100.0, 5), &s(200.0, 4)), Choice::Original);
+        assert_eq!(choose(&s(100.0, 5), &s(f64::NAN, 5)), Choice::Original);
+        assert_eq!(choose(&s(100.0, 0), &s(200.0, 0)), Choice::Original);
+    }
 }
