@@ -32,6 +32,7 @@ use super::stats::mean_ci;
 use crate::control::ObsPilot;
 use crate::learn::adapt::{
     adapt_episode_base, choose, collect_offline, AdaptConfig, AdaptError, Adapter, Choice,
+    Trainable,
 };
 use crate::learn::demos::{DemoHeader, DemoPair, Demos};
 use crate::learn::eval::{run_episode, EvalSummary};
@@ -176,6 +177,125 @@ fn finetune_config(hidden: Vec<usize>, activation: crate::nn::Activation) -> Ppo
     }
 }
 
+/// Adapts `meta` to `sc` on `demos` with `cfg` (seeded as
+/// [`crate::learn::adapt::adapt_offline`]), evaluating on the evaluation
+/// episodes after each inner step in `eval_at` (and after the last);
+/// returns the final policy and (K, evaluation, cumulative inner-step
+/// compute [s]) per evaluation.
+#[allow(clippy::too_many_arguments, clippy::type_complexity)]
+pub fn adapt_and_evaluate(
+    meta: &PolicyFile,
+    demos: &Demos,
+    sc: &Scenario,
+    cfg: &AdaptConfig,
+    seed: u64,
+    n_eval: usize,
+    eval_at: &[u32],
+    log: &mut dyn FnMut(&str),
+) -> Result<(PolicyFile, Vec<(u32, EvalSummary, f64)>), AdaptExperimentError> {
+    let t0 = std::time::Instant::now();
+    let mut ad = Adapter::new(meta, demos, cfg.clone(), seed)?;
+    let mut compute = t0.elapsed().as_secs_f64();
+    let mut out = Vec::new();
+    for k in 0..cfg.steps {
+        let mut s = ad.sampler(seed ^ ((k as u64) << 32));
+        let segs = collect_offline(
+            sc,
+            &mut s,
+            FLIGHT_STEPS_PER_INNER,
+            adapt_episode_base(seed, k as u64),
+        );
+        let t0 = std::time::Instant::now();
+        let r = ad.inner_step(&segs)?;
+        compute += t0.elapsed().as_secs_f64();
+        if r.rolled_back {
+            log(&format!(
+                "{} seed {seed} step {}: rolled back ({:?})",
+                sc.name, r.step, r.rollback_reason
+            ));
+        }
+        if eval_at.contains(&r.step) || r.step == cfg.steps {
+            let e = evaluate_on(&mut ad.policy().policy(), sc, EVAL_SEED, n_eval, |_| {});
+            out.push((r.step, e, compute));
+        }
+    }
+    Ok((ad.policy(), out))
+}
+
+/// The alternatives measured against the default (name, configuration).
+pub fn alternatives() -> Vec<(&'static str, AdaptConfig)> {
+    let d = AdaptConfig::default;
+    vec![
+        ("default", d()),
+        (
+            "all actor weights",
+            AdaptConfig {
+                trainable: Trainable::All,
+                ..d()
+            },
+        ),
+        (
+            "output layer",
+            AdaptConfig {
+                trainable: Trainable::LastLayer,
+                ..d()
+            },
+        ),
+        (
+            "output biases only",
+            AdaptConfig {
+                trainable: Trainable::OutputBias,
+                ..d()
+            },
+        ),
+        (
+            "all biases",
+            AdaptConfig {
+                trainable: Trainable::Biases,
+                ..d()
+            },
+        ),
+        (
+            "plain squared-error BC",
+            AdaptConfig {
+                bc_huber: 0.0,
+                ..d()
+            },
+        ),
+        (
+            "bc_steps 200",
+            AdaptConfig {
+                bc_steps: 200,
+                ..d()
+            },
+        ),
+        (
+            "no BC (GAIL + PPO only)",
+            AdaptConfig {
+                bc_steps: 0,
+                bc_weight: 0.0,
+                ..d()
+            },
+        ),
+        (
+            "no PPO (discriminator + BC only)",
+            AdaptConfig {
+                ppo_epochs: 0,
+                ..d()
+            },
+        ),
+        (
+            "all weights, plain BC, no discriminator pretraining",
+            AdaptConfig {
+                trainable: Trainable::All,
+                bc_huber: 0.0,
+                disc_pretrain_steps: 0,
+                ..d()
+            },
+        ),
+    ]
+}
+
 /// Runs the experiment (see the module docs).
 pub fn run(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Report, AdaptExperimentError> {
     std::fs::create_dir_all(&o.out_dir).map_err(|e| io_err(&o.out_dir, e))?;
@@ -249,42 +369,13 @@ pub fn run(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Report, AdaptExperi
             let dp = demos.pairs.len();
             push(&mut rows, "meta", seed, 0, 0, dp, unadapted.clone(), 0.0);
             // Meta-policy adaptation, evaluated after K = 1, 3, 5.
-            let mut ad = Adapter::new(&meta, &demos, cfg.clone(), seed)?;
-            let mut compute = 0.0;
-            let mut adapted = meta.clone();
-            for k in 0..cfg.steps {
-                let mut s = ad.sampler(seed ^ ((k as u64) << 32));
-                let segs = collect_offline(
-                    &sc,
-                    &mut s,
-                    FLIGHT_STEPS_PER_INNER,
-                    adapt_episode_base(seed, k as u64),
-                );
-                let t0 = std::time::Instant::now();
-                let r = ad.inner_step(&segs)?;
-                compute += t0.elapsed().as_secs_f64();
-                if r.rolled_back {
-                    log(&format!(
-                        "{name} seed {seed} step {}: rolled back ({:?})",
-                        r.step, r.rollback_reason
-                    ));
-                }
-                if [1, 3, 5].contains(&r.step) || r.step == cfg.steps {
-                    adapted = ad.policy();
-                    let e = evaluate_on(&mut adapted.policy(), &sc, EVAL_SEED, n_eval, |_| {});
-                    let flight = r.step as usize * FLIGHT_STEPS_PER_INNER;
-                    push(
-                        &mut rows,
-                        "meta + adaptation",
-                        seed,
-                        r.step,
-                        flight,
-                        dp,
-                        e,
-                        compute,
-                    );
-                }
+            let (adapted, evals) =
+                adapt_and_evaluate(&meta, &demos, &sc, &cfg, seed, n_eval, &[1, 3, 5], log)?;
+            for (k, e, c) in evals {
+                let flight = k as usize * FLIGHT_STEPS_PER_INNER;
+                push(&mut rows, "meta + adaptation", seed, k, flight, dp, e, c);
             }
+            let compute = rows.last().map_or(0.0, |r| r.compute_s);
             let flight = cfg.steps as usize * FLIGHT_STEPS_PER_INNER;
             let val = |p: &PolicyFile| {
                 evaluate_on(
@@ -389,6 +480,9 @@ pub fn run(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Report, AdaptExperi
     }
     write_outputs(o, &rows, &scenarios, &mut report)?;
     summarise(&rows, &scenarios, o.quick, &mut report);
+    if !o.quick {
+        alternatives_table(o, &meta, &scenarios, seeds, n_eval, &mut report, log)?;
+    }
     Ok(report)
 }
 
@@ -535,4 +629,84 @@ fn summarise(rows: &[Row], scenarios: &[&str], quick: bool, report: &mut Report)
             });
         }
     }
+}
+
+/// K = 5 of every configuration of [`alternatives`] on every scenario and
+/// seed (same demos, flights and evaluation episodes as the main table);
+/// writes `adapt_alternatives.csv` and adds a table to the report.
+fn alternatives_table(
+    o: &Options,
+    meta: &PolicyFile,
+    scenarios: &[&str],
+    seeds: u64,
+    n_eval: usize,
+    report: &mut Report,
+    log: &mut dyn FnMut(&str),
+) -> Result<(), AdaptExperimentError> {
+    let mut csv = String::from(
+        "alternative,scenario,seed,k,mean_return,pct_of_auto,failure_rate,compute_s\n",
+    );
+    let mut table = vec![
+        String::new(),
+        "Alternatives, K = 5, return as % of AUTO's (mean over seeds; failures in parentheses):"
+            .into(),
+    ];
+    let mut head = String::from("| configuration |");
+    let mut rule = String::from("|---|");
+    for sc in scenarios {
+        head.push_str(&format!(" {sc} |"));
+        rule.push_str("---|");
+    }
+    head.push_str(" mean |");
+    rule.push_str("---|");
+    table.push(head);
+    table.push(rule);
+    let mut setups = Vec::new();
+    for name in scenarios {
+        let sc = Scenario::shipped(name)?;
+        let auto = evaluate_auto(&sc, EVAL_SEED, n_eval);
+        let demos: Vec<Demos> = (0..seeds)
+            .map(|s| auto_demos(&sc, demo_seed_base(s), DEMO_EPISODES))
+            .collect();
+        setups.push((sc, auto, demos));
+    }
+    for (alt, cfg) in alternatives() {
+        let mut line = format!("| {alt} |");
+        let mut all = Vec::new();
+        for (sc, auto, demos) in &setups {
+            let (mut p, mut f) = (Vec::new(), Vec::new());
+            for seed in 0..seeds {
+                let (_, ev) = adapt_and_evaluate(
+                    meta,
+                    &demos[seed as usize],
+                    sc,
+                    &cfg,
+                    seed,
+                    n_eval,
+                    &[],
+                    log,
+                )?;
+                let (k, e, c) = ev.last().cloned().expect("K >= 1 evaluates once");
+                let pct = 100.0 * e.mean_return / auto.mean_return;
+                csv.push_str(&format!(
+                    "{alt},{},{seed},{k},{:.2},{pct:.2},{:.4},{c:.4}\n",
+                    sc.name, e.mean_return, e.failure_rate
+                ));
+                p.push(pct);
+                f.push(100.0 * e.failure_rate);
+            }
+            let (m, _, _) = mean_ci(&p);
+            let (fm, _, _) = mean_ci(&f);
+            all.push(m);
+            line.push_str(&format!(" {m:.1} ({fm:.1} %) |"));
+        }
+        line.push_str(&format!(" {:.1} |", mean_ci(&all).0));
+        log(&format!("alternative {alt} done"));
+        table.push(line);
+    }
+    let path = o.out_dir.join("adapt_alternatives.csv");
+    std::fs::write(&path, csv).map_err(|e| io_err(&path, e))?;
+    report.files.push(path);
+    report.lines.extend(table);
+    Ok(())
 }

@@ -133,7 +133,8 @@ pub struct AdaptConfig {
     pub gae_lambda: f64,
     /// PPO surrogate clip range.
     pub clip_range: f64,
-    /// PPO epochs over each rollout.
+    /// PPO epochs over each rollout (0 = no PPO update: discriminator and
+    /// behaviour cloning only, an ablation).
     pub ppo_epochs: usize,
     /// PPO minibatch size (rollout pairs).
     pub ppo_batch: usize,
@@ -198,7 +199,7 @@ impl Default for AdaptConfig {
             critic_warmup_epochs: 5,
             min_log_std: -2.0,
             bc_weight: 1.0,
-            bc_steps: 200,
+            bc_steps: 50,
             bc_batch: 256,
             bc_lr: 3e-4,
             bc_huber: 0.02,
@@ -222,8 +223,8 @@ impl AdaptConfig {
         if self.steps == 0 {
             return bad("steps must be positive".into());
         }
-        if self.ppo_epochs == 0 || self.ppo_batch == 0 || self.bc_batch == 0 {
-            return bad("ppo_epochs, ppo_batch and bc_batch must be positive".into());
+        if self.ppo_batch == 0 || self.bc_batch == 0 {
+            return bad("ppo_batch and bc_batch must be positive".into());
         }
         if !(0.0..=1.0).contains(&self.gamma) || !(0.0..=1.0).contains(&self.gae_lambda) {
             return bad("gamma and gae_lambda must lie in [0, 1]".into());
@@ -639,9 +640,13 @@ impl Adapter {
         );
         let last = *actor.layers().last().expect("validated actor");
         let trainable = match cfg.trainable {
-            Trainable::All => vec![0..actor.n_params()],
-            Trainable::LastLayer => vec![last.w_offset..last.b_offset + last.outputs],
-            Trainable::OutputBias => vec![last.b_offset..last.b_offset + last.outputs],
+            Trainable::All => std::iter::once(0..actor.n_params()).collect(),
+            Trainable::LastLayer => {
+                std::iter::once(last.w_offset..last.b_offset + last.outputs).collect()
+            }
+            Trainable::OutputBias => {
+                std::iter::once(last.b_offset..last.b_offset + last.outputs).collect()
+            }
             Trainable::InOutBiases => {
                 let first = actor.layers()[0];
                 vec![
@@ -1090,6 +1095,9 @@ impl Adapter {
     /// (clipped surrogate on the censored likelihood + value loss + the
     /// behaviour-cloning term) on actor, log σ and critic.
     fn ppo_update(&mut self, b: &Batch, rewards: &[f32], adv: &mut [f32]) -> UpdateFigures {
+        if self.cfg.ppo_epochs == 0 {
+            return UpdateFigures::default();
+        }
         let n = b.dones.len();
         let cfg = self.cfg.clone();
         let a = self.a_len();
