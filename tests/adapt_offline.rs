@@ -40,6 +40,7 @@ fn quick_adapt_experiment_improves_the_return_on_a_shifted_scenario() {
     // 2 seeds × (unadapted, K = 1, 3, 5, keep-the-better, 2 baselines) + AUTO + PPO expert.
     assert_eq!(csv.lines().count(), 1 + 2 + 2 * 7, "{csv}");
     for line in csv.lines().skip(1) {
+        assert_eq!(line.split(',').count(), 13, "{line}");
         let pct: f64 = line.split(',').nth(7).unwrap().parse().unwrap();
         assert!(pct.is_finite() && pct > 0.0, "{line}");
     }

@@ -285,7 +285,7 @@ pub fn alternatives() -> Vec<(&'static str, AdaptConfig)> {
             },
         ),
         (
-            "all weights, plain BC, no discriminator pretraining",
+            "all weights + plain BC + no discriminator pretraining",
             AdaptConfig {
                 trainable: Trainable::All,
                 bc_huber: 0.0,
@@ -393,7 +393,7 @@ pub fn run(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Report, AdaptExperi
             let e = evaluate_on(&mut kept.policy(), &sc, EVAL_SEED, n_eval, |_| {});
             push(
                 &mut rows,
-                "meta + adaptation, keep-the-better",
+                "meta + adaptation + keep-the-better",
                 seed,
                 cfg.steps,
                 flight,
@@ -493,7 +493,7 @@ fn methods() -> [(&'static str, u32); 9] {
         ("meta + adaptation", 1),
         ("meta + adaptation", 3),
         ("meta + adaptation", 5),
-        ("meta + adaptation, keep-the-better", 5),
+        ("meta + adaptation + keep-the-better", 5),
         ("PPO expert (policies/expert.json)", 0),
         ("PPO expert + PPO fine-tuning (env reward)", 5),
         ("GAIL from a random init", 5),
@@ -516,6 +516,11 @@ fn write_outputs(
         "scenario,method,seed,k,flight_steps,demo_pairs,mean_return,pct_of_auto,failure_rate,arrival_rate,episodes,first_eval_seed,compute_s\n",
     );
     for r in rows {
+        debug_assert!(
+            !r.method.contains(','),
+            "CSV field with a comma: {}",
+            r.method
+        );
         csv.push_str(&format!(
             "{},{},{},{},{},{},{:.2},{:.2},{:.4},{:.4},{},{},{:.4}\n",
             r.scenario,

@@ -1689,6 +1689,15 @@ mod tests {
     }
 
     #[test]
+    fn adapter_and_sampler_can_move_to_a_flight_thread() {
+        fn send<T: Send>() {}
+        fn clone<T: Clone>() {}
+        send::<Adapter>();
+        send::<Sampler>();
+        clone::<Sampler>();
+    }
+
+    #[test]
     fn choose_keeps_the_original_unless_strictly_better_on_the_same_episodes() {
         let s = |ret: f64, n: usize| EvalSummary {
             episodes: n,
