@@ -38,7 +38,7 @@ pub struct AdaptBenchReport {
 }
 
 impl AdaptBenchReport {
-    /// Setup plus steps per repeat [s].
+    /// Setup plus steps per repeat, in s.
     pub fn totals(&self) -> Vec<f64> {
         self.setup_s
             .iter()

@@ -181,7 +181,7 @@ fn finetune_config(hidden: Vec<usize>, activation: crate::nn::Activation) -> Ppo
 /// [`crate::learn::adapt::adapt_offline`]), evaluating on the evaluation
 /// episodes after each inner step in `eval_at` (and after the last);
 /// returns the final policy and (K, evaluation, cumulative inner-step
-/// compute [s]) per evaluation.
+/// compute in s) per evaluation.
 #[allow(clippy::too_many_arguments, clippy::type_complexity)]
 pub fn adapt_and_evaluate(
     meta: &PolicyFile,

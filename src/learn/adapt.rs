@@ -45,20 +45,36 @@
 //! already flies the behaviour-cloned policy, at no flight cost) and
 //! [`Adapter::inner_step`] runs, on the rollout it is given:
 //!
-//! 1. **discriminator** (line 11): `disc_steps` minibatch steps of eq. (2)
-//!    ([`super::gail`]) of demo pairs against rollout pairs; the
+//! 1. **discriminator** (line 11): `disc.disc_steps` minibatch steps of
+//!    eq. (2) ([`super::gail`]) of demo pairs against rollout pairs; the
 //!    discriminator is pretrained in [`Adapter::new`] on demo pairs against
-//!    the *unadapted policy's own actions at the demo states* (free: no
-//!    flight needed), so it already tells the expert's actions from the
+//!    the *unadapted policy's own noisy actions at the demo states* (free:
+//!    no flight needed), so it already tells the expert's actions from the
 //!    meta-policy's when the first rollout arrives;
 //! 2. **PPO on the GAIL reward** (line 12): `r = −log D(s, a)` on every
-//!    rollout pair, GAE(γ, λ) with the critic, then `ppo_epochs` epochs of
-//!    the clipped surrogate in minibatches, critic regression and a
-//!    behaviour-cloning term `bc_weight · ½‖μ(s_E) − a_E‖²` on a demo
-//!    minibatch in the same gradient (a regulariser that keeps the few PPO
-//!    steps on a handful of samples anchored to the demonstrations);
+//!    rollout pair, `critic_warmup_epochs` value-only epochs (the policy
+//!    file's critic was fitted to the env reward), GAE(γ, λ), then
+//!    `ppo_epochs` epochs of the clipped surrogate in minibatches, critic
+//!    regression and a behaviour-cloning term `bc_weight · Huber(μ(s_E) −
+//!    a_E)` on a demo minibatch in the same gradient;
 //! 3. **line 10 of the next iteration**: `bc_steps` Adam steps of
 //!    behaviour cloning on the demos.
+//!
+//! **What adapts** ([`Trainable`], default [`Trainable::InOutBiases`]):
+//! only the actor's first- and output-layer biases; log σ and the critic
+//! learn freely. 3600 rollout pairs cannot move a 4,866-parameter actor
+//! usefully, and cloning a few AUTO episodes into all its weights destroys
+//! the meta-policy's recovery from the throw (measured in
+//! `docs/adaptation.md`: 66 % of AUTO's return against 85 % with the
+//! biases). What a heavier, weaker-motored or windy vehicle changes is
+//! mostly offsets — motor trims (output biases) and how the state is read,
+//! e.g. the tilt held against wind (first-layer biases). The
+//! behaviour-cloning loss is Huber (`bc_huber`), so AUTO's few large,
+//! saturated recovery actions do not dominate the fit of those offsets.
+//! Measured honestly: on the held-out scenarios the PPO step on `−log D`
+//! adds nothing over discriminator + behaviour cloning (85.0 vs 85.1 % of
+//! AUTO on average); it is kept because it is the GAIL inner loop the
+//! issue specifies and costs 0.3 s.
 //!
 //! # Divergence
 //!
@@ -420,7 +436,7 @@ pub struct InnerStepReport {
     pub rolled_back: bool,
     /// Why it was rolled back.
     pub rollback_reason: Option<String>,
-    /// Wall-clock compute of this step [s] (reporting only).
+    /// Wall-clock compute of this step in s (reporting only).
     pub compute_s: f64,
 }
 
