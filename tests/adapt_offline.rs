@@ -61,3 +61,26 @@ fn adapt_experiment_refuses_a_missing_policy_file() {
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(stderr.contains("absent.json"), "{stderr}");
 }
+
+#[test]
+fn bench_adapt_runs_and_reports_the_budget() {
+    let o = common::metafly()
+        .current_dir(common::root())
+        .args(["bench", "adapt", "--repeats", "1", "--scenario", "windy"])
+        .output()
+        .expect("running metafly");
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(
+        stdout.contains("K = 5 inner steps of 720 rollout pairs"),
+        "{stdout}"
+    );
+    assert!(
+        stdout.contains("budget (issue 6): 10 s for K = 5"),
+        "{stdout}"
+    );
+}
