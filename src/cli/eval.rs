@@ -5,10 +5,7 @@ use std::process::ExitCode;
 use anyhow::{Context, Result};
 use clap::Args;
 
-use metafly::control::ObsPilot;
-use metafly::learn::demos::Demonstrator;
-use metafly::learn::eval::{evaluate, run_episode, EvalSummary};
-use metafly::sim::env::{python_draws, Env};
+use metafly::learn::eval::evaluate_demonstrator;
 
 use super::bench::scenario_arg;
 use super::demos::ExpertArg;
@@ -37,28 +34,8 @@ pub fn run(a: EvalArgs) -> Result<ExitCode> {
     anyhow::ensure!(a.episodes > 0, "--episodes must be positive");
     let mut expert = a.policy.load()?;
     let scenario = scenario_arg(&a.scenario).context("loading the scenario")?;
-    let outcomes = match expert.demonstrator() {
-        Demonstrator::Policy(policy) => {
-            evaluate(
-                policy,
-                |seed| scenario.episode_params(seed),
-                a.seed,
-                a.episodes,
-            )
-            .1
-        }
-        Demonstrator::Auto => {
-            let mut env = Env::new(scenario.params);
-            (a.seed..a.seed + a.episodes as u64)
-                .map(|seed| {
-                    let p = scenario.episode_params(seed);
-                    let draws = python_draws(seed, &p.mdp);
-                    run_episode(&mut ObsPilot::new(&p), &mut env, p, draws, seed)
-                })
-                .collect()
-        }
-    };
-    let s = EvalSummary::from_outcomes(&outcomes);
+    let (s, outcomes) =
+        evaluate_demonstrator(&mut expert.demonstrator(), &scenario, a.seed, a.episodes);
     let failed: Vec<u64> = outcomes
         .iter()
         .filter(|o| o.failure.is_some())

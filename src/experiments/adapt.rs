@@ -29,15 +29,14 @@ use std::path::PathBuf;
 use super::figures::{Check, Options, Report};
 use super::plot::{line_plot, PlotError, Series};
 use super::stats::mean_ci;
-use crate::control::ObsPilot;
 use crate::learn::adapt::{
     adapt_episode_base, choose, collect_offline, AdaptConfig, AdaptError, Adapter, Choice,
     Trainable,
 };
-use crate::learn::demos::{DemoHeader, DemoPair, Demos};
-use crate::learn::eval::{run_episode, EvalSummary};
+use crate::learn::demos::{DemoHeader, Demonstrator, Demos};
+use crate::learn::eval::{evaluate_demonstrator, run_episode, EvalSummary};
 use crate::learn::gail::{Discriminator, ExpertData, Gail, GailConfig, GailError};
-use crate::learn::meta::{demo_seed_base, fly_demos};
+use crate::learn::meta::{demo_seed_base, fly_demos_by};
 use crate::learn::ppo::{Ppo, PpoConfig};
 use crate::learn::reptile::ReptileConfig;
 use crate::policy::{MlpPolicy, Policy, PolicyFile, PolicyFileError};
@@ -96,19 +95,10 @@ pub const CHOOSE_SEED: u64 = 7000;
 /// `episodes` AUTO demonstrations on `scenario` from episode seed `first`
 /// (the pilot reset per episode, as the SITL's AUTO starts each flight).
 pub fn auto_demos(scenario: &Scenario, first: u64, episodes: usize) -> Demos {
-    let mut auto = ObsPilot::new(&scenario.params);
-    let mut pairs: Vec<DemoPair> = Vec::new();
-    for e in 0..episodes {
-        auto.reset();
-        let (mut p, _) = fly_demos(&mut auto, scenario, first + e as u64, 1, 0.0, 0);
-        for q in &mut p {
-            q.episode = e as u32;
-        }
-        pairs.extend(p);
-    }
+    let (pairs, _) = fly_demos_by(&mut Demonstrator::Auto, scenario, first, episodes, 0.0, 0);
     Demos {
         header: DemoHeader::new(
-            format!("AUTO (control::ObsPilot) on scenario {}", scenario.name),
+            format!("auto on scenario {}", scenario.name),
             format!("experiments::adapt::auto_demos(first seed {first}, {episodes} episodes)"),
         ),
         pairs,
@@ -137,17 +127,7 @@ pub fn evaluate_on(
 }
 
 fn evaluate_auto(scenario: &Scenario, seed: u64, n: usize) -> EvalSummary {
-    let mut auto = ObsPilot::new(&scenario.params);
-    let mut env = Env::new(scenario.params);
-    let out: Vec<_> = (0..n as u64)
-        .map(|i| {
-            let s = seed + i;
-            let p = scenario.episode_params(s);
-            auto.reset();
-            run_episode(&mut auto, &mut env, p, python_draws(s, &p.mdp), s)
-        })
-        .collect();
-    EvalSummary::from_outcomes(&out)
+    evaluate_demonstrator(&mut Demonstrator::Auto, scenario, seed, n).0
 }
 
 /// One CSV row.

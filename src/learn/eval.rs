@@ -6,11 +6,13 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::learn::demos::Demonstrator;
 use crate::policy::Policy;
 use crate::sim::env::Env;
 use crate::sim::obs::Failure;
 use crate::sim::params::TaskParams;
 use crate::sim::rng::EpisodeDraws;
+use crate::sim::scenario::Scenario;
 
 /// An episode ending within this distance of the target [m] has arrived.
 pub const ARRIVAL_RADIUS_M: f64 = 0.5;
@@ -131,6 +133,29 @@ pub fn evaluate(
             let s = seed + i;
             let params = params_for(s);
             let draws = crate::sim::env::python_draws(s, &params.mdp);
+            run_episode(policy, &mut env, params, draws, s)
+        })
+        .collect();
+    (EvalSummary::from_outcomes(&outcomes), outcomes)
+}
+
+/// Evaluates a [`Demonstrator`] on episodes `seed, seed+1, …` of
+/// `scenario`: a policy as [`evaluate`] does, the AUTO controller rebuilt
+/// on each episode's true parameters.
+pub fn evaluate_demonstrator(
+    expert: &mut Demonstrator<'_>,
+    scenario: &Scenario,
+    seed: u64,
+    episodes: usize,
+) -> (EvalSummary, Vec<EpisodeOutcome>) {
+    let mut env = Env::new(scenario.params);
+    let outcomes: Vec<EpisodeOutcome> = (0..episodes as u64)
+        .map(|i| {
+            let s = seed + i;
+            let params = scenario.episode_params(s);
+            let draws = crate::sim::env::python_draws(s, &params.mdp);
+            let mut pilot = None;
+            let policy = expert.for_episode(&params, &mut pilot);
             run_episode(policy, &mut env, params, draws, s)
         })
         .collect();
