@@ -23,6 +23,7 @@ use metafly::vehicle::{EndReason, EpisodeReport, Vehicle, VehicleEvent};
 use super::bench::scenario_arg;
 use super::fly::{runtime, COMPANION_COMPID};
 use super::sitl::vehicle_config;
+use super::soak::{DurationArg, SoakPlan};
 
 #[derive(Args, Debug)]
 pub struct DemoArgs {
@@ -41,9 +42,16 @@ pub struct DemoArgs {
     /// Seed of the first episode.
     #[arg(long, default_value_t = 1000)]
     pub seed: u64,
-    /// Directory for demo.tlog and demo.png.
+    /// Directory for demo.tlog and demo.png (soak.csv with --soak).
     #[arg(long, default_value = "out/demo")]
     pub out: PathBuf,
+    /// Soak: fly in real time episode after episode for this long (90, 90s,
+    /// 15m, 1h) and report setpoint jitter, missed control ticks and RSS per window.
+    #[arg(long)]
+    pub soak: Option<DurationArg>,
+    /// Soak report window.
+    #[arg(long, default_value = "60s")]
+    pub soak_window: DurationArg,
 }
 
 /// One episode's path as the companion saw it over MAVLink.
@@ -56,6 +64,9 @@ pub struct Track {
 }
 
 pub fn run(a: DemoArgs) -> Result<ExitCode> {
+    if let Some(d) = a.soak {
+        return soak(a, d.0);
+    }
     anyhow::ensure!(
         (1..=1000).contains(&a.episodes),
         "--episodes must be in 1..=1000"
@@ -222,6 +233,27 @@ pub fn run(a: DemoArgs) -> Result<ExitCode> {
         ExitCode::SUCCESS
     } else {
         ExitCode::FAILURE
+    })
+}
+
+fn soak(a: DemoArgs, duration: std::time::Duration) -> Result<ExitCode> {
+    anyhow::ensure!(!a.fast, "--soak flies in real time: leave out --fast");
+    let policy_path = match &a.policy {
+        Some(p) => p.clone(),
+        None => super::sim::default_policy()?,
+    };
+    let policy = PolicyFile::load(&policy_path)
+        .with_context(|| format!("policy {}", policy_path.display()))?;
+    let scenario = scenario_arg(&a.scenario).context("--scenario")?;
+    let name = scenario.name.clone();
+    super::soak::run(SoakPlan {
+        policy_path,
+        policy,
+        scenario: name,
+        vehicle: vehicle_config(scenario, 1, false, a.seed, None)?,
+        duration,
+        window: a.soak_window.0.min(duration),
+        out: a.out,
     })
 }
 

@@ -14,6 +14,7 @@ mod experiment;
 mod fly;
 mod sim;
 mod sitl;
+mod soak;
 mod train;
 
 /// metafly: fly and adapt a Reptile+GAIL meta-policy for a planar drone over MAVLink.

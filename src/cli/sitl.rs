@@ -250,6 +250,14 @@ async fn sitl(cfg: SitlConfig) -> Result<ExitCode> {
             Note::Event(VehicleEvent::OffboardFailsafe { episode }) => {
                 eprintln!("episode {episode}: no controls for 0.5 s, OFFBOARD -> AUTO")
             }
+            Note::Event(VehicleEvent::MissedControl {
+                episode,
+                time_boot_ms,
+            }) => {
+                if verbose {
+                    eprintln!("episode {episode}: no control for the state of {time_boot_ms} ms")
+                }
+            }
             Note::Link { link, what } => eprintln!("link {link}: {what}"),
             Note::Decode { error, .. } => {
                 if verbose {
@@ -262,11 +270,12 @@ async fn sitl(cfg: SitlConfig) -> Result<ExitCode> {
     let report = result?;
     let s = driver.endpoint().stats();
     eprintln!(
-        "done: {finished} episodes, {} states sent, {} controls ({} refused, {} stale), {} failsafes, rx {} err {}",
+        "done: {finished} episodes, {} states sent, {} controls ({} refused, {} stale), {} missed control ticks, {} failsafes, rx {} err {}",
         s.states_sent,
         s.controls_received,
         s.controls_refused,
         s.controls_stale,
+        s.missed_controls,
         s.failsafes,
         report.link.frames,
         report.link.errors()

@@ -117,6 +117,14 @@ pub enum VehicleEvent {
         /// Episode index.
         episode: u64,
     },
+    /// A real-time OFFBOARD physics step ran without a control received
+    /// since the previous tick (the last one was held): a missed control tick.
+    MissedControl {
+        /// Episode index.
+        episode: u64,
+        /// time_boot_ms of the state the step started from [ms].
+        time_boot_ms: u32,
+    },
 }
 
 /// Counters of what the vehicle received and did.
@@ -154,6 +162,9 @@ pub struct VehicleStats {
     pub states_sent: u64,
     /// Physics sub-steps run (throw, fall and action steps).
     pub physics_steps: u64,
+    /// Real-time OFFBOARD steps without a control since the previous tick
+    /// (see [`VehicleEvent::MissedControl`]).
+    pub missed_controls: u64,
     /// Episodes started.
     pub episodes_started: u64,
     /// Episodes finished.
@@ -194,6 +205,8 @@ pub struct Vehicle {
     servo_u: [f32; 2],
     /// Last valid controls of this OFFBOARD period.
     offboard_u: Option<[f32; 2]>,
+    /// A valid OFFBOARD control arrived since the last tick.
+    fresh_control: bool,
     /// Start of the 0.5 s OFFBOARD timer (last valid control, OFFBOARD entry or arming).
     failsafe_ref: Instant,
     wall: Option<WallClock>,
@@ -226,6 +239,7 @@ impl Vehicle {
             ticks: 0,
             servo_u: [0.0, 0.0],
             offboard_u: None,
+            fresh_control: false,
             failsafe_ref: now,
             wall: Some(WallClock { epoch: now, n: 1 }),
             resend_at: None,
@@ -454,6 +468,7 @@ impl Vehicle {
         self.stats.controls_accepted += 1;
         if self.mode == Mode::Offboard {
             self.offboard_u = Some(u);
+            self.fresh_control = true;
             self.failsafe_ref = now;
         }
     }
@@ -583,6 +598,7 @@ impl Vehicle {
 
     /// One 60 Hz tick: a frozen state while waiting, else one physics sub-step.
     fn tick(&mut self, now: Instant) {
+        let fresh = std::mem::take(&mut self.fresh_control);
         if !self.in_flight {
             self.ticks += 1;
             self.servo_u = [0.0, 0.0];
@@ -606,6 +622,13 @@ impl Vehicle {
                 let u = match (self.armed, self.mode) {
                     (true, Mode::Offboard) => {
                         self.offboard_steps += 1;
+                        if !fresh && !self.cfg.lockstep {
+                            self.stats.missed_controls += 1;
+                            self.events.push_back(VehicleEvent::MissedControl {
+                                episode: self.episode,
+                                time_boot_ms: time_boot_ms(self.ticks),
+                            });
+                        }
                         self.offboard_u.unwrap_or(self.servo_u)
                     }
                     _ => [0.0, 0.0],

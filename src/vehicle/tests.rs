@@ -933,3 +933,40 @@ fn entering_offboard_holds_the_current_thrust_until_the_first_control() {
         .all(|st| st.servo == [1520, 1480]));
     assert_eq!(s.v.mode(), Mode::Offboard);
 }
+
+#[test]
+fn real_time_offboard_steps_without_a_fresh_control_are_missed_ticks() {
+    let mut s = Sim::new(calm(400, false));
+    // Answer every state except every 10th: each unanswered one leaves the
+    // next physics step without a fresh control.
+    let mut k = 0u32;
+    s.answer_with(move |_| {
+        k += 1;
+        (!k.is_multiple_of(10)).then_some([0.5, 0.5])
+    });
+    s.start_offboard();
+    s.run_for(Duration::from_secs(2));
+    assert_eq!(s.v.mode(), Mode::Offboard);
+    let st = *s.v.stats();
+    let events = s
+        .events
+        .iter()
+        .filter(|e| matches!(e, VehicleEvent::MissedControl { .. }))
+        .count() as u64;
+    assert_eq!(st.missed_controls, events);
+    // About one in ten of the ~120 steps, give or take the first ones.
+    assert!((9..=15).contains(&st.missed_controls), "{st:?}");
+
+    // A companion answering every state misses only the first step: the
+    // state queued at boot went out before the script started answering.
+    // Lockstep never counts: its steps are clocked by controls.
+    for lockstep in [false, true] {
+        let mut s = Sim::new(calm(400, lockstep));
+        s.hover();
+        s.start_offboard();
+        s.run_for(Duration::from_secs(2));
+        assert!(s.v.stats().physics_steps > 100);
+        let expected = if lockstep { 0 } else { 1 };
+        assert_eq!(s.v.stats().missed_controls, expected, "lockstep {lockstep}");
+    }
+}

@@ -1,0 +1,457 @@
+//! `metafly demo --soak DURATION`: the demo's in-process SITL and companion
+//! (real UDP sockets on 127.0.0.1, real MAVLink, real time at 60 Hz) flown
+//! episode after episode for a long time, reporting per window and overall:
+//!
+//! * **setpoint jitter**: |interval between two consecutive setpoints of an
+//!   episode − 1/60 s|, taken when the companion computes each setpoint (it
+//!   is sent right after). Both sides share one current-thread runtime, so
+//!   this is the whole loop's scheduling jitter as the vehicle sees it.
+//! * **missed control ticks**: real-time OFFBOARD physics steps of the
+//!   vehicle that found no control received since the previous tick
+//!   ([`VehicleEvent::MissedControl`]), plus OFFBOARD failsafes and the
+//!   companion's link losses.
+//! * **RSS** of the process (`/proc/self/status`) at the end of each window.
+//!
+//! Memory is constant by construction: latencies go into fixed-size
+//! histograms, episodes into running sums; no .tlog, no plot.
+//! Each window is a line on stdout and a row of `OUT/soak.csv`.
+
+use std::cell::{Cell, RefCell};
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::rc::Rc;
+use std::str::FromStr;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+
+use metafly::companion::{Companion, CompanionConfig, Event};
+use metafly::io::usage::Usage;
+use metafly::io::{Connection, Driver, DriverOptions, Link, Note};
+use metafly::mav::Encoder;
+use metafly::policy::PolicyFile;
+use metafly::vehicle::{EndReason, Vehicle, VehicleConfig, VehicleEvent};
+
+use super::common::Csv;
+use super::fly::{stop_signal, COMPANION_COMPID};
+
+/// The setpoint period at 60 Hz.
+const PERIOD: Duration = Duration::from_nanos(1_000_000_000 / 60);
+
+/// A length of time on the command line: `90`, `90s`, `15m`, `1h`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct DurationArg(pub Duration);
+
+impl FromStr for DurationArg {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        let t = s.trim();
+        let (num, scale) = match t.char_indices().last() {
+            Some((i, 's')) => (&t[..i], 1.0),
+            Some((i, 'm')) => (&t[..i], 60.0),
+            Some((i, 'h')) => (&t[..i], 3600.0),
+            _ => (t, 1.0),
+        };
+        let v: f64 = num
+            .trim()
+            .parse()
+            .map_err(|_| format!("expected a duration like 90, 90s, 15m or 1h, got {s:?}"))?;
+        let secs = v * scale;
+        if !(secs.is_finite() && secs > 0.0 && secs < 1e7) {
+            return Err(format!("{s:?} is not a positive duration below 10^7 s"));
+        }
+        Ok(DurationArg(Duration::from_secs_f64(secs)))
+    }
+}
+
+/// A histogram of durations in 10 µs bins up to 100 ms (plus one overflow
+/// bin): constant memory however long the soak runs.
+#[derive(Clone, Debug)]
+pub struct Histogram {
+    bins: Vec<u64>,
+    count: u64,
+    max: Duration,
+}
+
+const BIN_US: u64 = 10;
+const BINS: usize = 10_000;
+
+impl Default for Histogram {
+    fn default() -> Self {
+        Histogram {
+            bins: vec![0; BINS + 1],
+            count: 0,
+            max: Duration::ZERO,
+        }
+    }
+}
+
+impl Histogram {
+    /// Adds one sample.
+    pub fn add(&mut self, d: Duration) {
+        let i = (d.as_micros() as u64 / BIN_US).min(BINS as u64) as usize;
+        self.bins[i] += 1;
+        self.count += 1;
+        self.max = self.max.max(d);
+    }
+
+    /// Samples added.
+    #[cfg_attr(not(test), allow(dead_code))]
+    pub fn count(&self) -> u64 {
+        self.count
+    }
+
+    /// Largest sample.
+    pub fn max(&self) -> Duration {
+        self.max
+    }
+
+    /// Nearest-rank percentile `p` in (0, 100], as the upper edge of its
+    /// bin (the exact maximum for the overflow bin); zero when empty.
+    pub fn percentile(&self, p: f64) -> Duration {
+        if self.count == 0 {
+            return Duration::ZERO;
+        }
+        let rank = ((p / 100.0) * self.count as f64).ceil().max(1.0) as u64;
+        let mut seen = 0;
+        for (i, &n) in self.bins.iter().enumerate() {
+            seen += n;
+            if seen >= rank {
+                return if i == BINS {
+                    self.max
+                } else {
+                    Duration::from_micros((i as u64 + 1) * BIN_US).min(self.max)
+                };
+            }
+        }
+        self.max
+    }
+
+    /// Adds every sample of `other`.
+    pub fn merge(&mut self, other: &Histogram) {
+        for (a, b) in self.bins.iter_mut().zip(&other.bins) {
+            *a += b;
+        }
+        self.count += other.count;
+        self.max = self.max.max(other.max);
+    }
+}
+
+/// What `--soak` needs from `demo`'s arguments.
+pub struct SoakPlan {
+    pub policy_path: PathBuf,
+    pub policy: PolicyFile,
+    pub scenario: String,
+    pub vehicle: VehicleConfig,
+    pub duration: Duration,
+    pub window: Duration,
+    pub out: PathBuf,
+}
+
+/// Counters of one window (or the whole run).
+#[derive(Clone, Debug, Default)]
+struct Window {
+    jitter: Histogram,
+    setpoints: u64,
+    missed: u64,
+    failsafes: u64,
+    link_losses: u64,
+}
+
+fn ms(d: Duration) -> f64 {
+    d.as_secs_f64() * 1e3
+}
+
+/// Runs the soak; exit 0 when no window saw a failsafe and every episode
+/// flown to its end arrived (time limit within 0.5 m), else 1.
+pub fn run(plan: SoakPlan) -> Result<ExitCode> {
+    std::fs::create_dir_all(&plan.out)
+        .with_context(|| format!("creating {}", plan.out.display()))?;
+    let csv_path = plan.out.join("soak.csv");
+    let mut csv = Csv::create(
+        &csv_path,
+        "window,t_s,setpoints,jitter_p50_ms,jitter_p99_ms,jitter_max_ms,missed_ticks,failsafes,link_losses,episodes,rss_kib,peak_rss_kib",
+    )?;
+    println!(
+        "metafly demo --soak: policy {}, scenario {}, real time 60 Hz for {:.0} s, windows of {:.0} s, csv {}",
+        plan.policy_path.display(),
+        plan.scenario,
+        plan.duration.as_secs_f64(),
+        plan.window.as_secs_f64(),
+        csv_path.display()
+    );
+    println!(
+        "{:>6} {:>8} {:>9} {:>9} {:>9} {:>9} {:>6} {:>5} {:>5} {:>5} {:>8}",
+        "window",
+        "t s",
+        "setpts",
+        "jit p50",
+        "jit p99",
+        "jit max",
+        "missed",
+        "fsafe",
+        "lost",
+        "eps",
+        "rss MB"
+    );
+    let ccfg = CompanionConfig {
+        lockstep: false,
+        episodes: u32::MAX,
+        step_events: true,
+        ..CompanionConfig::default()
+    };
+    let companion = Companion::new(ccfg, Box::new(plan.policy.policy()))?;
+    let started = Instant::now();
+    let start_usage = Usage::now();
+
+    let missed = Rc::new(Cell::new(0u64));
+    let failsafes = Rc::new(Cell::new(0u64));
+    let episodes = Rc::new(Cell::new(0u64));
+    let arrived = Rc::new(Cell::new(0u64));
+    // Set when the soak's time is up: the episode the stop cuts short is not judged.
+    let stopping = Rc::new(Cell::new(false));
+    let total = Rc::new(RefCell::new(Window::default()));
+    let rss_rows: Rc<RefCell<Vec<u64>>> = Rc::new(RefCell::new(Vec::new()));
+    let csv_err: Rc<RefCell<Option<anyhow::Error>>> = Rc::new(RefCell::new(None));
+
+    super::fly::runtime()?.block_on(async {
+        let clink = Link::open(&Connection::UdpIn {
+            host: "127.0.0.1".into(),
+            port: 0,
+        })
+        .await?;
+        let port = clink.local_addr().context("companion socket")?.port();
+        let vlink = Link::open(&Connection::UdpOut {
+            host: "127.0.0.1".into(),
+            port,
+        })
+        .await?;
+        let mut cd = Driver::new(
+            companion,
+            Encoder::new(1, COMPANION_COMPID),
+            vec![clink],
+            None,
+            DriverOptions {
+                peer_timeout: Some(Duration::from_secs(10)),
+                silence_timeout: Some(Duration::from_secs(10)),
+                latency_samples: 0,
+            },
+        );
+        let mut vd = Driver::new(
+            Vehicle::new(plan.vehicle, Instant::now()),
+            Encoder::new(1, 1),
+            vec![vlink],
+            None,
+            DriverOptions::default(),
+        );
+        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+        let vehicle = vd.run(
+            async {
+                let _ = stop_rx.await;
+            },
+            |n, _| match n {
+                Note::Event(VehicleEvent::MissedControl { .. }) => missed.set(missed.get() + 1),
+                Note::Event(VehicleEvent::OffboardFailsafe { .. }) => {
+                    failsafes.set(failsafes.get() + 1)
+                }
+                Note::Event(VehicleEvent::EpisodeEnded(r)) if !stopping.get() => {
+                    episodes.set(episodes.get() + 1);
+                    if r.end == EndReason::TimeLimit && r.final_distance_m <= 0.5 {
+                        arrived.set(arrived.get() + 1);
+                    }
+                }
+                _ => {}
+            },
+        );
+        let companion = async {
+            let mut win = Window::default();
+            let mut index = 0u64;
+            let mut window_end = started + plan.window;
+            let (mut seen_missed, mut seen_fs) = (0u64, 0u64);
+            let mut last_step: Option<Instant> = None;
+            let stop = async {
+                stop_signal(Some(plan.duration), Rc::new(Cell::new(None))).await;
+                stopping.set(true);
+            };
+            let r = cd
+                .run(stop, |n, _| {
+                    let now = Instant::now();
+                    match n {
+                        Note::Event(Event::Step(_)) => {
+                            win.setpoints += 1;
+                            if let Some(prev) = last_step {
+                                win.jitter.add((now - prev).abs_diff(PERIOD));
+                            }
+                            last_step = Some(now);
+                        }
+                        Note::Event(Event::EpisodeStarted(_) | Event::EpisodeEnded(_)) => {
+                            last_step = None
+                        }
+                        Note::Event(Event::LinkLost) => {
+                            win.link_losses += 1;
+                            last_step = None;
+                        }
+                        _ => {}
+                    }
+                    if now < window_end {
+                        return;
+                    }
+                    index += 1;
+                    win.missed = missed.get() - seen_missed;
+                    win.failsafes = failsafes.get() - seen_fs;
+                    seen_missed = missed.get();
+                    seen_fs = failsafes.get();
+                    let u = Usage::now();
+                    let (rss, peak) = u.map_or((0, 0), |u| (u.rss_kib, u.peak_rss_kib));
+                    rss_rows.borrow_mut().push(rss);
+                    let t = now.duration_since(started).as_secs_f64();
+                    println!(
+                        "{:>6} {:>8.0} {:>9} {:>6.3} ms {:>6.3} ms {:>6.3} ms {:>6} {:>5} {:>5} {:>5} {:>8.2}",
+                        index,
+                        t,
+                        win.setpoints,
+                        ms(win.jitter.percentile(50.0)),
+                        ms(win.jitter.percentile(99.0)),
+                        ms(win.jitter.max()),
+                        win.missed,
+                        win.failsafes,
+                        win.link_losses,
+                        episodes.get(),
+                        rss as f64 / 1024.0
+                    );
+                    let row = csv.row(&[
+                        index.to_string(),
+                        format!("{t:.1}"),
+                        win.setpoints.to_string(),
+                        format!("{:.4}", ms(win.jitter.percentile(50.0))),
+                        format!("{:.4}", ms(win.jitter.percentile(99.0))),
+                        format!("{:.4}", ms(win.jitter.max())),
+                        win.missed.to_string(),
+                        win.failsafes.to_string(),
+                        win.link_losses.to_string(),
+                        episodes.get().to_string(),
+                        rss.to_string(),
+                        peak.to_string(),
+                    ]);
+                    if let Err(e) = row {
+                        csv_err.borrow_mut().get_or_insert(e);
+                    }
+                    {
+                        let mut t = total.borrow_mut();
+                        t.jitter.merge(&win.jitter);
+                        t.setpoints += win.setpoints;
+                        t.missed += win.missed;
+                        t.failsafes += win.failsafes;
+                        t.link_losses += win.link_losses;
+                    }
+                    win = Window::default();
+                    // Windows are counted from the start, so a late one
+                    // does not shift the ones after it.
+                    while window_end <= now {
+                        window_end += plan.window;
+                    }
+                })
+                .await;
+            let _ = stop_tx.send(());
+            r
+        };
+        let (v, c) = tokio::join!(vehicle, companion);
+        v?;
+        c?;
+        Ok::<_, anyhow::Error>(())
+    })?;
+    if let Some(e) = csv_err.borrow_mut().take() {
+        return Err(e.context(format!("writing {}", csv_path.display())));
+    }
+
+    let t = total.borrow();
+    let rss = rss_rows.borrow();
+    let wall = started.elapsed().as_secs_f64();
+    let usage = match (start_usage, Usage::now()) {
+        (Some(a), Some(b)) => Some(b.since(&a)),
+        _ => None,
+    };
+    println!();
+    println!(
+        "soak: {:.0} s, {} windows, {} episodes ({} arrived within 0.5 m at the time limit), {} setpoints",
+        wall,
+        rss.len(),
+        episodes.get(),
+        arrived.get(),
+        t.setpoints
+    );
+    println!(
+        "setpoint jitter |interval - 16.667 ms|: p50 {:.3} ms, p99 {:.3} ms, p99.9 {:.3} ms, max {:.3} ms",
+        ms(t.jitter.percentile(50.0)),
+        ms(t.jitter.percentile(99.0)),
+        ms(t.jitter.percentile(99.9)),
+        ms(t.jitter.max())
+    );
+    println!(
+        "missed control ticks {} ({:.3} per 1000 setpoints), OFFBOARD failsafes {}, link losses {}",
+        t.missed,
+        1000.0 * t.missed as f64 / t.setpoints.max(1) as f64,
+        t.failsafes,
+        t.link_losses
+    );
+    if let (Some(first), Some(last)) = (rss.first(), rss.last()) {
+        println!(
+            "rss first window {:.2} MB, last window {:.2} MB, max {:.2} MB",
+            *first as f64 / 1024.0,
+            *last as f64 / 1024.0,
+            rss.iter().copied().max().unwrap_or(0) as f64 / 1024.0
+        );
+    }
+    if let Some(u) = usage {
+        println!(
+            "cpu {:.2}% of one core (vehicle and companion), peak rss {:.2} MB",
+            u.cpu_percent,
+            u.peak_rss_kib.max(u.rss_kib) as f64 / 1024.0
+        );
+    }
+    let ok = t.failsafes == 0 && episodes.get() > 0 && arrived.get() == episodes.get();
+    Ok(if ok {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::FAILURE
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn durations_parse_with_units() {
+        let d = |s: &str| s.parse::<DurationArg>().map(|d| d.0);
+        assert_eq!(d("90"), Ok(Duration::from_secs(90)));
+        assert_eq!(d("90s"), Ok(Duration::from_secs(90)));
+        assert_eq!(d("15m"), Ok(Duration::from_secs(900)));
+        assert_eq!(d("1h"), Ok(Duration::from_secs(3600)));
+        assert_eq!(d("0.5s"), Ok(Duration::from_millis(500)));
+        for bad in ["", "h", "-1m", "0", "nan", "1d", "1e9h"] {
+            assert!(d(bad).is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn histogram_percentiles_are_nearest_rank_on_10_us_bins() {
+        let mut h = Histogram::default();
+        assert_eq!(h.percentile(50.0), Duration::ZERO);
+        for us in 1..=100u64 {
+            h.add(Duration::from_micros(us * 10 - 5));
+        }
+        assert_eq!(h.count(), 100);
+        assert_eq!(h.percentile(50.0), Duration::from_micros(500));
+        assert_eq!(h.percentile(99.0), Duration::from_micros(990));
+        assert_eq!(h.max(), Duration::from_micros(995));
+        assert_eq!(h.percentile(100.0), Duration::from_micros(995));
+        // Beyond 100 ms: the overflow bin answers with the maximum.
+        let mut o = Histogram::default();
+        o.add(Duration::from_secs(3));
+        h.merge(&o);
+        assert_eq!(h.count(), 101);
+        assert_eq!(h.percentile(100.0), Duration::from_secs(3));
+    }
+}
