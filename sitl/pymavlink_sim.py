@@ -25,6 +25,7 @@ all logging goes to stderr.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import logging
 import math
@@ -358,6 +359,7 @@ class Counters:
     refused_targets: int = 0
     fallbacks: int = 0
     resends: int = 0
+    bad_signatures: int = 0  # with --sign-key: frames refused as unsigned or wrongly signed
 
 
 class Vehicle:
@@ -492,7 +494,10 @@ class Vehicle:
                 LOG.info("companion heartbeat from %d:%d", src, msg.get_srcComponent())
         elif t == "BAD_DATA":
             self.c.received -= 1
-            self.c.parse_errors += 1
+            if "signature" in str(getattr(msg, "reason", "")).lower():
+                self.c.bad_signatures += 1
+            else:
+                self.c.parse_errors += 1
         return self._take()
 
     # -- message handlers --
@@ -787,6 +792,19 @@ class UdpLink:
         self.rx.robust_parsing = True
         self.send_errors = 0
 
+    def setup_signing(self, key: bytes, link_id: int = 0) -> None:
+        """MAVLink 2 signing with pymavlink's own implementation: outgoing
+        frames signed, incoming unsigned or wrongly signed ones rejected
+        (they come back as BAD_DATA "Invalid signature")."""
+        epoch_offset = 1420070400
+        now = int((max(time.time(), epoch_offset) - epoch_offset) * 100 * 1000)
+        for m in (self.tx, self.rx):
+            m.signing.secret_key = key
+            m.signing.link_id = link_id
+            m.signing.timestamp = now
+            m.signing.allow_unsigned_callback = None
+        self.tx.signing.sign_outgoing = True
+
     def local_port(self) -> int:
         return self.sock.getsockname()[1]
 
@@ -906,8 +924,26 @@ def build_parser() -> argparse.ArgumentParser:
                          "allows) and print their JSON lines; evaluates the AUTO controller")
     ap.add_argument("--self-test", action="store_true",
                     help="run sitl/test_pymavlink_sim.py (needs nothing else) and exit")
+    ap.add_argument("--sign-key", metavar="FILE", default=None,
+                    help="MAVLink 2 signing with the 32-byte raw key in FILE (unsigned frames refused)")
+    ap.add_argument("--sign-passphrase", metavar="TEXT", default=None,
+                    help="signing key = sha256(TEXT), as MAVProxy's `signing setup TEXT`")
     ap.add_argument("-v", "--verbose", action="store_true", help="debug logging on stderr")
     return ap
+
+
+def signing_key(a: argparse.Namespace) -> Optional[bytes]:
+    if a.sign_key is not None and a.sign_passphrase is not None:
+        raise SystemExit("--sign-key and --sign-passphrase exclude each other")
+    if a.sign_key is not None:
+        with open(a.sign_key, "rb") as f:
+            key = f.read()
+        if len(key) != 32:
+            raise SystemExit("--sign-key %s: %d bytes, a key has 32" % (a.sign_key, len(key)))
+        return key
+    if a.sign_passphrase is not None:
+        return hashlib.sha256(a.sign_passphrase.encode("ascii")).digest()
+    return None
 
 
 def config_from_args(a: argparse.Namespace) -> Config:
@@ -983,8 +1019,9 @@ def run(cfg: Config, link: UdpLink, emit: Callable[[dict], None],
         emit(r)
     c = veh.c
     LOG.info("done: %d received, %d parse errors, %d foreign, %d refused controls, %d stale, "
-             "%d refused targets, %d fallbacks, %d re-sends", c.received, c.parse_errors, c.foreign,
-             c.refused_controls, c.stale_controls, c.refused_targets, c.fallbacks, c.resends)
+             "%d refused targets, %d fallbacks, %d re-sends, %d bad signatures", c.received,
+             c.parse_errors, c.foreign, c.refused_controls, c.stale_controls, c.refused_targets,
+             c.fallbacks, c.resends, c.bad_signatures)
     return 0
 
 
@@ -1015,6 +1052,10 @@ def main(argv: Optional[List[str]] = None) -> int:
     except (ValueError, OSError) as e:
         print("pymavlink_sim: cannot open %s: %s" % (a.connect, e), file=sys.stderr)
         return 2
+    key = signing_key(a)
+    if key is not None:
+        link.setup_signing(key)
+        LOG.info("MAVLink 2 signing on")
     LOG.info("vehicle %d on %s (port %d), seed %d, %s, params %s", cfg.sysid, a.connect,
              link.local_port(), cfg.seed, "lockstep" if cfg.lockstep else "real time", cfg.params)
     stop = []

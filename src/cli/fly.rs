@@ -27,8 +27,10 @@ use metafly::io::usage::{Usage, UsageSummary};
 use metafly::io::{Connection, Driver, DriverOptions, IoError, Link, Note};
 use metafly::mav::proto::{AckResult, Mode};
 use metafly::mav::tlog::TlogWriter;
-use metafly::mav::{Encoder, LinkStats};
+use metafly::mav::LinkStats;
 use metafly::policy::PolicyFile;
+
+use super::link_opts::{self, LinkSigning, SigningArgs};
 
 /// Component id of a companion computer (MAV_COMP_ID_ONBOARD_COMPUTER).
 pub const COMPANION_COMPID: u8 = 191;
@@ -100,6 +102,8 @@ pub struct FlyArgs {
     /// Also print every refused frame.
     #[arg(long, short)]
     pub verbose: bool,
+    #[command(flatten)]
+    pub signing: SigningArgs,
 }
 
 /// Everything `fly` needs, validated.
@@ -114,6 +118,7 @@ pub struct FlyConfig {
     pub json: bool,
     pub quiet: bool,
     pub verbose: bool,
+    pub signing: Option<LinkSigning>,
 }
 
 /// A positive, finite number of seconds.
@@ -147,6 +152,7 @@ impl FlyConfig {
         companion.validate().context("--target")?;
         let duration = a.duration.map(|d| seconds("--duration", d)).transpose()?;
         let timeout = seconds("--timeout", a.timeout)?;
+        let signing = a.signing.to_config()?;
         let tlog = match a.tlog {
             Some(p) => {
                 let w =
@@ -166,6 +172,7 @@ impl FlyConfig {
             json: a.json,
             quiet: a.quiet,
             verbose: a.verbose,
+            signing,
         })
     }
 }
@@ -239,6 +246,16 @@ struct Summary<'a> {
     usage: Option<UsageSummary>,
 }
 
+/// `, signed (link id N)` for the start-up line, or nothing.
+pub fn signing_text(s: Option<&LinkSigning>) -> String {
+    s.map_or(String::new(), |s| {
+        format!(
+            ", MAVLink 2 signing on (link id {}), unsigned frames refused",
+            s.config.link_id
+        )
+    })
+}
+
 fn mode_text(armed: bool, mode: Option<Mode>, custom: u32) -> String {
     let m = mode.map_or(format!("mode {custom}"), |m| {
         format!("{m:?}").to_uppercase()
@@ -267,6 +284,7 @@ async fn fly(cfg: FlyConfig) -> Result<ExitCode> {
         json,
         quiet,
         verbose,
+        signing,
     } = cfg;
     let episodes = ccfg.episodes;
     let own_sysid = ccfg.vehicle_sysid.unwrap_or(1);
@@ -276,9 +294,10 @@ async fn fly(cfg: FlyConfig) -> Result<ExitCode> {
         .local_addr()
         .map_or(String::new(), |a| format!(" (local {a})"));
     eprintln!(
-        "metafly fly: {connect}{bound}, policy {}, {episodes} episode{}",
+        "metafly fly: {connect}{bound}, policy {}, {episodes} episode{}{}",
         policy_path.display(),
-        if episodes == 1 { "" } else { "s" }
+        if episodes == 1 { "" } else { "s" },
+        signing_text(signing.as_ref())
     );
     let (tlog_path, tlog) = match tlog {
         Some((p, w)) => (Some(p), Some(w)),
@@ -286,7 +305,7 @@ async fn fly(cfg: FlyConfig) -> Result<ExitCode> {
     };
     let mut driver = Driver::new(
         companion,
-        Encoder::new(own_sysid, COMPANION_COMPID),
+        link_opts::signer_for(own_sysid, COMPANION_COMPID, signing.as_ref()),
         vec![link],
         tlog,
         DriverOptions {
@@ -296,6 +315,7 @@ async fn fly(cfg: FlyConfig) -> Result<ExitCode> {
         },
     );
 
+    let keeper = link_opts::enable(&mut driver, signing.as_ref())?;
     let why = Rc::new(Cell::new(None));
     let start_usage = Usage::now();
     let mut seen: Vec<EpisodeSeen> = Vec::new();
@@ -377,7 +397,7 @@ async fn fly(cfg: FlyConfig) -> Result<ExitCode> {
             Note::Link { what, .. } => eprintln!("link: {what}"),
             Note::Encode(e) => eprintln!("not sent: {e}"),
         };
-        driver.run(stop_signal(duration, why.clone()), on).await
+        link_opts::with_keeper(keeper, driver.run(stop_signal(duration, why.clone()), on)).await?
     };
     let usage = match (start_usage, Usage::now()) {
         (Some(a), Some(b)) => Some(b.since(&a)),
@@ -408,7 +428,7 @@ async fn fly(cfg: FlyConfig) -> Result<ExitCode> {
         _ => true,
     };
     eprintln!(
-        "done ({done_text}): {} of {episodes} episodes, {} states, {} setpoints, rx {} drop {} err {} refused {}{}",
+        "done ({done_text}): {} of {episodes} episodes, {} states, {} setpoints, rx {} drop {} err {} refused {} unauth {}{}",
         seen.len(),
         c.states,
         c.setpoints,
@@ -416,6 +436,7 @@ async fn fly(cfg: FlyConfig) -> Result<ExitCode> {
         link.dropped,
         link.errors(),
         link.refused + c.refused(),
+        link.auth_refused(),
         if confirmed { "" } else { "; disarm NOT confirmed by the vehicle" }
     );
     if let Some(u) = &usage {

@@ -12,6 +12,7 @@ mod demos;
 mod eval;
 mod experiment;
 mod fly;
+mod link_opts;
 mod sim;
 mod sitl;
 mod soak;

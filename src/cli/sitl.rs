@@ -19,7 +19,7 @@ use clap::Args;
 
 use metafly::io::{Connection, Driver, DriverOptions, Link, Note};
 use metafly::mav::tlog::TlogWriter;
-use metafly::mav::{Encoder, LinkStats};
+use metafly::mav::LinkStats;
 use metafly::sim::scenario::Scenario;
 use metafly::vehicle::{
     EpisodeReport, TargetSource, TaskSource, Vehicle, VehicleConfig, VehicleEvent,
@@ -27,6 +27,7 @@ use metafly::vehicle::{
 
 use super::bench::scenario_arg;
 use super::fly::{runtime, seconds, stop_signal, Stop, TargetArg};
+use super::link_opts::{self, LinkSigning, SigningArgs};
 
 /// Where the SITL sends by default: a companion and a ground station.
 pub const DEFAULT_SITL_CONNECT: [&str; 2] = ["udpout:127.0.0.1:14540", "udpout:127.0.0.1:14550"];
@@ -64,6 +65,8 @@ pub struct SitlArgs {
     /// Also print every refused frame on stderr.
     #[arg(long, short)]
     pub verbose: bool,
+    #[command(flatten)]
+    pub signing: SigningArgs,
 }
 
 /// `sitl`'s validated configuration.
@@ -75,6 +78,7 @@ pub struct SitlConfig {
     pub tlog: Option<(PathBuf, TlogWriter<std::fs::File>)>,
     pub duration: Option<Duration>,
     pub verbose: bool,
+    pub signing: Option<LinkSigning>,
 }
 
 /// The vehicle configuration for a scenario.
@@ -133,6 +137,7 @@ impl SitlConfig {
             a.connect
         };
         let duration = a.duration.map(|d| seconds("--duration", d)).transpose()?;
+        let signing = a.signing.to_config()?;
         let tlog = match a.tlog {
             Some(p) => {
                 let w =
@@ -149,6 +154,7 @@ impl SitlConfig {
             tlog,
             duration,
             verbose: a.verbose,
+            signing,
         })
     }
 }
@@ -186,7 +192,7 @@ async fn sitl(cfg: SitlConfig) -> Result<ExitCode> {
         })
         .collect();
     eprintln!(
-        "metafly sitl: vehicle {}:1, scenario {}, {}, first seed {}, on {}",
+        "metafly sitl: vehicle {}:1, scenario {}, {}, first seed {}, on {}{}",
         cfg.vehicle.sysid,
         cfg.scenario,
         if cfg.vehicle.lockstep {
@@ -195,7 +201,8 @@ async fn sitl(cfg: SitlConfig) -> Result<ExitCode> {
             "real time 60 Hz"
         },
         cfg.vehicle.first_seed,
-        names.join(", ")
+        names.join(", "),
+        super::fly::signing_text(cfg.signing.as_ref())
     );
     let (tlog_path, tlog) = match cfg.tlog {
         Some((p, w)) => (Some(p), Some(w)),
@@ -204,11 +211,12 @@ async fn sitl(cfg: SitlConfig) -> Result<ExitCode> {
     let sysid = cfg.vehicle.sysid;
     let mut driver = Driver::new(
         Vehicle::new(cfg.vehicle, Instant::now()),
-        Encoder::new(sysid, 1),
+        link_opts::signer_for(sysid, 1, cfg.signing.as_ref()),
         links,
         tlog,
         DriverOptions::default(),
     );
+    let keeper = link_opts::enable(&mut driver, cfg.signing.as_ref())?;
     let why = Rc::new(Cell::new(None));
     let enough = Rc::new(tokio::sync::Notify::new());
     let shutdown = {
@@ -224,8 +232,7 @@ async fn sitl(cfg: SitlConfig) -> Result<ExitCode> {
     let mut started_at: Option<Instant> = None;
     let verbose = cfg.verbose;
     let episodes = cfg.episodes;
-    let result = driver
-        .run(shutdown, |n, _: &LinkStats| match n {
+    let run = driver.run(shutdown, |n, _: &LinkStats| match n {
             Note::Event(VehicleEvent::EpisodeStarted { episode, seed }) => {
                 started_at = Some(Instant::now());
                 eprintln!("episode {episode} started (seed {seed})");
@@ -265,12 +272,11 @@ async fn sitl(cfg: SitlConfig) -> Result<ExitCode> {
                 }
             }
             Note::Encode(e) => eprintln!("not sent: {e}"),
-        })
-        .await;
-    let report = result?;
+        });
+    let report = link_opts::with_keeper(keeper, run).await??;
     let s = driver.endpoint().stats();
     eprintln!(
-        "done: {finished} episodes, {} states sent, {} controls ({} refused, {} stale), {} missed control ticks, {} failsafes, rx {} err {}",
+        "done: {finished} episodes, {} states sent, {} controls ({} refused, {} stale), {} missed control ticks, {} failsafes, rx {} err {} unauth {}",
         s.states_sent,
         s.controls_received,
         s.controls_refused,
@@ -278,7 +284,8 @@ async fn sitl(cfg: SitlConfig) -> Result<ExitCode> {
         s.missed_controls,
         s.failsafes,
         report.link.frames,
-        report.link.errors()
+        report.link.errors(),
+        report.link.auth_refused()
     );
     if let Some(p) = tlog_path {
         eprintln!("tlog {} ({} records)", p.display(), report.tlog_records);

@@ -277,7 +277,16 @@ impl Status {
                     l.dropped,
                     l.errors(),
                     refused
-                )
+                );
+                if l.auth_refused() > 0 {
+                    s += &format!(
+                        "  unauth {} (unsigned {} badsig {} replay {})",
+                        l.auth_refused(),
+                        l.unsigned,
+                        l.bad_signature,
+                        l.replayed
+                    );
+                }
             }
             None => s += &format!("  rx {} refused {}", self.stats.messages, refused),
         }

@@ -236,6 +236,9 @@ pub fn add_link_stats(into: &mut LinkStats, s: &LinkStats) {
     into.parse_errors += s.parse_errors;
     into.outside_profile += s.outside_profile;
     into.refused += s.refused;
+    into.unsigned += s.unsigned;
+    into.bad_signature += s.bad_signature;
+    into.replayed += s.replayed;
     into.dropped += s.dropped;
     into.duplicate_seq += s.duplicate_seq;
     into.reordered_seq += s.reordered_seq;
@@ -271,6 +274,21 @@ impl<E: Endpoint> Driver<E> {
             finished: false,
             interrupted: false,
         }
+    }
+
+    /// Refuses, on every link, each frame not signed with `key` (see
+    /// [`crate::mav::signing::Verifier`]). Outgoing frames are signed by the
+    /// encoder's [`crate::mav::signing::Signer`], set before the driver is made.
+    pub fn require_signatures(&mut self, key: &crate::mav::signing::SigningKey) {
+        for s in &mut self.slots {
+            s.decoder
+                .set_verifier(Some(crate::mav::signing::Verifier::new(key.clone())));
+        }
+    }
+
+    /// The encoder.
+    pub fn encoder(&self) -> &Encoder {
+        &self.encoder
     }
 
     /// The endpoint.
@@ -330,7 +348,8 @@ impl<E: Endpoint> Driver<E> {
         let mut answered = None;
         while let Some(msg) = self.endpoint.poll_transmit() {
             self.tx_buf.clear();
-            if let Err(e) = self.encoder.encode(&msg, &mut self.tx_buf) {
+            let unix_us = unix_micros(SystemTime::now());
+            if let Err(e) = self.encoder.encode_at(unix_us, &msg, &mut self.tx_buf) {
                 self.encode_errors += 1;
                 on(Note::Encode(e.to_string()), &self.link_stats());
                 continue;
@@ -344,7 +363,7 @@ impl<E: Endpoint> Driver<E> {
             }
             if let Some(t) = &mut self.tlog {
                 // The frame is whole by construction.
-                let _ = t.write(unix_micros(SystemTime::now()), &self.tx_buf);
+                let _ = t.write(unix_us, &self.tx_buf);
             }
         }
         if let Some(first) = self.endpoint.poll_event() {

@@ -18,11 +18,13 @@
 //! retried from its second byte, so a valid frame hidden behind garbage or a
 //! truncated frame is never lost.
 //!
-//! MAVLink 2 signing is not verified yet: signed frames are accepted and
-//! counted in [`LinkStats::signed_frames`]. The places to add it are the
-//! decoder's CRC-valid path (`mavlink::SigningData::verify_signature` on the
-//! raw MAVLink 2 frame it already holds) and the encoder's MAVLink 2 path
-//! (`WireMessage::serialize_v2_for_signing` + `SigningData::sign_message`).
+//! MAVLink 2 signing ([`super::signing`]) is optional on both sides: an
+//! encoder with a [`Signer`] signs every frame; a decoder with a
+//! [`Verifier`] refuses every CRC-valid frame that is unsigned (MAVLink 1
+//! included), wrongly signed or replayed, consuming it whole (it is a real
+//! frame, only not ours to trust) and counting it in [`LinkStats::unsigned`],
+//! [`LinkStats::bad_signature`] or [`LinkStats::replayed`]. Without a
+//! verifier signed frames are accepted unverified, as MAVLink allows.
 
 use std::collections::{HashMap, VecDeque};
 use std::marker::PhantomData;
@@ -36,6 +38,7 @@ use super::map::{
     self, EncodeError, Inbound, MapFault, Outbound, ParseFault, Refusal, WireMessage,
 };
 use super::proto::Envelope;
+use super::signing::{AuthFault, Signer, Verifier};
 
 /// MAVLink protocol version of a frame.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -68,7 +71,7 @@ pub struct FrameHeader {
     pub compid: u8,
     /// Message id.
     pub msgid: u32,
-    /// The frame carries a MAVLink 2 signature (not verified yet).
+    /// The frame carries a MAVLink 2 signature (verified when the decoder has a key).
     pub signed: bool,
 }
 
@@ -163,6 +166,18 @@ pub enum DecodeError {
         /// Bytes the header asks for.
         need: usize,
     },
+    /// A CRC-valid frame refused by the signing check.
+    #[error("message id {msgid} from {sysid}:{compid} refused by signing: {fault}")]
+    Unauthenticated {
+        /// Sender system id (as claimed).
+        sysid: u8,
+        /// Sender component id (as claimed).
+        compid: u8,
+        /// Message id.
+        msgid: u32,
+        /// What is wrong with the signature.
+        fault: AuthFault,
+    },
     /// A CRC-valid frame whose payload rust-mavlink cannot parse.
     #[error("cannot parse message id {msgid}: {reason}")]
     Parse {
@@ -196,7 +211,7 @@ pub enum DecodeError {
 }
 
 /// Counters of one receiving link. Invariants (checked by the tests):
-/// `candidates() == frames + bad_crc + unknown_id + bad_flags + truncated`,
+/// `candidates() == frames + bad_crc + unknown_id + bad_flags + truncated + auth_refused()`,
 /// `frames == decoded + parse_errors + outside_profile + refused`,
 /// `bytes == skipped_bytes + framed_bytes + pending` (see [`Decoder::pending`]).
 #[derive(Clone, Debug, Default, PartialEq, Eq, serde::Serialize)]
@@ -211,7 +226,7 @@ pub struct LinkStats {
     pub frames: u64,
     /// Of those, MAVLink 1.
     pub v1_frames: u64,
-    /// Of those, signed MAVLink 2 (signature not verified).
+    /// Of those, signed MAVLink 2 (signature verified when the decoder has a key).
     pub signed_frames: u64,
     /// Frames delivered as profile messages.
     pub decoded: u64,
@@ -229,6 +244,12 @@ pub struct LinkStats {
     pub outside_profile: u64,
     /// Profile messages refused for non-finite or out-of-range values.
     pub refused: u64,
+    /// With a key: CRC-valid frames refused for carrying no signature (MAVLink 1 included).
+    pub unsigned: u64,
+    /// With a key: CRC-valid frames whose signature does not match it.
+    pub bad_signature: u64,
+    /// With a key: correctly signed frames with an old timestamp (replays, stale streams).
+    pub replayed: u64,
     /// Frames lost according to sequence-number gaps (per sender).
     pub dropped: u64,
     /// Frames repeating the previous sequence number of their sender.
@@ -240,7 +261,17 @@ pub struct LinkStats {
 impl LinkStats {
     /// Candidate frames looked at.
     pub fn candidates(&self) -> u64 {
-        self.frames + self.bad_crc + self.unknown_id + self.bad_flags + self.truncated
+        self.frames
+            + self.bad_crc
+            + self.unknown_id
+            + self.bad_flags
+            + self.truncated
+            + self.auth_refused()
+    }
+
+    /// CRC-valid frames the signing check refused.
+    pub fn auth_refused(&self) -> u64 {
+        self.unsigned + self.bad_signature + self.replayed
     }
 
     /// Everything counted as a reception error: rejected candidates and unparsable payloads.
@@ -274,6 +305,7 @@ pub struct Decoder<M> {
     raw1: MAVLinkV1MessageRaw,
     raw2: MAVLinkV2MessageRaw,
     seqs: HashMap<(u8, u8), SeqTrack>,
+    verifier: Option<Verifier>,
     stats: LinkStats,
     _msg: PhantomData<fn() -> M>,
 }
@@ -296,9 +328,21 @@ impl<M: Inbound> Decoder<M> {
             raw1: MAVLinkV1MessageRaw::new(),
             raw2: MAVLinkV2MessageRaw::new(),
             seqs: HashMap::new(),
+            verifier: None,
             stats: LinkStats::default(),
             _msg: PhantomData,
         }
+    }
+
+    /// Requires every frame from now on to be signed with the verifier's key
+    /// (`None`: accept unsigned frames again).
+    pub fn set_verifier(&mut self, verifier: Option<Verifier>) {
+        self.verifier = verifier;
+    }
+
+    /// The signing check, if any.
+    pub fn verifier(&self) -> Option<&Verifier> {
+        self.verifier.as_ref()
     }
 
     /// Appends a chunk of a byte stream (TCP, serial): frames may be split
@@ -459,6 +503,30 @@ impl<M: Inbound> Decoder<M> {
 
         self.last = Some((self.pos, self.pos + len));
         self.last_header = Some(header);
+        if let Some(v) = &mut self.verifier {
+            let raw = match version {
+                Version::V1 => None,
+                Version::V2 => Some(&self.raw2),
+            };
+            if let Err(fault) = v.check(raw) {
+                // A whole, CRC-valid frame: skipped as one, never rescanned.
+                self.pos += len;
+                self.stats.skipped_bytes += len as u64;
+                match fault {
+                    AuthFault::Unsigned => self.stats.unsigned += 1,
+                    AuthFault::BadSignature => self.stats.bad_signature += 1,
+                    AuthFault::Replayed { .. } | AuthFault::StaleStream { .. } => {
+                        self.stats.replayed += 1
+                    }
+                }
+                return Err(DecodeError::Unauthenticated {
+                    sysid: header.sysid,
+                    compid: header.compid,
+                    msgid: header.msgid,
+                    fault,
+                });
+            }
+        }
         self.pos += len;
         self.stats.frames += 1;
         self.stats.framed_bytes += len as u64;
@@ -560,6 +628,7 @@ pub struct Encoder {
     seq: u8,
     version: Version,
     frames: u64,
+    signer: Option<Signer>,
     raw1: MAVLinkV1MessageRaw,
     raw2: MAVLinkV2MessageRaw,
 }
@@ -578,9 +647,20 @@ impl Encoder {
             seq: 0,
             version,
             frames: 0,
+            signer: None,
             raw1: MAVLinkV1MessageRaw::new(),
             raw2: MAVLinkV2MessageRaw::new(),
         }
+    }
+
+    /// Signs every MAVLink 2 frame from now on (`None`: unsigned again).
+    pub fn set_signer(&mut self, signer: Option<Signer>) {
+        self.signer = signer;
+    }
+
+    /// The signer, if frames are signed.
+    pub fn signer(&self) -> Option<&Signer> {
+        self.signer.as_ref()
     }
 
     /// Changes the sender identity (e.g. once the vehicle's system id is known).
@@ -617,12 +697,24 @@ impl Encoder {
 
     /// Appends one frame for `msg` to `out` and returns its length.
     /// Non-finite or out-of-range fields are an error and consume no sequence number.
+    /// A signed frame's timestamp goes on from the last one (see [`Self::encode_at`]).
     pub fn encode<M: Outbound>(
         &mut self,
         msg: &M,
         out: &mut Vec<u8>,
     ) -> Result<usize, EncodeError> {
-        self.encode_inner(msg, true, out)
+        self.encode_inner(0, msg, true, out)
+    }
+
+    /// Like [`Self::encode`] at UNIX time `unix_us` [µs], which a signed
+    /// frame's timestamp follows ([`Signer::next_timestamp`]).
+    pub fn encode_at<M: Outbound>(
+        &mut self,
+        unix_us: u64,
+        msg: &M,
+        out: &mut Vec<u8>,
+    ) -> Result<usize, EncodeError> {
+        self.encode_inner(unix_us, msg, true, out)
     }
 
     /// Like [`Self::encode`] but puts non-finite and out-of-range values on
@@ -632,11 +724,12 @@ impl Encoder {
         msg: &M,
         out: &mut Vec<u8>,
     ) -> Result<usize, EncodeError> {
-        self.encode_inner(msg, false, out)
+        self.encode_inner(0, msg, false, out)
     }
 
     fn encode_inner<M: Outbound>(
         &mut self,
+        unix_us: u64,
         msg: &M,
         checked: bool,
         out: &mut Vec<u8>,
@@ -649,11 +742,22 @@ impl Encoder {
         };
         let bytes = match self.version {
             Version::V1 => {
+                if self.signer.is_some() {
+                    return Err(EncodeError::Unsignable {
+                        message: wire.name(),
+                    });
+                }
                 wire.serialize_v1(header, &mut self.raw1)?;
                 self.raw1.raw_bytes()
             }
             Version::V2 => {
-                wire.serialize_v2(header, &mut self.raw2);
+                match &mut self.signer {
+                    Some(signer) => {
+                        wire.serialize_v2_for_signing(header, &mut self.raw2);
+                        signer.sign(unix_us, &mut self.raw2);
+                    }
+                    None => wire.serialize_v2(header, &mut self.raw2),
+                }
                 self.raw2.raw_bytes()
             }
         };

@@ -69,8 +69,7 @@ impl WireMessage {
     }
 
     /// Serialises into a MAVLink 2 frame marked for signing; the signature
-    /// itself is written by `mavlink::SigningData::sign_message`.
-    #[cfg_attr(not(test), allow(dead_code))] // the seam for MAVLink 2 signing, a later task
+    /// itself is written by [`super::signing::Signer`].
     pub(crate) fn serialize_v2_for_signing(
         &self,
         header: MavHeader,
@@ -157,6 +156,12 @@ pub enum MapFault {
 /// A profile message could not be put on the wire.
 #[derive(Clone, Debug, PartialEq, thiserror::Error)]
 pub enum EncodeError {
+    /// Signing is on but the frame would be MAVLink 1, which has no signature.
+    #[error("{message} cannot be signed as MAVLink 1")]
+    Unsignable {
+        /// MAVLink message name.
+        message: &'static str,
+    },
     /// A float field is NaN or infinite.
     #[error("{message}.{field} is not finite ({value})")]
     NonFinite {

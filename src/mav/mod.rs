@@ -13,6 +13,7 @@
 pub mod codec;
 pub mod map;
 pub mod proto;
+pub mod signing;
 pub mod tlog;
 
 pub use codec::{DecodeError, Decoder, Encoder, FrameHeader, LinkStats, Version};
