@@ -14,7 +14,7 @@
 //! | [`nn`] | MLPs with exact hand-written gradients, Gaussian policy head, Adam |
 //! | [`policy`] | the [`policy::Policy`] trait, the versioned policy file with its frozen normaliser |
 //! | [`learn`] | rollouts, PPO, GAIL, Reptile, demonstrations |
-//! | [`mav`] | the planar protocol types, MAVLink message mapping (the only code naming generated MAVLink types), tlog, link statistics |
+//! | [`mav`] | the planar protocol types, MAVLink message mapping (the only code naming generated MAVLink types), tlog, link statistics, MAVLink 2 signing |
 //! | [`companion`] | the sans-IO companion state machine (`handle_message(now, ..)`, `handle_timeout(now)`, `poll_transmit()`) |
 //! | [`vehicle`] | the SITL vehicle state machine: modes, arming, AUTO controller, lockstep, episodes |
 //! | [`io`] | tokio drivers: UDP/TCP/serial links, timers, shutdown |

@@ -9,6 +9,8 @@
 //!   counter) and the incremental, sans-IO [`codec::Decoder`] with its
 //!   [`codec::LinkStats`].
 //! * [`tlog`]: `.tlog` files (8-byte big-endian µs UNIX time + raw frame).
+//! * [`signing`]: MAVLink 2 signing — keys, the [`signing::Signer`] and its
+//!   timestamp policy, the [`signing::Verifier`] and its acceptance rule.
 
 pub mod codec;
 pub mod map;
