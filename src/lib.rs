@@ -18,7 +18,7 @@
 //! | [`companion`] | the sans-IO companion state machine (`handle_message(now, ..)`, `handle_timeout(now)`, `poll_transmit()`) |
 //! | [`vehicle`] | the SITL vehicle state machine: modes, arming, AUTO controller, lockstep, episodes |
 //! | [`io`] | tokio drivers: UDP/TCP/serial links, timers, shutdown |
-//! | [`bench`] | `metafly bench` measurements |
+//! | [`bench`](mod@bench) | `metafly bench` measurements |
 //! | [`experiments`] | the paper's experiments (Fig. 9–14, Table 3) as functions writing CSV and PNG, and the run driver of the four learners |
 //!
 //! Data flow in flight:

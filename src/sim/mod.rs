@@ -6,8 +6,8 @@
 //! * [`params`]: grouped task parameters (dynamics, MDP, sensing) and their validation.
 //! * [`scenario`]: named task distributions from `sitl/scenarios/*.toml`, per-episode sampling.
 //! * [`obs`]: the one observation builder, shared by training and flight.
-//! * [`env`]: episode logic: draws, throw, fall steps, thrust mapping, reward, termination.
-//! * [`reference`]: reader and verifier for the recorded reference trajectories.
+//! * [`env`](mod@env): episode logic: draws, throw, fall steps, thrust mapping, reward, termination.
+//! * [`reference`](mod@reference): reader and verifier for the recorded reference trajectories.
 //! * [`vec_env`]: many environments stepped together over threads, with auto-reset.
 //!
 //! Units inside this module are the env's own: pixels, seconds, radians, y up,
