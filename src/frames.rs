@@ -1,7 +1,7 @@
 //! The one mapping between env units and SI / MAVLink units.
 //!
 //! The vehicle moves in the vertical North–Down plane of a local NED frame:
-//! x north [m], z down [m] (altitude h = −z), pitch θ [rad] positive nose-up,
+//! x north \[m\], z down \[m\] (altitude h = −z), pitch θ \[rad\] positive nose-up,
 //! pitch rate q [rad/s]. The env measures pixels with y up: 1 m = 100 px,
 //! env_x = 100·x, env_y = −100·z, env_θ = θ, env_ω = q.
 //!
@@ -17,7 +17,7 @@ use crate::sim::obs::FrameState;
 pub const PX_PER_M: f64 = 100.0;
 /// Env force units per newton (the nominal 1 kg drone weighs 10 N = 1000).
 pub const FORCE_PER_N: f64 = 100.0;
-/// Thrust of one motor at u = 1 [N].
+/// Thrust of one motor at u = 1 \[N\].
 pub const MAX_THRUST_N: f64 = 10.0;
 
 /// The action mapping every policy and demo file declares; loading a file
@@ -28,11 +28,11 @@ pub const ACTION_MAPPING: &str =
 /// Planar vehicle state in SI units, local NED (y = vy = 0).
 #[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct NedState {
-    /// North position [m].
+    /// North position \[m\].
     pub x: f64,
-    /// Down position [m] (altitude is −z).
+    /// Down position \[m\] (altitude is −z).
     pub z: f64,
-    /// Pitch [rad], positive nose-up.
+    /// Pitch \[rad\], positive nose-up.
     pub pitch: f64,
     /// North velocity [m/s].
     pub vx: f64,
@@ -68,12 +68,12 @@ impl NedState {
     }
 }
 
-/// A target position (x north, z down) [m] → env pixels (x, y up).
+/// A target position (x north, z down) \[m\] → env pixels (x, y up).
 pub fn target_to_env(x: f64, z: f64) -> [f64; 2] {
     [x * PX_PER_M, -z * PX_PER_M]
 }
 
-/// An env target [px] → (x north, z down) [m].
+/// An env target \[px\] → (x north, z down) \[m\].
 pub fn target_from_env(t: [f64; 2]) -> (f64, f64) {
     (t[0] / PX_PER_M, -t[1] / PX_PER_M)
 }
@@ -90,12 +90,12 @@ pub fn thrust_to_action(u: f32) -> f32 {
     (u - 0.5) * 2.0
 }
 
-/// Normalised thrust → servo PWM [µs]: 1000 + 1000·u, rounded to nearest.
+/// Normalised thrust → servo PWM \[µs\]: 1000 + 1000·u, rounded to nearest.
 pub fn thrust_to_pwm(u: f32) -> u16 {
     (1000.0 + 1000.0 * u.clamp(0.0, 1.0) as f64).round() as u16
 }
 
-/// Servo PWM [µs] → normalised thrust (clamped to [0, 1]).
+/// Servo PWM \[µs\] → normalised thrust (clamped to [0, 1]).
 pub fn pwm_to_thrust(pwm: u16) -> f32 {
     ((pwm as f32 - 1000.0) / 1000.0).clamp(0.0, 1.0)
 }

@@ -33,13 +33,13 @@ use crate::policy::Policy;
 use crate::sim::params::TaskParams;
 use crate::vehicle::{TaskSource, Vehicle, VehicleConfig};
 
-/// The p99 target of the Rust runtime [µs].
+/// The p99 target of the Rust runtime \[µs\].
 pub const TARGET_P99_US: f64 = 200.0;
 /// The goal for python / rust latency.
 pub const TARGET_RATIO: f64 = 10.0;
 /// CPU target of `metafly fly` at 60 Hz [% of one core].
 pub const TARGET_CPU_PERCENT: f64 = 2.0;
-/// Memory target of `metafly fly` [MB].
+/// Memory target of `metafly fly` \[MB\].
 pub const TARGET_RSS_MB: f64 = 20.0;
 
 /// Why a measurement failed.
@@ -68,7 +68,7 @@ pub struct LinkBenchConfig {
     pub python: Option<(PathBuf, PathBuf)>,
     /// The `metafly` binary and the policy file for the `fly` cost run; `None` skips it.
     pub fly: Option<(PathBuf, PathBuf)>,
-    /// Length of the `fly` cost run [s].
+    /// Length of the `fly` cost run \[s\].
     pub fly_seconds: f64,
 }
 
@@ -77,13 +77,13 @@ pub struct LinkBenchConfig {
 pub struct Latency {
     /// Samples taken.
     pub samples: usize,
-    /// Median [µs].
+    /// Median \[µs\].
     pub p50_us: f64,
-    /// 99th percentile [µs].
+    /// 99th percentile \[µs\].
     pub p99_us: f64,
-    /// Mean [µs].
+    /// Mean \[µs\].
     pub mean_us: f64,
-    /// Largest [µs].
+    /// Largest \[µs\].
     pub max_us: f64,
 }
 
@@ -115,9 +115,9 @@ pub struct FlyCost {
     pub wall_s: f64,
     /// CPU [% of one core].
     pub cpu_percent: f64,
-    /// Resident set at the end [MB].
+    /// Resident set at the end \[MB\].
     pub rss_mb: f64,
-    /// Peak resident set [MB].
+    /// Peak resident set \[MB\].
     pub peak_rss_mb: f64,
     /// States answered during the run.
     pub states: u64,

@@ -38,7 +38,7 @@ pub struct BatchFigures {
     pub forward_gflops: f64,
     /// Forward + backward [GFLOP/s].
     pub train_gflops: f64,
-    /// Time of one forward + backward of the actor [µs].
+    /// Time of one forward + backward of the actor \[µs\].
     pub train_us: f64,
 }
 
@@ -53,18 +53,18 @@ pub struct NnReport {
     pub inference_ns: Vec<(Activation, Backend, f64)>,
     /// `(activation, ns per MlpPolicy::act)`: normalise + forward + clip.
     pub policy_act_ns: Vec<(Activation, f64)>,
-    /// nalgebra static-matrix forward with `f32::tanh` [ns].
+    /// nalgebra static-matrix forward with `f32::tanh` \[ns\].
     pub nalgebra_tanh_ns: f64,
-    /// nalgebra static-matrix forward with relu [ns].
+    /// nalgebra static-matrix forward with relu \[ns\].
     pub nalgebra_relu_ns: f64,
     /// 8-64-64-2 tanh actor, batched.
     pub batched: Vec<BatchFigures>,
     /// Parameters of the PPO model (actor, log-std, critic).
     pub ppo_params: usize,
-    /// One Adam step over all of them [µs].
+    /// One Adam step over all of them \[µs\].
     pub adam_step_us: f64,
     /// One PPO minibatch of 64 (actor and critic forward + backward, Adam
-    /// step over all parameters) with the best backend [µs].
+    /// step over all parameters) with the best backend \[µs\].
     pub ppo_minibatch_us: f64,
 }
 
@@ -111,7 +111,7 @@ fn clock_name() -> &'static str {
 }
 
 /// Calls `f` in growing batches until one batch takes `min`, repeats that
-/// `reps` times and returns the best time per call [ns] (the best, because
+/// `reps` times and returns the best time per call \[ns\] (the best, because
 /// interference only ever adds time).
 fn time_ns(min: Duration, reps: usize, mut f: impl FnMut()) -> f64 {
     let mut n = 1u64;

@@ -62,7 +62,7 @@ pub struct ScheduleFigures {
     pub iterations: usize,
     /// Env steps in the timed span.
     pub env_steps: u64,
-    /// Timed wall time [s].
+    /// Timed wall time \[s\].
     pub seconds: f64,
     /// Env steps per second including the updates.
     pub steps_per_s: f64,

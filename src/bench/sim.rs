@@ -48,7 +48,7 @@ pub const LANE_WIDTHS: [usize; 5] = [1, 2, 4, 8, 16];
 pub struct SimBenchConfig {
     /// Scenario of the env figures.
     pub scenario: Scenario,
-    /// Time per round [s]; each figure is the best of `rounds`.
+    /// Time per round \[s\]; each figure is the best of `rounds`.
     pub round_s: f64,
     /// Rounds per figure.
     pub rounds: usize,
@@ -108,7 +108,7 @@ impl Rate {
     }
 }
 
-/// CPU time of every thread of this process [ns], from the scheduler's
+/// CPU time of every thread of this process \[ns\], from the scheduler's
 /// per-task run time (`/proc/self/task/*/schedstat`, first field).
 fn process_cpu_ns() -> Option<u64> {
     let mut total = 0u64;
@@ -132,7 +132,7 @@ pub struct BatchRate {
     pub threads: usize,
     /// Env steps per second over all envs.
     pub rate: Rate,
-    /// Time of one `VecEnv::step` call [µs].
+    /// Time of one `VecEnv::step` call \[µs\].
     pub us_per_batch: f64,
 }
 

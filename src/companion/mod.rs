@@ -64,14 +64,14 @@ pub struct CompanionConfig {
     /// vehicle system (non-autopilot heartbeats are already filtered by the
     /// mapping).
     pub vehicle_compid: Option<u8>,
-    /// A fixed target (x north, z down) [m]; `None` follows the vehicle's
+    /// A fixed target (x north, z down) \[m\]; `None` follows the vehicle's
     /// POSITION_TARGET_LOCAL_NED.
     pub target: Option<[f32; 2]>,
     /// Episodes to fly before done (≥ 1).
     pub episodes: u32,
     /// Set the LOCKSTEP flag on setpoints.
     pub lockstep: bool,
-    /// A state older than this (by reception time) is stale [s].
+    /// A state older than this (by reception time) is stale \[s\].
     pub stale_after: Duration,
     /// HEARTBEAT period.
     pub heartbeat_period: Duration,
@@ -84,7 +84,7 @@ pub struct CompanionConfig {
     pub reanswer_after: Duration,
     /// Longest wait for the disarm to be confirmed on shutdown.
     pub shutdown_grace: Duration,
-    /// Flight box of the observation [px] (800 × 800 in the reference env).
+    /// Flight box of the observation \[px\] (800 × 800 in the reference env).
     pub box_size_px: [f64; 2],
     /// Emit an [`Event::Step`] per answered state and an [`Event::Servo`] per
     /// SERVO_OUTPUT_RAW (for recording and adaptation).
@@ -125,13 +125,13 @@ pub enum ConfigError {
         "target x {x} m, z {z} m is not inside the flight box (0 < x < {w} m, 0 < -z < {h} m)"
     )]
     Target {
-        /// North [m].
+        /// North \[m\].
         x: f32,
-        /// Down [m].
+        /// Down \[m\].
         z: f32,
-        /// Box width [m].
+        /// Box width \[m\].
         w: f64,
-        /// Box height [m].
+        /// Box height \[m\].
         h: f64,
     },
     /// The box size is not a positive finite number.
@@ -227,11 +227,11 @@ pub struct Status {
     pub mode: Option<Mode>,
     /// Raw custom_mode of that heartbeat.
     pub custom_mode: u32,
-    /// Newest state's (x north, z down) [m].
+    /// Newest state's (x north, z down) \[m\].
     pub position: Option<[f64; 2]>,
-    /// The target flown to (x north, z down) [m].
+    /// The target flown to (x north, z down) \[m\].
     pub target: Option<[f32; 2]>,
-    /// Distance from the newest state to the target [m].
+    /// Distance from the newest state to the target \[m\].
     pub target_distance: Option<f64>,
     /// The newest state is stale.
     pub stale: bool,
@@ -320,7 +320,7 @@ pub struct Step {
     pub time_boot_ms: u32,
     /// The estimate (SI, NED).
     pub state: NedState,
-    /// The target used (x north, z down) [m].
+    /// The target used (x north, z down) \[m\].
     pub target: [f32; 2],
     /// The observation given to the policy.
     pub obs: Obs,
@@ -375,11 +375,11 @@ pub enum Event {
         /// Result.
         result: AckResult,
     },
-    /// The vehicle reported a new target (x north, z down) [m].
+    /// The vehicle reported a new target (x north, z down) \[m\].
     TargetChanged {
-        /// North [m].
+        /// North \[m\].
         x: f32,
-        /// Down [m].
+        /// Down \[m\].
         z: f32,
     },
     /// An episode began (the vehicle armed), counted from 1.
@@ -404,7 +404,7 @@ pub enum Event {
     /// SERVO_OUTPUT_RAW of the vehicle: the thrust commanded during the step
     /// that ended at `time_usec` (only with [`CompanionConfig::step_events`]).
     Servo {
-        /// 1000 × time_boot_ms of the state it belongs to [µs] (wraps after 71 min).
+        /// 1000 × time_boot_ms of the state it belongs to \[µs\] (wraps after 71 min).
         time_usec: u32,
         /// servo1_raw (rear), servo2_raw (front) [µs PWM].
         servo_raw: [u16; 2],
@@ -538,7 +538,7 @@ impl Companion {
         self.done
     }
 
-    /// The last SERVO_OUTPUT_RAW servo1/servo2 [µs], if any.
+    /// The last SERVO_OUTPUT_RAW servo1/servo2 \[µs\], if any.
     pub fn servo_output(&self) -> Option<[u16; 2]> {
         self.servo
     }

@@ -35,7 +35,7 @@ pub struct CascadeGains {
     pub vel_kp: f64,
     /// Largest acceleration setpoint [px/s²].
     pub acc_max: f64,
-    /// Largest pitch setpoint [rad].
+    /// Largest pitch setpoint \[rad\].
     pub tilt_max: f64,
     /// Pitch-rate setpoint per rad of pitch error near the setpoint [1/s].
     pub att_kp: f64,
@@ -143,7 +143,7 @@ impl Cascade {
         }
     }
 
-    /// The action for state `s` (env units) and `target` [px], assuming it
+    /// The action for state `s` (env units) and `target` \[px\], assuming it
     /// is applied for the next physics step (the motor-filter copy advances).
     pub fn act(&mut self, s: &FrameState, target: [f64; 2]) -> Action {
         let forces = self.desired_forces(s, target);

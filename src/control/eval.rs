@@ -19,7 +19,7 @@ pub struct EpisodeOutcome {
     pub steps: u32,
     /// Ended in failure (reward −10).
     pub failed: bool,
-    /// Distance to the target at the end [px].
+    /// Distance to the target at the end \[px\].
     pub final_distance: f64,
 }
 
@@ -32,7 +32,7 @@ pub struct EvalStats {
     pub median: f64,
     /// Fraction of episodes that ended in failure.
     pub failure_rate: f64,
-    /// Mean episode length [steps].
+    /// Mean episode length \[steps\].
     pub mean_len: f64,
     /// Every episode, in seed order.
     pub episodes: Vec<EpisodeOutcome>,

@@ -53,7 +53,7 @@ pub trait Controller {
     /// Starts an episode of a task with `params`; the motors are at rest.
     fn reset(&mut self, params: &TaskParams);
     /// The action for the next physics step from state `s` and `target`
-    /// [px]; the controller assumes it is applied.
+    /// \[px\]; the controller assumes it is applied.
     fn act(&mut self, s: &FrameState, target: [f64; 2]) -> Action;
     /// Someone else drove the motors with `action` for one physics step.
     fn applied(&mut self, action: Action);

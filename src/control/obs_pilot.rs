@@ -20,8 +20,8 @@ const V_SCALE: f64 = 1330.0;
 /// Rate scale of o2 [rad/s].
 const W_SCALE: f64 = 11.7;
 
-/// The frame state and target [px] an observation encodes, for a flight
-/// box of `box_size` [px].
+/// The frame state and target \[px\] an observation encodes, for a flight
+/// box of `box_size` \[px\].
 pub fn state_from_obs(o: &Obs, box_size: [f64; 2]) -> (FrameState, [f64; 2]) {
     let x = (o[6] + 1.0) * (box_size[0] / 2.0);
     let y = (o[7] + 1.0) * (box_size[1] / 2.0);

@@ -30,9 +30,9 @@ pub struct PlannerConfig {
     pub knots: usize,
     /// Physics steps each knot holds its action.
     pub knot_steps: usize,
-    /// Steps each candidate is scored over (plan, then the cascade) [steps].
+    /// Steps each candidate is scored over (plan, then the cascade) \[steps\].
     pub window: usize,
-    /// Steps the cascade is checked for failure before it may fly [steps].
+    /// Steps the cascade is checked for failure before it may fly \[steps\].
     pub check: usize,
     /// Candidates per iteration.
     pub population: usize,
@@ -42,9 +42,9 @@ pub struct PlannerConfig {
     pub iterations: usize,
     /// Initial perturbation standard deviation [action units].
     pub sigma: f64,
-    /// Safety margin to the walls and floor [px].
+    /// Safety margin to the walls and floor \[px\].
     pub margin_px: f64,
-    /// Safety margin to the tilt limit [rad].
+    /// Safety margin to the tilt limit \[rad\].
     pub margin_rad: f64,
     /// Score lost per step a failure cuts from the window.
     pub fail_penalty: f64,

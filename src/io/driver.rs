@@ -183,7 +183,7 @@ pub enum Note<'a, Ev> {
 /// What a finished run leaves.
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct DriverReport {
-    /// Wall time of the run [s].
+    /// Wall time of the run \[s\].
     pub wall_s: f64,
     /// MAVLink counters summed over the links.
     pub link: LinkStats,

@@ -41,7 +41,7 @@ use super::IoError;
 pub const PEER_SWITCH_SILENCE: Duration = Duration::from_secs(1);
 /// `tcpout`: delay between connection attempts.
 pub const TCP_RETRY: Duration = Duration::from_millis(500);
-/// Largest stream backlog kept while the peer does not read [bytes].
+/// Largest stream backlog kept while the peer does not read \[bytes\].
 pub const STREAM_BACKLOG: usize = 256 * 1024;
 /// Serial reads wake at least this often to notice a closed link.
 const SERIAL_POLL: Duration = Duration::from_millis(50);

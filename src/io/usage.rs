@@ -13,24 +13,24 @@ const USER_HZ: f64 = 100.0;
 pub struct Usage {
     /// When it was taken.
     pub at: Instant,
-    /// User + system CPU time of all threads [s] (10 ms resolution).
+    /// User + system CPU time of all threads \[s\] (10 ms resolution).
     pub cpu_s: f64,
-    /// Resident set size [KiB].
+    /// Resident set size \[KiB\].
     pub rss_kib: u64,
-    /// Peak resident set size [KiB].
+    /// Peak resident set size \[KiB\].
     pub peak_rss_kib: u64,
 }
 
 /// CPU share and memory between two readings.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
 pub struct UsageSummary {
-    /// Wall time between the readings [s].
+    /// Wall time between the readings \[s\].
     pub wall_s: f64,
     /// CPU time used [% of one core].
     pub cpu_percent: f64,
-    /// Resident set size at the end [KiB].
+    /// Resident set size at the end \[KiB\].
     pub rss_kib: u64,
-    /// Peak resident set size [KiB].
+    /// Peak resident set size \[KiB\].
     pub peak_rss_kib: u64,
 }
 
@@ -65,7 +65,7 @@ impl Usage {
     }
 }
 
-/// utime + stime [ticks] from a `/proc/PID/stat` line. The command name in
+/// utime + stime \[ticks\] from a `/proc/PID/stat` line. The command name in
 /// parentheses may hold spaces, so fields are counted after its closing one.
 pub fn parse_cpu_ticks(stat: &str) -> Option<u64> {
     let after = &stat[stat.rfind(')')? + 1..];
@@ -76,7 +76,7 @@ pub fn parse_cpu_ticks(stat: &str) -> Option<u64> {
     Some(utime + stime)
 }
 
-/// A `Key:   1234 kB` value of `/proc/PID/status` [KiB].
+/// A `Key:   1234 kB` value of `/proc/PID/status` \[KiB\].
 pub fn parse_kib(status: &str, key: &str) -> Option<u64> {
     status
         .lines()

@@ -12,7 +12,7 @@ use crate::sim::obs::Failure;
 use crate::sim::params::TaskParams;
 use crate::sim::rng::EpisodeDraws;
 
-/// An episode ending within this distance of the target [m] has arrived.
+/// An episode ending within this distance of the target \[m\] has arrived.
 pub const ARRIVAL_RADIUS_M: f64 = 0.5;
 
 /// One evaluated episode.
@@ -26,7 +26,7 @@ pub struct EpisodeOutcome {
     pub length: u32,
     /// Why it failed, if it did.
     pub failure: Option<Failure>,
-    /// Distance from the frame to the target at the end [m].
+    /// Distance from the frame to the target at the end \[m\].
     pub final_distance_m: f64,
 }
 
@@ -47,7 +47,7 @@ pub struct EvalSummary {
     pub mean_length: f64,
     /// Fraction of episodes ending within [`ARRIVAL_RADIUS_M`] of the target.
     pub arrival_rate: f64,
-    /// Mean final distance to the target [m].
+    /// Mean final distance to the target \[m\].
     pub mean_final_distance_m: f64,
     /// First episode seed.
     pub first_seed: u64,

@@ -706,7 +706,7 @@ impl Encoder {
         self.encode_inner(0, msg, true, out)
     }
 
-    /// Like [`Self::encode`] at UNIX time `unix_us` [µs], which a signed
+    /// Like [`Self::encode`] at UNIX time `unix_us` \[µs\], which a signed
     /// frame's timestamp follows ([`Signer::next_timestamp`]).
     pub fn encode_at<M: Outbound>(
         &mut self,

@@ -77,7 +77,7 @@ pub enum VehicleMsg {
     Attitude {
         /// Shared state time stamp [ms since boot].
         time_boot_ms: u32,
-        /// Pitch θ [rad], positive nose-up.
+        /// Pitch θ \[rad\], positive nose-up.
         pitch: f32,
         /// Pitch rate q [rad/s].
         pitch_rate: f32,
@@ -86,9 +86,9 @@ pub enum VehicleMsg {
     LocalPosition {
         /// Shared state time stamp [ms since boot].
         time_boot_ms: u32,
-        /// North [m].
+        /// North \[m\].
         x: f32,
-        /// Down [m].
+        /// Down \[m\].
         z: f32,
         /// North velocity [m/s].
         vx: f32,
@@ -97,7 +97,7 @@ pub enum VehicleMsg {
     },
     /// SERVO_OUTPUT_RAW: the commanded thrust of the step that ended in this state.
     ServoOutput {
-        /// 1000 × time_boot_ms [µs].
+        /// 1000 × time_boot_ms \[µs\].
         time_usec: u32,
         /// servo1_raw (rear) and servo2_raw (front) [µs PWM], 1000 + 1000·u.
         servo_raw: [u16; 2],
@@ -106,9 +106,9 @@ pub enum VehicleMsg {
     Target {
         /// [ms since boot].
         time_boot_ms: u32,
-        /// North [m].
+        /// North \[m\].
         x: f32,
-        /// Down [m].
+        /// Down \[m\].
         z: f32,
     },
     /// COMMAND_ACK.
@@ -134,7 +134,7 @@ pub enum CompanionMsg {
     Heartbeat,
     /// HIL_ACTUATOR_CONTROLS answering one state.
     ActuatorControls {
-        /// 1000 × time_boot_ms of the state answered [µs].
+        /// 1000 × time_boot_ms of the state answered \[µs\].
         time_usec: u64,
         /// Normalised thrust setpoint, [rear (motor 1), front (motor 2)] in [0, 1].
         thrust_setpoint: [f32; 2],
@@ -147,9 +147,9 @@ pub enum CompanionMsg {
     SetTarget {
         /// target_system (the vehicle; 0 = broadcast).
         target_system: u8,
-        /// North [m].
+        /// North \[m\].
         x: f32,
-        /// Down [m].
+        /// Down \[m\].
         z: f32,
     },
     /// COMMAND_LONG.

@@ -46,17 +46,17 @@ use std::sync::Arc;
 use mavlink::consts::v2::{IFLAG_SIGNED, SIGNATURE_VALUE_SIZE};
 use mavlink::MAVLinkV2MessageRaw;
 
-/// 2015-01-01 00:00:00 UTC as UNIX time [s]: the signing timestamps' origin.
+/// 2015-01-01 00:00:00 UTC as UNIX time \[s\]: the signing timestamps' origin.
 pub const SIGNING_EPOCH_UNIX_S: u64 = 1_420_070_400;
 /// Largest value of the 48-bit timestamp field.
 pub const TIMESTAMP_MAX: u64 = (1 << 48) - 1;
 /// One minute in timestamp units (10 µs): how much older than the newest
 /// accepted timestamp a new stream may start.
 pub const NEW_STREAM_WINDOW: u64 = 60 * 100_000;
-/// Key length [bytes].
+/// Key length \[bytes\].
 pub const KEY_LEN: usize = 32;
 
-/// The signing timestamp of a UNIX time [µs]: 10 µs units since 2015 (0 before).
+/// The signing timestamp of a UNIX time \[µs\]: 10 µs units since 2015 (0 before).
 pub fn timestamp_from_unix_micros(unix_us: u64) -> u64 {
     (unix_us.saturating_sub(SIGNING_EPOCH_UNIX_S * 1_000_000) / 10).min(TIMESTAMP_MAX)
 }
@@ -157,7 +157,7 @@ impl Signer {
         }
     }
 
-    /// The timestamp of the next frame at UNIX time `unix_us` [µs]:
+    /// The timestamp of the next frame at UNIX time `unix_us` \[µs\]:
     /// `max(now, floor, last + 1)`. Pass 0 when no clock is at hand: the
     /// count then simply goes on from the last one.
     pub fn next_timestamp(&mut self, unix_us: u64) -> u64 {

@@ -1,5 +1,5 @@
 //! `.tlog` telemetry logs as MAVProxy and pymavlink write and read them: a
-//! sequence of records, each an 8-byte big-endian UNIX timestamp [µs]
+//! sequence of records, each an 8-byte big-endian UNIX timestamp \[µs\]
 //! followed by one raw MAVLink 1 or 2 frame.
 //!
 //! [`TlogWriter`] buffers and is flushed explicitly (and on drop, best

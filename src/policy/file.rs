@@ -56,7 +56,7 @@ pub struct Provenance {
     pub code_revision: String,
     /// Environment steps of training.
     pub env_steps: u64,
-    /// Wall-clock training time [s].
+    /// Wall-clock training time \[s\].
     pub wall_time_s: f64,
     /// Free-form evaluation summary.
     #[serde(default, skip_serializing_if = "Option::is_none")]

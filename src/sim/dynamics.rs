@@ -34,13 +34,13 @@ pub const LEFT: usize = 1;
 /// Index of the right (front) motor body.
 pub const RIGHT: usize = 2;
 
-/// Physics step length [s].
+/// Physics step length \[s\].
 pub const DT: f64 = 1.0 / 60.0;
 /// Gravity [px/s²], pointing down (−y).
 pub const GRAVITY: f64 = -1000.0;
 /// Solver iterations per step.
 pub const ITERATIONS: usize = 10;
-/// Motor arm: distance from the frame centre to a motor centre [px].
+/// Motor arm: distance from the frame centre to a motor centre \[px\].
 pub const ARM: f64 = 40.0;
 
 /// Nominal masses (frame, left, right).
@@ -69,9 +69,9 @@ const JOINTS: [(usize, [f64; 2], [f64; 2]); 6] = [
 /// A snapshot of one rigid body of one lane. Units: px, px/s, rad, rad/s.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct Body {
-    /// Position of the centre of gravity [px].
+    /// Position of the centre of gravity \[px\].
     pub p: [f64; 2],
-    /// Angle [rad], counter-clockwise positive, never wrapped.
+    /// Angle \[rad\], counter-clockwise positive, never wrapped.
     pub a: f64,
     /// Linear velocity [px/s].
     pub v: [f64; 2],
@@ -234,7 +234,7 @@ impl<const L: usize> DroneLanes<L> {
     }
 
     /// Places `lane`'s assembly as the env's reset does: frame at (x, y)
-    /// [px] with angle θ [rad], the motors at ±[`ARM`] along the body x axis,
+    /// \[px\] with angle θ \[rad\], the motors at ±[`ARM`] along the body x axis,
     /// all at rest.
     pub fn place_lane(&mut self, lane: usize, x: f64, y: f64, theta: f64) {
         let left = theta + std::f64::consts::PI;
@@ -662,7 +662,7 @@ pub struct FrameMut<'a, const L: usize> {
 }
 
 impl<const L: usize> FrameMut<'_, L> {
-    /// The frame's position [px].
+    /// The frame's position \[px\].
     pub fn p(&self) -> [f64; 2] {
         [
             self.drone.px[FRAME][self.lane],
@@ -670,7 +670,7 @@ impl<const L: usize> FrameMut<'_, L> {
         ]
     }
 
-    /// Adds a world-frame force at a world point [px]
+    /// Adds a world-frame force at a world point \[px\]
     /// (`cpBodyApplyForceAtWorldPoint`).
     pub fn apply_force_at_world_point(&mut self, f: [f64; 2], point: [f64; 2]) {
         let (d, k) = (&mut *self.drone, self.lane);
@@ -684,7 +684,7 @@ impl<const L: usize> FrameMut<'_, L> {
         d.t[k] += r[0] * f[1] - r[1] * f[0];
     }
 
-    /// Adds a body-frame force at a body-frame point [px]
+    /// Adds a body-frame force at a body-frame point \[px\]
     /// (`cpBodyApplyForceAtLocalPoint`).
     pub fn apply_force_at_local_point(&mut self, f: [f64; 2], point: [f64; 2]) {
         let (d, k) = (&*self.drone, self.lane);
@@ -703,8 +703,8 @@ impl Drone {
         Self::splat(mass_scale, inertia_scale)
     }
 
-    /// Places the assembly as the env's reset does: frame at (x, y) [px]
-    /// with angle θ [rad], the motors at ±[`ARM`] along the body x axis.
+    /// Places the assembly as the env's reset does: frame at (x, y) \[px\]
+    /// with angle θ \[rad\], the motors at ±[`ARM`] along the body x axis.
     pub fn place(&mut self, x: f64, y: f64, theta: f64) {
         self.place_lane(0, x, y, theta)
     }

@@ -383,12 +383,12 @@ impl<const L: usize> EnvLanes<L> {
         &self.lanes[lane].draws
     }
 
-    /// `lane`'s current target [px].
+    /// `lane`'s current target \[px\].
     pub fn target(&self, lane: usize) -> [f64; 2] {
         self.lanes[lane].target
     }
 
-    /// Moves `lane`'s target [px].
+    /// Moves `lane`'s target \[px\].
     pub fn set_target(&mut self, lane: usize, target: [f64; 2]) {
         self.lanes[lane].target = target;
     }
@@ -456,7 +456,7 @@ impl Env {
         self.inner.draws(0)
     }
 
-    /// The current target [px].
+    /// The current target \[px\].
     pub fn target(&self) -> [f64; 2] {
         self.inner.target(0)
     }

@@ -8,11 +8,11 @@ use super::Obs;
 /// clockwise positive, unwrapped), rad/s, y up.
 #[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct FrameState {
-    /// Horizontal position [px], 0 at the left wall.
+    /// Horizontal position \[px\], 0 at the left wall.
     pub x: f64,
-    /// Height [px], 0 at the floor.
+    /// Height \[px\], 0 at the floor.
     pub y: f64,
-    /// Angle [rad], positive counter-clockwise.
+    /// Angle \[rad\], positive counter-clockwise.
     pub theta: f64,
     /// Horizontal velocity [px/s].
     pub vx: f64,
@@ -55,8 +55,8 @@ fn target_term(p: f64, t: f64, size: f64) -> f64 {
     }
 }
 
-/// Builds o0–o7 from the frame state, the target [px] and the flight box
-/// size [px] (800 × 800 in the reference env).
+/// Builds o0–o7 from the frame state, the target \[px\] and the flight box
+/// size \[px\] (800 × 800 in the reference env).
 pub fn observe(s: &FrameState, target: [f64; 2], box_size: [f64; 2]) -> Obs {
     [
         clip(s.vx / 1330.0, -1.0, 1.0),

@@ -19,7 +19,7 @@ use serde::{Deserialize, Serialize};
 pub const SCALE_MAX: f64 = 5.0;
 /// Largest accepted motor gain (thrust multiplier).
 pub const MOTOR_GAIN_MAX: f64 = 2.0;
-/// Largest accepted motor time constant [s].
+/// Largest accepted motor time constant \[s\].
 pub const MOTOR_LAG_MAX_S: f64 = 1.0;
 /// Largest accepted magnitude of each wind component [env force units];
 /// 2000 is twice the nominal weight (20 N).
@@ -110,7 +110,7 @@ pub struct DynamicsParams {
     pub inertia_scale: f64,
     /// Thrust gain of the rear (left, motor 1) and front (right, motor 2) motor.
     pub motor_gain: [f64; 2],
-    /// First-order motor time constant [s]; 0 = instantaneous (reference).
+    /// First-order motor time constant \[s\]; 0 = instantaneous (reference).
     pub motor_lag_s: f64,
     /// Constant world-frame force on the frame (x right, y up) [env force units].
     pub wind: [f64; 2],
@@ -163,17 +163,17 @@ impl Default for DynamicsParams {
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MdpParams {
-    /// Start square, x range [px].
+    /// Start square, x range \[px\].
     pub start_x: [f64; 2],
-    /// Start square, y range [px].
+    /// Start square, y range \[px\].
     pub start_y: [f64; 2],
-    /// Start angle range [rad].
+    /// Start angle range \[rad\].
     pub start_angle: [f64; 2],
-    /// Target square, x range [px].
+    /// Target square, x range \[px\].
     pub target_x: [f64; 2],
-    /// Target square, y range [px].
+    /// Target square, y range \[px\].
     pub target_y: [f64; 2],
-    /// Flight box width and height [px]; leaving it ends the episode.
+    /// Flight box width and height \[px\]; leaving it ends the episode.
     pub box_size: [f64; 2],
     /// Throw the drone at the start of each episode.
     pub initial_throw: bool,

@@ -32,7 +32,7 @@ pub struct RecordedParams {
     pub n_fall_steps: u32,
     /// Whether the episode starts with a throw.
     pub initial_throw: bool,
-    /// Physics step [s]; must be 1/60.
+    /// Physics step \[s\]; must be 1/60.
     pub dt: f64,
 }
 

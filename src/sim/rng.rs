@@ -364,17 +364,17 @@ fn python_prefixes_kernel<const K: usize>(seeds: &[u64; K]) -> [[u32; EPISODE_WO
 /// them; replaying injects them instead of drawing.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct EpisodeDraws {
-    /// Start x [px].
+    /// Start x \[px\].
     pub drone_x0: f64,
-    /// Start y [px].
+    /// Start y \[px\].
     pub drone_y0: f64,
-    /// Start angle [rad].
+    /// Start angle \[rad\].
     pub angle0: f64,
-    /// Target x [px].
+    /// Target x \[px\].
     pub target_x: f64,
-    /// Target y [px].
+    /// Target y \[px\].
     pub target_y: f64,
-    /// Throw direction [rad].
+    /// Throw direction \[rad\].
     pub throw_angle: f64,
     /// Throw force magnitude.
     pub throw_force: f64,

@@ -79,7 +79,7 @@ pub struct Randomize {
     /// Range of `dynamics.motor_gain[1]` (front / right motor).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub front_motor_gain: Option<[f64; 2]>,
-    /// Range of `dynamics.motor_lag_s` [s].
+    /// Range of `dynamics.motor_lag_s` \[s\].
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub motor_lag_s: Option<[f64; 2]>,
     /// Range of `dynamics.wind[0]` (x, right) [env force units].

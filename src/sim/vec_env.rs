@@ -75,7 +75,7 @@ pub struct EpisodeStats {
     pub len: u32,
     /// Time limit or failure kind.
     pub end: EpisodeEnd,
-    /// Distance from the frame centre to the target at the end [m].
+    /// Distance from the frame centre to the target at the end \[m\].
     pub final_distance_m: f64,
 }
 

@@ -44,11 +44,11 @@ impl fmt::Debug for TaskSource {
 pub enum TargetSource {
     /// The target the episode's draws give (the drone2d target square).
     Episode,
-    /// The same target every episode: x north [m], z down [m].
+    /// The same target every episode: x north \[m\], z down \[m\].
     Fixed {
-        /// North [m].
+        /// North \[m\].
         x: f64,
-        /// Down [m] (altitude is −z).
+        /// Down \[m\] (altitude is −z).
         z: f64,
     },
 }

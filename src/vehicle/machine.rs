@@ -32,7 +32,7 @@ pub const LOCKSTEP_RESEND: Duration = Duration::from_millis(100);
 /// OFFBOARD: this long without a valid HIL_ACTUATOR_CONTROLS falls back to AUTO.
 pub const OFFBOARD_TIMEOUT: Duration = Duration::from_millis(500);
 /// Lockstep: a control matches the current state when its time_usec is
-/// within half a physics step of the state's [µs].
+/// within half a physics step of the state's \[µs\].
 pub const LOCKSTEP_TOLERANCE_US: u64 = 1_000_000 / PHYSICS_HZ / 2;
 /// Wall-clock ticks more than this many periods late are dropped, not replayed.
 const MAX_TICK_BACKLOG: u64 = 3;
@@ -90,7 +90,7 @@ pub struct EpisodeReport {
     pub ret: f64,
     /// Why it ended.
     pub end: EndReason,
-    /// Distance from the frame to the target at the end [m].
+    /// Distance from the frame to the target at the end \[m\].
     pub final_distance_m: f64,
     /// Action steps taken (the throw and fall sub-steps not counted).
     pub steps: u32,
@@ -122,7 +122,7 @@ pub enum VehicleEvent {
     MissedControl {
         /// Episode index.
         episode: u64,
-        /// time_boot_ms of the state the step started from [ms].
+        /// time_boot_ms of the state the step started from \[ms\].
         time_boot_ms: u32,
     },
 }
