@@ -12,8 +12,10 @@ mod demos;
 mod eval;
 mod experiment;
 mod fly;
+mod link_opts;
 mod sim;
 mod sitl;
+mod soak;
 mod train;
 
 /// metafly: fly and adapt a Reptile+GAIL meta-policy for a planar drone over MAVLink.
