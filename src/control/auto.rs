@@ -56,7 +56,7 @@ impl Auto {
     }
 
     /// Shadow mode: the action AUTO would take from `s` towards `target`
-    /// [px], without assuming it is applied. The planner advances (its
+    /// \[px\], without assuming it is applied. The planner advances (its
     /// warm-start plan and random stream, as in [`Controller::act`]); the
     /// motor-filter copy does not, so the caller reports whatever actually
     /// drove the motors with [`Controller::applied`]. `label` then

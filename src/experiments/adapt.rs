@@ -5,7 +5,7 @@
 //! `laggy`; `--quick`: `windy` only) and each seed:
 //!
 //! * the **expert** is the AUTO controller on the scenario's true dynamics
-//!   ([`ObsPilot`], reset per episode); its demos are
+//!   ([`ObsPilot`](crate::control::ObsPilot), reset per episode); its demos are
 //!   [`DEMO_EPISODES`] episodes on demo seeds ([`demo_seed_base`]);
 //! * the **meta-policy** (`--policy`, default `policies/meta.json`) is
 //!   evaluated unadapted and after K = 1, 3, 5 inner steps of
