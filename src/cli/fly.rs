@@ -367,6 +367,8 @@ async fn fly(cfg: FlyConfig) -> Result<ExitCode> {
                 Event::VehicleText { severity, text } => {
                     eprintln!("vehicle says [{severity}]: {text}")
                 }
+                Event::HandedBack(why) => eprintln!("control handed back to AUTO: {why:?}"),
+                Event::ControlResumed => eprintln!("control taken again"),
                 Event::Done(_) => {}
             },
             Note::Decode { error, .. } => {

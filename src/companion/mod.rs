@@ -36,19 +36,37 @@
 //! * Episodes: armed → disarmed (after the first state) ends one; after
 //!   [`CompanionConfig::episodes`] the companion is done. A shutdown request
 //!   sends a disarm (repeated until the heartbeat confirms it, at most
-//!   [`CompanionConfig::shutdown_grace`]) and then reports done.
+//!   [`CompanionConfig::shutdown_grace`]) and then reports done; with
+//!   [`OnShutdown::HandBack`] it hands an OFFBOARD flight back to AUTO
+//!   instead, so a vehicle in the air keeps flying on its own controller.
+//! * Who flies ([`Pilot`]): the policy in OFFBOARD (`fly`, `adapt`), or the
+//!   vehicle's own controller in AUTO (`record`): then the companion requests
+//!   arming and AUTO, sends no setpoint at all and only reports the states it
+//!   sees ([`Event::Step`] without an action).
+//! * Safety envelope ([`SafetyEnvelope`]): while the motors follow our
+//!   setpoints (a SERVO_OUTPUT_RAW showed the thrust we sent for the state
+//!   before), a state closer than the margin to a wall, the floor or the
+//!   ceiling, or tilted past the limit, hands control back to AUTO
+//!   (DO_SET_MODE AUTO, no more setpoints) and ends the rollout
+//!   ([`Event::HandedBack`]). Control is taken again in the next episode, or
+//!   within the episode once AUTO has held for
+//!   [`SafetyEnvelope::resume_after`] and the vehicle is well inside.
+//! * [`pairs`]: pairs each answered or observed state with the
+//!   SERVO_OUTPUT_RAW of the state after it (what the motors did meanwhile),
+//!   for recorders and on-site adaptation.
 
 use std::collections::VecDeque;
 use std::fmt;
 use std::time::{Duration, Instant};
 
-use crate::frames::{action_to_thrust, target_to_env, NedState};
+use crate::frames::{action_to_thrust, target_to_env, thrust_to_pwm, NedState, PX_PER_M};
 use crate::mav::proto::{AckResult, CompanionMsg, Envelope, Mode, Severity, VehicleMsg};
 use crate::mav::LinkStats;
 use crate::policy::Policy;
 use crate::sim::obs::observe;
 use crate::sim::{Action, Obs};
 
+pub mod pairs;
 #[cfg(test)]
 mod tests;
 
@@ -86,9 +104,126 @@ pub struct CompanionConfig {
     pub shutdown_grace: Duration,
     /// Flight box of the observation [px] (800 × 800 in the reference env).
     pub box_size_px: [f64; 2],
-    /// Emit an [`Event::Step`] per answered state and an [`Event::Servo`] per
-    /// SERVO_OUTPUT_RAW (for recording and adaptation).
+    /// Emit an [`Event::Step`] per answered (or, while the vehicle flies
+    /// itself, observed) state and an [`Event::Servo`] per SERVO_OUTPUT_RAW
+    /// (for recording and adaptation).
     pub step_events: bool,
+    /// Who flies at start ([`Companion::set_pilot`] changes it).
+    pub pilot: Pilot,
+    /// What a shutdown does to a flying vehicle.
+    pub on_shutdown: OnShutdown,
+    /// Hand control back to AUTO near the box edges or past a tilt limit.
+    pub envelope: Option<SafetyEnvelope>,
+}
+
+/// Who flies the vehicle.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Pilot {
+    /// The policy, in OFFBOARD: arming and OFFBOARD are requested, every
+    /// fresh state is answered with a setpoint.
+    Policy,
+    /// The vehicle's own controller, in AUTO: no setpoints. With `arm`,
+    /// arming and AUTO are requested (recording); without, AUTO is only
+    /// requested while the vehicle is armed in another mode (holding while
+    /// the companion computes).
+    Vehicle {
+        /// Request arming too.
+        arm: bool,
+    },
+}
+
+/// What [`Companion::shutdown`] does.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum OnShutdown {
+    /// Disarm (the contract's recommendation; right for a simulator or on
+    /// the ground).
+    Disarm,
+    /// Hand an OFFBOARD flight back to AUTO and leave the vehicle armed
+    /// (right in the air: the vehicle's controller holds the target).
+    HandBack,
+}
+
+/// The safety envelope of OFFBOARD flight.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SafetyEnvelope {
+    /// Hand back when closer than this to a side wall, the floor or the
+    /// ceiling of the flight box [m].
+    pub margin_m: f64,
+    /// Hand back when |pitch| exceeds this [rad].
+    pub tilt_limit_rad: f64,
+    /// Take control again within the episode once AUTO has held this long
+    /// and the vehicle is at least twice the margin inside the box and
+    /// tilted less than half the limit; `None`: only in the next episode.
+    pub resume_after: Option<Duration>,
+}
+
+impl Default for SafetyEnvelope {
+    fn default() -> Self {
+        SafetyEnvelope {
+            margin_m: 0.3,
+            tilt_limit_rad: 75f64.to_radians(),
+            resume_after: Some(Duration::from_secs(1)),
+        }
+    }
+}
+
+/// Why the envelope tripped.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EnvelopeTrip {
+    /// Within the margin of the floor (altitude [m]).
+    Floor(f64),
+    /// Within the margin of the ceiling (altitude [m]).
+    Ceiling(f64),
+    /// Within the margin of a side wall (north position [m]).
+    Wall(f64),
+    /// Tilted past the limit (pitch [rad]).
+    Tilt(f64),
+}
+
+impl fmt::Display for EnvelopeTrip {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            EnvelopeTrip::Floor(h) => write!(f, "near the floor (h {h:.2} m)"),
+            EnvelopeTrip::Ceiling(h) => write!(f, "near the ceiling (h {h:.2} m)"),
+            EnvelopeTrip::Wall(x) => write!(f, "near a side wall (x {x:.2} m)"),
+            EnvelopeTrip::Tilt(p) => write!(f, "tilted {:.0} deg", p.to_degrees()),
+        }
+    }
+}
+
+impl SafetyEnvelope {
+    /// Checks the settings.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let ok = self.margin_m.is_finite()
+            && self.margin_m >= 0.0
+            && self.tilt_limit_rad.is_finite()
+            && self.tilt_limit_rad > 0.0
+            && self.tilt_limit_rad < std::f64::consts::FRAC_PI_2;
+        if ok {
+            Ok(())
+        } else {
+            Err(ConfigError::Envelope(*self))
+        }
+    }
+
+    /// The first rule `state` breaks in a box of `box_m` [m], with the margin
+    /// and tilt limit scaled by `scale` (1 to trip, 2 and ½ to resume).
+    pub fn check(&self, state: &NedState, box_m: [f64; 2], scale: f64) -> Option<EnvelopeTrip> {
+        let m = self.margin_m * scale;
+        let h = -state.z;
+        if !(state.pitch.abs() < self.tilt_limit_rad / scale) {
+            Some(EnvelopeTrip::Tilt(state.pitch))
+        } else if !(h > m) {
+            Some(EnvelopeTrip::Floor(h))
+        } else if !(h < box_m[1] - m) {
+            Some(EnvelopeTrip::Ceiling(h))
+        } else if !(state.x > m && state.x < box_m[0] - m) {
+            Some(EnvelopeTrip::Wall(state.x))
+        } else {
+            None
+        }
+    }
 }
 
 impl Default for CompanionConfig {
@@ -107,6 +242,9 @@ impl Default for CompanionConfig {
             shutdown_grace: Duration::from_secs(1),
             box_size_px: [800.0, 800.0],
             step_events: false,
+            pilot: Pilot::Policy,
+            on_shutdown: OnShutdown::Disarm,
+            envelope: None,
         }
     }
 }
@@ -137,6 +275,10 @@ pub enum ConfigError {
     /// The box size is not a positive finite number.
     #[error("box size {0:?} px must be positive and finite")]
     BoxSize([f64; 2]),
+    /// The envelope's margin is negative or not finite, or its tilt limit is
+    /// not in (0, π/2).
+    #[error("safety envelope {0:?}: the margin must be finite and >= 0 m, the tilt limit in (0, 90) deg")]
+    Envelope(SafetyEnvelope),
 }
 
 impl CompanionConfig {
@@ -157,6 +299,9 @@ impl CompanionConfig {
         }
         if !self.box_size_px.iter().all(|v| v.is_finite() && *v > 0.0) {
             return Err(ConfigError::BoxSize(self.box_size_px));
+        }
+        if let Some(e) = &self.envelope {
+            e.validate()?;
         }
         if let Some([x, z]) = self.target {
             let [w, h] = self.box_size_px.map(|v| v / crate::frames::PX_PER_M);
@@ -207,6 +352,8 @@ pub struct CompanionStats {
     pub link_losses: u64,
     /// COMMAND_ACKs other than ACCEPTED.
     pub rejected_acks: u64,
+    /// Times the safety envelope handed control back to AUTO.
+    pub envelope_trips: u64,
 }
 
 impl CompanionStats {
@@ -298,13 +445,16 @@ pub enum Request {
     Arm,
     /// DO_SET_MODE OFFBOARD.
     Offboard,
+    /// DO_SET_MODE AUTO.
+    Auto,
     /// ARM_DISARM 0.
     Disarm,
     /// SET_POSITION_TARGET_LOCAL_NED.
     Target,
 }
 
-/// One answered state, for recorders and on-site adaptation.
+/// One answered state (or, while the vehicle flies itself, one observed
+/// state), for recorders and on-site adaptation.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Step {
     /// The state's time stamp [ms since vehicle boot].
@@ -315,10 +465,11 @@ pub struct Step {
     pub target: [f32; 2],
     /// The observation given to the policy.
     pub obs: Obs,
-    /// The policy's action.
-    pub action: Action,
-    /// The thrust sent [rear, front].
-    pub thrust_setpoint: [f32; 2],
+    /// The policy's action; `None` when the state was not answered because
+    /// the vehicle flies itself.
+    pub action: Option<Action>,
+    /// The thrust sent [rear, front], if any.
+    pub thrust_setpoint: Option<[f32; 2]>,
 }
 
 /// Why the companion is done.
@@ -326,9 +477,10 @@ pub struct Step {
 pub enum DoneReason {
     /// The configured number of episodes has been flown.
     Episodes(u32),
-    /// Shutdown was requested; `confirmed` when a heartbeat showed the vehicle disarmed.
+    /// Shutdown was requested; `confirmed` when a heartbeat showed the
+    /// vehicle disarmed (or, with [`OnShutdown::HandBack`], out of OFFBOARD).
     Shutdown {
-        /// The vehicle is known to be disarmed.
+        /// The vehicle is known to be disarmed / handed back.
         confirmed: bool,
     },
 }
@@ -390,6 +542,10 @@ pub enum Event {
     },
     /// Periodic status.
     Status(Status),
+    /// Control was handed back to AUTO: no more setpoints in this rollout.
+    HandedBack(HandBack),
+    /// After an envelope hand-back, the policy takes control again.
+    ControlResumed,
     /// A state was answered (only with [`CompanionConfig::step_events`]).
     Step(Box<Step>),
     /// SERVO_OUTPUT_RAW of the vehicle: the thrust commanded during the step
@@ -402,6 +558,22 @@ pub enum Event {
     },
     /// Finished; nothing more will be requested from the vehicle.
     Done(DoneReason),
+}
+
+/// Why control went back to the vehicle.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum HandBack {
+    /// The safety envelope tripped.
+    Envelope(EnvelopeTrip),
+    /// Shutdown with [`OnShutdown::HandBack`].
+    Shutdown,
+}
+
+/// An envelope hand-back in force.
+#[derive(Clone, Copy, Debug)]
+struct Trip {
+    at: Instant,
 }
 
 /// A state being assembled.
@@ -428,7 +600,10 @@ struct Newest {
 #[derive(Clone, Copy, Debug)]
 struct Shutdown {
     deadline: Instant,
-    next_disarm: Instant,
+    /// When the disarm (or AUTO) request is repeated.
+    next_repeat: Instant,
+    /// Handing back to AUTO rather than disarming.
+    hand_back: bool,
 }
 
 /// The companion state machine.
@@ -459,6 +634,13 @@ pub struct Companion {
     shutdown: Option<Shutdown>,
     done: Option<DoneReason>,
     stats: CompanionStats,
+    pilot: Pilot,
+    trip: Option<Trip>,
+    /// The motors follow our setpoints: the last SERVO_OUTPUT_RAW showed the
+    /// thrust we sent for the state before it.
+    following: bool,
+    /// The last two complete states: time stamp and the thrust sent for it.
+    answered: [Option<(u32, Option<[f32; 2]>)>; 2],
 }
 
 impl Companion {
@@ -469,6 +651,10 @@ impl Companion {
         config.validate()?;
         let mut c = Companion {
             vehicle_sysid: config.vehicle_sysid,
+            pilot: config.pilot,
+            trip: None,
+            following: false,
+            answered: [None, None],
             cfg: config,
             policy,
             tx: VecDeque::new(),
@@ -527,6 +713,53 @@ impl Companion {
     /// Why the companion is done, once it is.
     pub fn done(&self) -> Option<DoneReason> {
         self.done
+    }
+
+    /// Who flies now.
+    pub fn pilot(&self) -> Pilot {
+        self.pilot
+    }
+
+    /// True while the policy flies: [`Pilot::Policy`] and no envelope
+    /// hand-back in force.
+    pub fn policy_flies(&self) -> bool {
+        self.pilot == Pilot::Policy && self.trip.is_none()
+    }
+
+    /// Replaces the policy (e.g. after an adaptation step, between rollouts).
+    pub fn set_policy(&mut self, policy: Box<dyn Policy>) {
+        self.policy = policy;
+    }
+
+    /// Changes who flies from `now` on. Handing over to the vehicle requests
+    /// AUTO at once if the vehicle is armed in another mode; handing over to
+    /// the policy requests OFFBOARD (and arming) at once.
+    pub fn set_pilot(&mut self, now: Instant, pilot: Pilot) {
+        self.clock(now);
+        if pilot != self.pilot {
+            self.pilot = pilot;
+            self.following = false;
+            self.next_retry = None;
+            if matches!(pilot, Pilot::Vehicle { .. }) {
+                self.trip = None;
+            }
+        }
+        self.drive(now);
+    }
+
+    /// Makes a companion that is done (after its episodes or a shutdown)
+    /// active again with `pilot`, keeping its link state and counters, so a
+    /// driver can run it once more (e.g. the next rollout of an adaptation).
+    pub fn restart(&mut self, now: Instant, pilot: Pilot) {
+        self.done = None;
+        self.shutdown = None;
+        self.trip = None;
+        self.episodes_done = 0;
+        self.pilot = pilot;
+        self.following = false;
+        self.next_retry = None;
+        self.clock(now);
+        self.drive(now);
     }
 
     /// The last SERVO_OUTPUT_RAW servo1/servo2 [µs], if any.
@@ -600,6 +833,7 @@ impl Companion {
                 servo_raw,
             } => {
                 self.servo = Some(servo_raw);
+                self.on_servo(time_usec, servo_raw);
                 if self.cfg.step_events {
                     self.events.push_back(Event::Servo {
                         time_usec,
@@ -648,9 +882,32 @@ impl Companion {
     /// Asks the companion to stop: the vehicle is sent a disarm (if a state
     /// was ever received) and the companion reports [`Event::Done`] when the
     /// disarm is confirmed or [`CompanionConfig::shutdown_grace`] has passed.
+    /// With [`OnShutdown::HandBack`], a vehicle armed in OFFBOARD (or in an
+    /// unknown mode) is handed back to AUTO instead, until a heartbeat shows
+    /// it out of OFFBOARD; any other vehicle is left alone.
     pub fn shutdown(&mut self, now: Instant) {
         self.clock(now);
         if self.done.is_some() || self.shutdown.is_some() {
+            return;
+        }
+        if self.cfg.on_shutdown == OnShutdown::HandBack {
+            // No setpoint from here on.
+            self.pilot = Pilot::Vehicle { arm: false };
+            self.following = false;
+            let in_offboard = self.armed == Some(true) && self.mode != Some(Mode::Auto);
+            if !self.have_state || !in_offboard {
+                self.finish(DoneReason::Shutdown {
+                    confirmed: self.have_state && self.armed.is_some(),
+                });
+                return;
+            }
+            self.send_auto();
+            self.events.push_back(Event::HandedBack(HandBack::Shutdown));
+            self.shutdown = Some(Shutdown {
+                deadline: now + self.cfg.shutdown_grace,
+                next_repeat: now + DISARM_REPEAT,
+                hand_back: true,
+            });
             return;
         }
         if !self.have_state {
@@ -667,7 +924,8 @@ impl Companion {
         }
         self.shutdown = Some(Shutdown {
             deadline: now + self.cfg.shutdown_grace,
-            next_disarm: now + DISARM_REPEAT,
+            next_repeat: now + DISARM_REPEAT,
+            hand_back: false,
         });
     }
 
@@ -699,7 +957,7 @@ impl Companion {
         }
         if let Some(s) = self.shutdown {
             if self.done.is_none() {
-                add(Some(s.deadline.min(s.next_disarm)));
+                add(Some(s.deadline.min(s.next_repeat)));
             }
         } else if self.commanding() {
             add(self.next_retry);
@@ -734,6 +992,12 @@ impl Companion {
     fn send_disarm(&mut self) {
         if let Some(sys) = self.vehicle_sysid {
             self.request(Request::Disarm, CompanionMsg::arm(sys, false));
+        }
+    }
+
+    fn send_auto(&mut self) {
+        if let Some(sys) = self.vehicle_sysid {
+            self.request(Request::Auto, CompanionMsg::set_mode(sys, Mode::Auto));
         }
     }
 
@@ -798,12 +1062,22 @@ impl Companion {
         if self.have_state {
             self.track_episode(armed);
         }
-        if !armed && self.shutdown.is_some() {
-            self.finish(DoneReason::Shutdown { confirmed: true });
+        if let Some(s) = self.shutdown {
+            if !armed || (s.hand_back && mode.is_some_and(|m| m != Mode::Offboard)) {
+                self.finish(DoneReason::Shutdown { confirmed: true });
+            }
+        }
+        if changed && mode != Some(Mode::Offboard) {
+            self.following = false;
         }
     }
 
     fn track_episode(&mut self, armed: bool) {
+        if armed != self.in_episode {
+            // A new flight: the envelope starts afresh.
+            self.trip = None;
+            self.following = false;
+        }
         if armed && !self.in_episode {
             self.in_episode = true;
             self.episodes_started += 1;
@@ -915,6 +1189,72 @@ impl Companion {
         }
     }
 
+    /// SERVO_OUTPUT_RAW of the state stamped `time_usec`: the thrust applied
+    /// during the step before it, i.e. our answer to the state before.
+    fn on_servo(&mut self, time_usec: u32, raw: [u16; 2]) {
+        let [prev, cur] = self.answered;
+        let Some((t, _)) = cur else {
+            return;
+        };
+        if t.wrapping_mul(1000) != time_usec {
+            return;
+        }
+        self.following = match prev {
+            Some((_, Some(u))) => raw == [thrust_to_pwm(u[0]), thrust_to_pwm(u[1])],
+            _ => false,
+        };
+    }
+
+    fn note_answer(&mut self, t: u32, thrust: Option<[f32; 2]>) {
+        if self.answered[1].is_some_and(|(t1, _)| t1 == t) {
+            self.answered[1] = Some((t, thrust));
+        } else {
+            self.answered = [self.answered[1], Some((t, thrust))];
+        }
+    }
+
+    /// Trips or lifts the envelope for `state`; true while the policy flies.
+    fn envelope(&mut self, now: Instant, state: &NedState) -> bool {
+        if self.pilot != Pilot::Policy {
+            return false;
+        }
+        let Some(env) = self.cfg.envelope else {
+            return true;
+        };
+        let box_m = self.cfg.box_size_px.map(|v| v / PX_PER_M);
+        match self.trip {
+            None => {
+                if !(self.following && self.in_episode) {
+                    return true;
+                }
+                let Some(why) = env.check(state, box_m, 1.0) else {
+                    return true;
+                };
+                self.trip = Some(Trip { at: now });
+                self.following = false;
+                self.stats.envelope_trips += 1;
+                self.events
+                    .push_back(Event::HandedBack(HandBack::Envelope(why)));
+                self.next_retry = None;
+                false
+            }
+            Some(trip) => {
+                let held = env
+                    .resume_after
+                    .is_some_and(|d| now.saturating_duration_since(trip.at) >= d);
+                let auto = self.armed == Some(true) && self.mode == Some(Mode::Auto);
+                if held && auto && env.check(state, box_m, 2.0).is_none() {
+                    self.trip = None;
+                    self.events.push_back(Event::ControlResumed);
+                    self.next_retry = None;
+                }
+                // This state is answered by AUTO either way; OFFBOARD is
+                // requested from the next one on.
+                false
+            }
+        }
+    }
+
     /// The newest state was received at `now`.
     fn fresh(&mut self, now: Instant) {
         self.last_state_rx = Some(now);
@@ -960,6 +1300,7 @@ impl Companion {
                 }
             }
         }
+        self.note_answer(t, None);
         if now.saturating_duration_since(first_rx) >= self.cfg.stale_after {
             self.stats.stale_states += 1;
             return;
@@ -982,6 +1323,19 @@ impl Companion {
             target_to_env(f64::from(target[0]), f64::from(target[1])),
             self.cfg.box_size_px,
         );
+        if !self.envelope(now, &state) {
+            if self.cfg.step_events {
+                self.events.push_back(Event::Step(Box::new(Step {
+                    time_boot_ms: t,
+                    state,
+                    target,
+                    obs,
+                    action: None,
+                    thrust_setpoint: None,
+                })));
+            }
+            return;
+        }
         let action = self.policy.act(&obs);
         if !action.iter().all(|a| a.is_finite()) {
             self.stats.nonfinite_actions += 1;
@@ -995,6 +1349,7 @@ impl Companion {
             lockstep: self.cfg.lockstep,
         };
         self.send(setpoint.clone());
+        self.note_answer(t, Some(thrust_setpoint));
         if let Some(n) = &mut self.newest {
             n.setpoint = Some(setpoint);
         }
@@ -1004,8 +1359,8 @@ impl Companion {
                 state,
                 target,
                 obs,
-                action,
-                thrust_setpoint,
+                action: Some(action),
+                thrust_setpoint: Some(thrust_setpoint),
             })));
         }
     }
@@ -1024,10 +1379,14 @@ impl Companion {
         if let Some(s) = self.shutdown {
             if now >= s.deadline {
                 self.finish(DoneReason::Shutdown { confirmed: false });
-            } else if now >= s.next_disarm {
-                self.send_disarm();
+            } else if now >= s.next_repeat {
+                if s.hand_back {
+                    self.send_auto();
+                } else {
+                    self.send_disarm();
+                }
                 self.shutdown = Some(Shutdown {
-                    next_disarm: next_tick(s.next_disarm, now, DISARM_REPEAT),
+                    next_repeat: next_tick(s.next_repeat, now, DISARM_REPEAT),
                     ..s
                 });
             }
@@ -1036,7 +1395,16 @@ impl Companion {
         if !self.commanding() {
             return;
         }
-        if self.armed == Some(true) && self.mode == Some(Mode::Offboard) {
+        let armed = self.armed == Some(true);
+        let (want_arm, want_mode) = match (self.pilot, self.trip) {
+            (Pilot::Policy, None) => (true, Mode::Offboard),
+            // Handed back: AUTO holds the vehicle; never arm it for AUTO.
+            (Pilot::Policy, Some(_)) => (false, Mode::Auto),
+            (Pilot::Vehicle { arm }, _) => (arm, Mode::Auto),
+        };
+        let need_arm = want_arm && !armed;
+        let need_mode = self.mode != Some(want_mode) && (want_arm || armed);
+        if !need_arm && !need_mode {
             self.next_retry = None;
             return;
         }
@@ -1046,14 +1414,15 @@ impl Companion {
         let Some(sys) = self.vehicle_sysid else {
             return;
         };
-        if self.armed != Some(true) {
+        if need_arm {
             self.request(Request::Arm, CompanionMsg::arm(sys, true));
         }
-        if self.mode != Some(Mode::Offboard) {
-            self.request(
-                Request::Offboard,
-                CompanionMsg::set_mode(sys, Mode::Offboard),
-            );
+        if need_mode {
+            let what = match want_mode {
+                Mode::Offboard => Request::Offboard,
+                _ => Request::Auto,
+            };
+            self.request(what, CompanionMsg::set_mode(sys, want_mode));
         }
         self.next_retry = Some(now + self.cfg.command_retry);
     }

@@ -903,7 +903,7 @@ fn step_events_carry_the_transition() {
         .collect();
     assert_eq!(steps.len(), 1);
     assert_eq!(steps[0].time_boot_ms, 116);
-    assert_eq!(steps[0].thrust_setpoint, [0.5, 0.5]);
+    assert_eq!(steps[0].thrust_setpoint, Some([0.5, 0.5]));
     assert_eq!(steps[0].target, [4.0, -4.0]);
     let [_, _, servo] = state_msgs(132);
     r.recv(servo);
@@ -1148,4 +1148,283 @@ fn through_real_mavlink_bytes_with_faults_on_the_link() {
     assert_eq!(link.v1_frames, 16);
     assert!(link.errors() >= 6, "{link:?}");
     assert_eq!(link.dropped, 0);
+}
+
+// ---- pilots, the safety envelope and hand-back ----
+
+/// A state at `t` with position (x, z) [m], pitch [rad] and servo PWM.
+fn state_at(r: &mut Rig, t: u32, x: f32, z: f32, pitch: f32, servo: [u16; 2]) {
+    r.recv(VehicleMsg::Attitude {
+        time_boot_ms: t,
+        pitch,
+        pitch_rate: 0.0,
+    });
+    r.recv(VehicleMsg::LocalPosition {
+        time_boot_ms: t,
+        x,
+        z,
+        vx: 0.0,
+        vz: 0.0,
+    });
+    r.recv(VehicleMsg::ServoOutput {
+        time_usec: t.wrapping_mul(1000),
+        servo_raw: servo,
+    });
+}
+
+fn mode_requests(msgs: &[CompanionMsg]) -> Vec<u32> {
+    msgs.iter()
+        .filter_map(|m| match m {
+            CompanionMsg::Command {
+                command, params, ..
+            } if *command == crate::mav::proto::CMD_DO_SET_MODE => Some(params[1] as u32),
+            _ => None,
+        })
+        .collect()
+}
+
+fn arm_requests(msgs: &[CompanionMsg]) -> Vec<f32> {
+    msgs.iter()
+        .filter_map(|m| match m {
+            CompanionMsg::Command {
+                command, params, ..
+            } if *command == crate::mav::proto::CMD_ARM_DISARM => Some(params[0]),
+            _ => None,
+        })
+        .collect()
+}
+
+fn enveloped() -> CompanionConfig {
+    CompanionConfig {
+        step_events: true,
+        episodes: 5,
+        envelope: Some(SafetyEnvelope {
+            margin_m: 0.5,
+            tilt_limit_rad: 1.0,
+            resume_after: Some(Duration::from_millis(500)),
+        }),
+        ..CompanionConfig::default()
+    }
+}
+
+#[test]
+fn the_vehicle_pilot_arms_in_auto_and_never_sends_a_setpoint() {
+    let mut r = Rig::new(CompanionConfig {
+        pilot: Pilot::Vehicle { arm: true },
+        step_events: true,
+        ..CompanionConfig::default()
+    });
+    r.heartbeat(false, Mode::Idle);
+    r.target(4.0, -4.0);
+    r.at(100);
+    r.state(100);
+    let sent = r.take();
+    assert_eq!(arm_requests(&sent), vec![1.0]);
+    assert_eq!(mode_requests(&sent), vec![Mode::Auto.custom_mode()]);
+    r.heartbeat(true, Mode::Auto);
+    r.take();
+    r.take_events();
+    r.fly(116, 30);
+    let sent = r.take();
+    assert!(setpoint_times(&sent).is_empty(), "{sent:?}");
+    assert!(commands(&sent).is_empty(), "{sent:?}");
+    let steps: Vec<Step> = r
+        .take_events()
+        .into_iter()
+        .filter_map(|e| match e {
+            Event::Step(s) => Some(*s),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(steps.len(), 30);
+    assert!(steps
+        .iter()
+        .all(|s| s.action.is_none() && s.thrust_setpoint.is_none()));
+    // The observation is still the training one.
+    assert_eq!(steps[0].obs, steps[1].obs);
+    // Shutdown in the air with HandBack leaves an AUTO flight alone.
+    let mut r2 = Rig::new(CompanionConfig {
+        pilot: Pilot::Vehicle { arm: true },
+        on_shutdown: OnShutdown::HandBack,
+        ..CompanionConfig::default()
+    });
+    r2.heartbeat(true, Mode::Auto);
+    r2.target(4.0, -4.0);
+    r2.at(100);
+    r2.state(100);
+    r2.take();
+    let now = r2.now();
+    r2.c.shutdown(now);
+    r2.drain();
+    assert!(commands(&r2.take()).is_empty());
+    assert_eq!(r2.c.done(), Some(DoneReason::Shutdown { confirmed: true }));
+}
+
+#[test]
+fn the_envelope_hands_back_to_auto_and_resumes_when_well_inside() {
+    let mut r = flying(enveloped());
+    // Following is established by the servo of the next state.
+    state_at(&mut r, 116, 4.0, -3.0, 0.0, [1500, 1500]);
+    state_at(&mut r, 132, 4.0, -3.0, 0.0, [1500, 1500]);
+    assert!(r.c.policy_flies());
+    r.take();
+    r.take_events();
+    // Near the floor: no setpoint, DO_SET_MODE AUTO at once.
+    state_at(&mut r, 148, 4.0, -0.4, 0.0, [1500, 1500]);
+    let sent = r.take();
+    assert!(setpoint_times(&sent).is_empty(), "{sent:?}");
+    assert_eq!(mode_requests(&sent), vec![Mode::Auto.custom_mode()]);
+    assert!(arm_requests(&sent).is_empty());
+    let ev = r.take_events();
+    assert!(
+        ev.contains(&Event::HandedBack(HandBack::Envelope(EnvelopeTrip::Floor(
+            0.4000000059604645
+        )))),
+        "{ev:?}"
+    );
+    assert!(!r.c.policy_flies());
+    assert_eq!(r.c.stats().envelope_trips, 1);
+    r.heartbeat(true, Mode::Auto);
+    // AUTO flies; the companion neither answers nor asks for OFFBOARD,
+    // until it has held 0.5 s and the vehicle is well inside.
+    for k in 0..20u32 {
+        let t = 164 + 16 * k;
+        r.at(u64::from(t));
+        state_at(&mut r, t, 4.0, -3.0, 0.0, [1400, 1400]);
+    }
+    let sent = r.take();
+    assert!(setpoint_times(&sent).is_empty(), "{sent:?}");
+    assert!(mode_requests(&sent).is_empty(), "{sent:?}");
+    r.at(700);
+    state_at(&mut r, 700, 4.0, -3.0, 0.0, [1400, 1400]);
+    assert!(r.take_events().contains(&Event::ControlResumed));
+    assert_eq!(mode_requests(&r.take()), vec![Mode::Offboard.custom_mode()]);
+    r.heartbeat(true, Mode::Offboard);
+    r.at(716);
+    state_at(&mut r, 716, 4.0, -3.0, 0.0, [1400, 1400]);
+    assert_eq!(setpoint_times(&r.take()), vec![716_000]);
+}
+
+#[test]
+fn the_envelope_waits_for_the_motors_to_follow_and_checks_tilt() {
+    let mut r = flying(enveloped());
+    // Motors off (throw and fall steps): the envelope does not judge.
+    for k in 0..5u32 {
+        let t = 116 + 16 * k;
+        r.at(u64::from(t));
+        state_at(&mut r, t, 4.0, -0.2, 1.3, [1000, 1000]);
+    }
+    assert!(r.c.policy_flies());
+    assert_eq!(setpoint_times(&r.take()).len(), 5);
+    // Once they follow, a tilt past the limit trips.
+    state_at(&mut r, 196, 4.0, -3.0, 0.0, [1500, 1500]);
+    state_at(&mut r, 212, 4.0, -3.0, 0.0, [1500, 1500]);
+    assert!(r.c.policy_flies());
+    state_at(&mut r, 228, 4.0, -3.0, -1.1, [1500, 1500]);
+    assert!(!r.c.policy_flies());
+    assert!(r.take_events().iter().any(|e| matches!(
+        e,
+        Event::HandedBack(HandBack::Envelope(EnvelopeTrip::Tilt(_)))
+    )));
+    // The episode ends: the next one is the policy's again.
+    r.heartbeat(false, Mode::Idle);
+    assert!(r.c.policy_flies());
+    r.take();
+    r.at(1000);
+    r.state(1000);
+    let sent = r.take();
+    assert_eq!(arm_requests(&sent), vec![1.0]);
+    assert_eq!(mode_requests(&sent), vec![Mode::Offboard.custom_mode()]);
+}
+
+#[test]
+fn shutdown_with_hand_back_selects_auto_instead_of_disarming() {
+    let mut r = flying(CompanionConfig {
+        on_shutdown: OnShutdown::HandBack,
+        ..CompanionConfig::default()
+    });
+    let now = r.now();
+    r.c.shutdown(now);
+    r.drain();
+    let sent = r.take();
+    assert_eq!(mode_requests(&sent), vec![Mode::Auto.custom_mode()]);
+    assert!(arm_requests(&sent).is_empty());
+    assert!(r
+        .take_events()
+        .contains(&Event::HandedBack(HandBack::Shutdown)));
+    // No setpoint once handing back; repeated until the heartbeat shows AUTO.
+    r.at(116);
+    r.state(116);
+    r.at(350);
+    let sent = r.take();
+    assert!(setpoint_times(&sent).is_empty());
+    assert_eq!(mode_requests(&sent), vec![Mode::Auto.custom_mode()]);
+    assert_eq!(r.c.done(), None);
+    r.heartbeat(true, Mode::Auto);
+    assert_eq!(r.c.done(), Some(DoneReason::Shutdown { confirmed: true }));
+}
+
+#[test]
+fn a_done_companion_restarts_with_a_new_policy() {
+    struct Full;
+    impl Policy for Full {
+        fn act(&mut self, _: &Obs) -> Action {
+            [1.0, 1.0]
+        }
+    }
+    let mut r = flying(CompanionConfig {
+        on_shutdown: OnShutdown::HandBack,
+        ..CompanionConfig::default()
+    });
+    let now = r.now();
+    r.c.shutdown(now);
+    r.heartbeat(true, Mode::Auto);
+    assert!(r.c.done().is_some());
+    r.take();
+    r.c.set_policy(Box::new(Full));
+    let now = r.now();
+    r.c.restart(now, Pilot::Policy);
+    r.drain();
+    assert_eq!(r.c.done(), None);
+    assert_eq!(mode_requests(&r.take()), vec![Mode::Offboard.custom_mode()]);
+    r.heartbeat(true, Mode::Offboard);
+    r.at(116);
+    r.state(116);
+    let sent = r.take();
+    assert!(sent.iter().any(|m| matches!(
+        m,
+        CompanionMsg::ActuatorControls {
+            thrust_setpoint,
+            ..
+        } if *thrust_setpoint == [1.0, 1.0]
+    )));
+    // Handing over to the vehicle while armed in OFFBOARD asks for AUTO.
+    let now = r.now();
+    r.c.set_pilot(now, Pilot::Vehicle { arm: false });
+    r.drain();
+    assert_eq!(mode_requests(&r.take()), vec![Mode::Auto.custom_mode()]);
+}
+
+#[test]
+fn bad_envelopes_are_refused() {
+    for e in [
+        SafetyEnvelope {
+            margin_m: -0.1,
+            ..SafetyEnvelope::default()
+        },
+        SafetyEnvelope {
+            tilt_limit_rad: 2.0,
+            ..SafetyEnvelope::default()
+        },
+        SafetyEnvelope {
+            margin_m: f64::NAN,
+            ..SafetyEnvelope::default()
+        },
+    ] {
+        let cfg = CompanionConfig {
+            envelope: Some(e),
+            ..CompanionConfig::default()
+        };
+        assert!(matches!(cfg.validate(), Err(ConfigError::Envelope(_))));
+    }
 }

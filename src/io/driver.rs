@@ -407,12 +407,17 @@ impl<E: Endpoint> Driver<E> {
     }
 
     /// Runs until the endpoint is done, the watchdog fires, or (after
-    /// `shutdown` resolves) the endpoint has stopped cleanly.
+    /// `shutdown` resolves) the endpoint has stopped cleanly. May be called
+    /// again after it returned, once the endpoint has work again (e.g. a
+    /// companion restarted for the next rollout): the links, counters and
+    /// .tlog carry over.
     pub async fn run(
         &mut self,
         shutdown: impl Future<Output = ()>,
         mut on: impl FnMut(Note<'_, E::Event>, &LinkStats),
     ) -> Result<DriverReport, IoError> {
+        self.finished = false;
+        self.interrupted = false;
         let started = Instant::now();
         let result = self.run_inner(started, shutdown, &mut on).await;
         // Whatever happened, hand over what is buffered.
