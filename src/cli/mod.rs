@@ -12,6 +12,7 @@ mod demos;
 mod eval;
 mod experiment;
 mod fly;
+mod record;
 mod sim;
 mod sitl;
 mod train;
@@ -41,6 +42,8 @@ enum Command {
     Demos(demos::DemosArgs),
     /// The companion runtime: fly a policy file against a vehicle over MAVLink.
     Fly(fly::FlyArgs),
+    /// Record demonstrations while the vehicle's own controller flies (AUTO) over MAVLink.
+    Record(record::RecordArgs),
     /// The bundled simulator as a MAVLink vehicle over UDP/TCP/serial.
     Sitl(sitl::SitlArgs),
     /// The one-command demo: in-process SITL + companion over loopback UDP, summary, .tlog and PNG.
@@ -59,6 +62,7 @@ pub fn main() -> ExitCode {
         Command::Eval(a) => eval::run(a),
         Command::Demos(a) => demos::run(a),
         Command::Fly(a) => fly::run(a),
+        Command::Record(a) => record::run(a),
         Command::Sitl(a) => sitl::run(a),
         Command::Demo(a) => demo::run(a),
         Command::Experiment(a) => experiment::run(a),
