@@ -5,6 +5,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+mod adapt;
 mod bench;
 mod common;
 mod demo;
@@ -42,6 +43,8 @@ enum Command {
     Demos(demos::DemosArgs),
     /// The companion runtime: fly a policy file against a vehicle over MAVLink.
     Fly(fly::FlyArgs),
+    /// Adapt a policy on site: K inner Reptile+GAIL steps flown over MAVLink (or offline).
+    Adapt(adapt::AdaptArgs),
     /// Record demonstrations while the vehicle's own controller flies (AUTO) over MAVLink.
     Record(record::RecordArgs),
     /// The bundled simulator as a MAVLink vehicle over UDP/TCP/serial.
@@ -62,6 +65,7 @@ pub fn main() -> ExitCode {
         Command::Eval(a) => eval::run(a),
         Command::Demos(a) => demos::run(a),
         Command::Fly(a) => fly::run(a),
+        Command::Adapt(a) => adapt::run(a),
         Command::Record(a) => record::run(a),
         Command::Sitl(a) => sitl::run(a),
         Command::Demo(a) => demo::run(a),
