@@ -151,6 +151,10 @@ pub struct SafetyEnvelope {
     pub margin_m: f64,
     /// Hand back when |pitch| exceeds this [rad].
     pub tilt_limit_rad: f64,
+    /// The position checked is the one this far ahead at the current
+    /// velocity [s], so a fast approach hands back early enough for AUTO to
+    /// brake (0: the position itself).
+    pub lookahead_s: f64,
     /// Take control again within the episode once AUTO has held this long
     /// and the vehicle is at least twice the margin inside the box and
     /// tilted less than half the limit; `None`: only in the next episode.
@@ -162,6 +166,7 @@ impl Default for SafetyEnvelope {
         SafetyEnvelope {
             margin_m: 0.3,
             tilt_limit_rad: 75f64.to_radians(),
+            lookahead_s: 0.25,
             resume_after: Some(Duration::from_secs(1)),
         }
     }
@@ -197,6 +202,8 @@ impl SafetyEnvelope {
     pub fn validate(&self) -> Result<(), ConfigError> {
         let ok = self.margin_m.is_finite()
             && self.margin_m >= 0.0
+            && self.lookahead_s.is_finite()
+            && self.lookahead_s >= 0.0
             && self.tilt_limit_rad.is_finite()
             && self.tilt_limit_rad > 0.0
             && self.tilt_limit_rad < std::f64::consts::FRAC_PI_2;
@@ -208,18 +215,21 @@ impl SafetyEnvelope {
     }
 
     /// The first rule `state` breaks in a box of `box_m` [m], with the margin
-    /// and tilt limit scaled by `scale` (1 to trip, 2 and ½ to resume).
+    /// and tilt limit scaled by `scale` (1 to trip, 2 and ½ to resume). The
+    /// position is looked [`Self::lookahead_s`] ahead; the reported value is
+    /// that predicted position.
     pub fn check(&self, state: &NedState, box_m: [f64; 2], scale: f64) -> Option<EnvelopeTrip> {
         let m = self.margin_m * scale;
-        let h = -state.z;
+        let h = -(state.z + state.vz * self.lookahead_s);
+        let x = state.x + state.vx * self.lookahead_s;
         if !(state.pitch.abs() < self.tilt_limit_rad / scale) {
             Some(EnvelopeTrip::Tilt(state.pitch))
         } else if !(h > m) {
             Some(EnvelopeTrip::Floor(h))
         } else if !(h < box_m[1] - m) {
             Some(EnvelopeTrip::Ceiling(h))
-        } else if !(state.x > m && state.x < box_m[0] - m) {
-            Some(EnvelopeTrip::Wall(state.x))
+        } else if !(x > m && x < box_m[0] - m) {
+            Some(EnvelopeTrip::Wall(x))
         } else {
             None
         }
@@ -277,7 +287,7 @@ pub enum ConfigError {
     BoxSize([f64; 2]),
     /// The envelope's margin is negative or not finite, or its tilt limit is
     /// not in (0, π/2).
-    #[error("safety envelope {0:?}: the margin must be finite and >= 0 m, the tilt limit in (0, 90) deg")]
+    #[error("safety envelope {0:?}: the margin and look-ahead must be finite and >= 0, the tilt limit in (0, 90) deg")]
     Envelope(SafetyEnvelope),
 }
 

@@ -1201,6 +1201,7 @@ fn enveloped() -> CompanionConfig {
         envelope: Some(SafetyEnvelope {
             margin_m: 0.5,
             tilt_limit_rad: 1.0,
+            lookahead_s: 0.0,
             resume_after: Some(Duration::from_millis(500)),
         }),
         ..CompanionConfig::default()
@@ -1420,6 +1421,10 @@ fn bad_envelopes_are_refused() {
             margin_m: f64::NAN,
             ..SafetyEnvelope::default()
         },
+        SafetyEnvelope {
+            lookahead_s: -1.0,
+            ..SafetyEnvelope::default()
+        },
     ] {
         let cfg = CompanionConfig {
             envelope: Some(e),
@@ -1427,4 +1432,24 @@ fn bad_envelopes_are_refused() {
         };
         assert!(matches!(cfg.validate(), Err(ConfigError::Envelope(_))));
     }
+}
+
+#[test]
+fn the_envelope_looks_ahead_at_the_velocity() {
+    let e = SafetyEnvelope::default();
+    let at = |z: f64, vz: f64| NedState {
+        x: 4.0,
+        z,
+        vz,
+        ..NedState::default()
+    };
+    // 1 m up, falling at 3 m/s: 0.25 m in 0.25 s, inside the margin.
+    assert!(matches!(
+        e.check(&at(-1.0, 3.0), [8.0, 8.0], 1.0),
+        Some(EnvelopeTrip::Floor(h)) if (h - 0.25).abs() < 1e-9
+    ));
+    assert_eq!(e.check(&at(-1.0, 0.0), [8.0, 8.0], 1.0), None);
+    // Climbing away from the floor is fine even inside the margin... until
+    // the prediction leaves it.
+    assert_eq!(e.check(&at(-0.2, -2.0), [8.0, 8.0], 1.0), None);
 }
