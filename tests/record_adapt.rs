@@ -9,9 +9,8 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use fly_support::*;
-use metafly::control::ObsPilot;
 use metafly::frames::{pwm_to_thrust, thrust_to_action};
-use metafly::learn::demos::{self, DemoGenConfig, DemoHeader, DemoWriter};
+use metafly::learn::demos::{self, DemoHeader, DemoWriter};
 use metafly::mav::codec::Decoder;
 use metafly::mav::proto::VehicleMsg;
 use metafly::mav::tlog::TlogReader;
@@ -42,23 +41,22 @@ fn meta_policy() -> PathBuf {
     root().join("policies/meta.json")
 }
 
-/// Demonstrations of the SITL's AUTO controller on `scenario`, made
-/// in-process (the same controller `metafly sitl` flies in AUTO, without
-/// the wall clock): what `metafly record` would collect, in a fraction of
-/// the time.
-fn auto_demos(dir: &Path, scenario: &str, pairs: usize, seed: u64) -> PathBuf {
+/// Demonstrations of the SITL's AUTO controller on `scenario`, `episodes`
+/// whole episodes from seed `first`, made in-process (the controller
+/// `metafly sitl` flies in AUTO, reset per episode, without the wall
+/// clock): what `metafly record` collects, in a fraction of the time.
+fn auto_demos(dir: &Path, scenario: &str, episodes: usize, first: u64) -> PathBuf {
     let sc = Scenario::shipped(scenario).unwrap();
-    let mut pilot = ObsPilot::new(&sc.params);
+    let d = metafly::experiments::adapt::auto_demos(&sc, first, episodes);
     let path = dir.join(format!("{scenario}-auto.jsonl"));
     let mut w = DemoWriter::create(
         &path,
         &DemoHeader::new(format!("AUTO on {scenario}"), "tests/record_adapt.rs"),
     )
     .unwrap();
-    demos::generate(&mut pilot, &sc, &DemoGenConfig::clean(pairs, seed), |p| {
-        w.push(p)
-    })
-    .unwrap();
+    for p in &d.pairs {
+        w.push(p).unwrap();
+    }
     w.finish().unwrap();
     path
 }
@@ -205,9 +203,9 @@ fn record_against_the_pymavlink_vehicle_uses_its_own_auto() {
 }
 
 #[test]
-fn adapt_in_lockstep_on_a_heavy_vehicle_improves_the_return() {
+fn adapt_in_lockstep_in_the_wind_improves_the_return() {
     let dir = tempdir();
-    let demos = auto_demos(dir.path(), "heavy", 3000, 77_000);
+    let demos = auto_demos(dir.path(), "windy", 4, 77_000);
     let out = dir.path().join("adapted.json");
     let port = free_udp_port();
     let mut ad = adapt(&[
@@ -223,7 +221,7 @@ fn adapt_in_lockstep_on_a_heavy_vehicle_improves_the_return() {
         "--flight-seconds-per-step",
         "10",
         "--eval-flights",
-        "8",
+        "12",
         "--out",
         out.to_str().unwrap(),
         "--json",
@@ -234,7 +232,7 @@ fn adapt_in_lockstep_on_a_heavy_vehicle_improves_the_return() {
         &format!("udpout:127.0.0.1:{port}"),
         "--lockstep",
         "--scenario",
-        "heavy",
+        "windy",
         "--seed",
         "4000",
     ]);
@@ -251,8 +249,9 @@ fn adapt_in_lockstep_on_a_heavy_vehicle_improves_the_return() {
         rows[0]["mean_return"].as_f64().unwrap(),
         rows[1]["mean_return"].as_f64().unwrap(),
     );
-    assert_eq!(rows[0]["flights"], 8, "{s}");
-    assert_eq!(rows[1]["flights"], 8, "{s}");
+    eprintln!("evaluation: {}", s["evaluation"]);
+    assert_eq!(rows[0]["flights"], 12, "{s}");
+    assert_eq!(rows[1]["flights"], 12, "{s}");
     assert!(after > before, "adapted {after} vs original {before}: {s}");
     assert_eq!(s["kept"], "Adapted", "{s}");
     let kept = PolicyFile::load(&out).unwrap();
@@ -263,7 +262,7 @@ fn adapt_in_lockstep_on_a_heavy_vehicle_improves_the_return() {
 #[test]
 fn adapt_against_the_pymavlink_vehicle_end_to_end() {
     let dir = tempdir();
-    let demos = auto_demos(dir.path(), "default", 1500, 78_000);
+    let demos = auto_demos(dir.path(), "default", 2, 78_000);
     let out = dir.path().join("py-adapted.json");
     let port = free_udp_port();
     let sim = python_sim(&[
@@ -456,7 +455,7 @@ fn wait_for(p: &Proc, what: &str, timeout: Duration) {
 #[test]
 fn a_lost_link_or_ctrl_c_keeps_the_input_and_writes_nothing() {
     let dir = tempdir();
-    let demos = auto_demos(dir.path(), "heavy", 600, 79_000);
+    let demos = auto_demos(dir.path(), "heavy", 1, 79_000);
     let policy = dir.path().join("meta.json");
     std::fs::copy(meta_policy(), &policy).unwrap();
     let before = std::fs::read(&policy).unwrap();
