@@ -352,13 +352,13 @@ impl Scorer {
                 };
                 self.abort(why);
             }
+            // A fallback to AUTO mid-flight: the policy lost control.
             Event::VehicleMode {
                 armed: true, mode, ..
-            } if *mode != Some(Mode::Offboard) => {
-                // A fallback to AUTO mid-flight: the policy lost control.
-                if self.flight.as_ref().is_some_and(|f| f.started) {
-                    self.abort(Failure::NonFinite);
-                }
+            } if *mode != Some(Mode::Offboard)
+                && self.flight.as_ref().is_some_and(|f| f.started) =>
+            {
+                self.abort(Failure::NonFinite);
             }
             Event::Step(s) => self.pairer.step((**s).clone()),
             Event::Servo {

@@ -142,10 +142,11 @@ impl Recorder {
             Event::Servo {
                 time_usec,
                 servo_raw,
-            } => match self.pairer.servo(*time_usec, *servo_raw) {
-                Some(tr) => self.on_transition(&tr, &mut out),
-                None => {}
-            },
+            } => {
+                if let Some(tr) = self.pairer.servo(*time_usec, *servo_raw) {
+                    self.on_transition(&tr, &mut out)
+                }
+            }
             _ => {}
         }
         out

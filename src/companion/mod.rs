@@ -222,13 +222,15 @@ impl SafetyEnvelope {
         let m = self.margin_m * scale;
         let h = -(state.z + state.vz * self.lookahead_s);
         let x = state.x + state.vx * self.lookahead_s;
-        if !(state.pitch.abs() < self.tilt_limit_rad / scale) {
+        // A NaN anywhere trips (the companion never passes one, but the
+        // envelope must not be the place that trusts it).
+        if state.pitch.is_nan() || state.pitch.abs() >= self.tilt_limit_rad / scale {
             Some(EnvelopeTrip::Tilt(state.pitch))
-        } else if !(h > m) {
+        } else if h.is_nan() || h <= m {
             Some(EnvelopeTrip::Floor(h))
-        } else if !(h < box_m[1] - m) {
+        } else if h >= box_m[1] - m {
             Some(EnvelopeTrip::Ceiling(h))
-        } else if !(x > m && x < box_m[0] - m) {
+        } else if x.is_nan() || x <= m || x >= box_m[0] - m {
             Some(EnvelopeTrip::Wall(x))
         } else {
             None
