@@ -426,7 +426,11 @@ impl Status {
         if self.stale {
             s += "  STALE";
         }
-        s += &format!("  ep {}/{}", self.episodes_done, self.episodes);
+        if self.episodes == u32::MAX {
+            s += &format!("  ep {}", self.episodes_done);
+        } else {
+            s += &format!("  ep {}/{}", self.episodes_done, self.episodes);
+        }
         let refused = self.stats.refused() + link.map_or(0, |l| l.refused);
         match link {
             Some(l) => {
@@ -1414,7 +1418,9 @@ impl Companion {
             (Pilot::Policy, Some(_)) => (false, Mode::Auto),
             (Pilot::Vehicle { arm }, _) => (arm, Mode::Auto),
         };
-        let need_arm = want_arm && !armed;
+        // Arming before a target is known would start an episode whose
+        // first states cannot be observed (no target, no observation).
+        let need_arm = want_arm && !armed && self.target().is_some();
         let need_mode = self.mode != Some(want_mode) && (want_arm || armed);
         if !need_arm && !need_mode {
             self.next_retry = None;
