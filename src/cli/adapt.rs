@@ -352,7 +352,8 @@ impl Scorer {
                 };
                 self.abort(why);
             }
-            // A fallback to AUTO mid-flight: the policy lost control.
+            // A fallback to AUTO mid-flight: the policy lost control. No
+            // `Failure` names it; `NonFinite` ("never flown on") is closest.
             Event::VehicleMode {
                 armed: true, mode, ..
             } if *mode != Some(Mode::Offboard)
@@ -403,27 +404,18 @@ impl Scorer {
     }
 
     fn finish(&mut self, f: Flight) {
-        if !f.started {
+        // Started means at least one scored step.
+        let Some(t) = &f.last else {
             return;
-        }
-        let (fail, dist) = match &f.last {
-            Some(t) => (
-                failure(&t.to.obs),
-                (t.to.state.x - f64::from(t.to.target[0]))
-                    .hypot(t.to.state.z - f64::from(t.to.target[1])),
-            ),
-            None => (None, f64::INFINITY),
         };
+        let dist = (t.to.state.x - f64::from(t.to.target[0]))
+            .hypot(t.to.state.z - f64::from(t.to.target[1]));
         self.outcomes.push(EpisodeOutcome {
             seed: self.outcomes.len() as u64,
             ret: f.ret,
             length: f.length,
-            failure: f.over.or(fail),
-            final_distance_m: if f.over.is_some() {
-                f64::INFINITY
-            } else {
-                dist
-            },
+            failure: f.over.or(failure(&t.to.obs)),
+            final_distance_m: dist,
         });
     }
 }
