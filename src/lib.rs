@@ -13,9 +13,9 @@
 //! | [`control`] | model-based controllers on the true dynamics: the SITL's AUTO mode, a second expert |
 //! | [`nn`] | MLPs with exact hand-written gradients, Gaussian policy head, Adam |
 //! | [`policy`] | the [`policy::Policy`] trait, the versioned policy file with its frozen normaliser |
-//! | [`learn`] | rollouts, PPO, GAIL, Reptile, demonstrations |
+//! | [`learn`] | rollouts, PPO, GAIL, Reptile, distillation of the AUTO controller, on-site adaptation (sans-IO: callers fly the sampler), demonstrations, evaluation |
 //! | [`mav`] | the planar protocol types, MAVLink message mapping (the only code naming generated MAVLink types), tlog, link statistics, MAVLink 2 signing |
-//! | [`companion`] | the sans-IO companion state machine (`handle_message(now, ..)`, `handle_timeout(now)`, `poll_transmit()`) |
+//! | [`companion`] | the sans-IO companion state machine (`handle_message(now, ..)`, `handle_timeout(now)`, `poll_transmit()`): who flies (policy in OFFBOARD or the vehicle in AUTO), safety envelope, state/servo pairing for recording |
 //! | [`vehicle`] | the SITL vehicle state machine: modes, arming, AUTO controller, lockstep, episodes |
 //! | [`io`] | tokio drivers: UDP/TCP/serial links, timers, shutdown |
 //! | [`bench`](mod@bench) | `metafly bench` measurements |
