@@ -119,6 +119,85 @@ pub fn overlay_config(base: &PpoConfig, text: &str) -> Result<PpoConfig> {
     Ok(toml::Value::Table(table).try_into()?)
 }
 
+/// Checkpoint selection shared by the trainers: each scored checkpoint is
+/// evaluated deterministically on the validation episodes, and the best
+/// (fewest failures, then highest mean return) is kept.
+struct Selector<'a> {
+    scenario: &'a Scenario,
+    seed: u64,
+    episodes: usize,
+    threads: usize,
+    /// (failures, mean return, file) of the best so far.
+    best: Option<(usize, f64, PolicyFile)>,
+}
+
+impl<'a> Selector<'a> {
+    fn new(scenario: &'a Scenario, seed: u64, episodes: usize, threads: usize) -> Self {
+        Selector {
+            scenario,
+            seed,
+            episodes,
+            threads,
+            best: None,
+        }
+    }
+
+    /// Scores `file`; returns its (mean return, failure rate) as CSV fields.
+    fn score(&mut self, file: PolicyFile) -> (String, String) {
+        let v = evaluate_parallel(&file, self.scenario, self.seed, self.episodes, self.threads);
+        let fails = (v.failure_rate * v.episodes as f64).round() as usize;
+        let better = self
+            .best
+            .as_ref()
+            .is_none_or(|(f, m, _)| fails < *f || (fails == *f && v.mean_return > *m));
+        if better {
+            self.best = Some((fails, v.mean_return, file));
+        }
+        (
+            format!("{:.3}", v.mean_return),
+            format!("{:.4}", v.failure_rate),
+        )
+    }
+
+    /// The selected checkpoint (said on stderr), if any was scored.
+    fn take(self) -> Option<PolicyFile> {
+        let (fails, mean, file) = self.best?;
+        eprintln!(
+            "selected the checkpoint at {} env steps: {fails} failures in {} validation episodes from seed {}, mean return {mean:.1}",
+            file.provenance.env_steps, self.episodes, self.seed
+        );
+        Some(file)
+    }
+}
+
+/// The end of every trainer: the final deterministic evaluation on seeds
+/// 1000.. into the provenance (with the run's steps and wall time, and the
+/// chosen checkpoint's steps when selection chose an earlier one), then
+/// the atomic write.
+#[allow(clippy::too_many_arguments)]
+fn finish_file(
+    mut file: PolicyFile,
+    seed: u64,
+    run_steps: u64,
+    wall: f64,
+    scenario: &Scenario,
+    eval_episodes: usize,
+    threads: usize,
+    out: &std::path::Path,
+) -> Result<Option<EvalSummary>> {
+    let steps_at = file.provenance.env_steps;
+    let eval = (eval_episodes > 0)
+        .then(|| evaluate_parallel(&file, scenario, 1000, eval_episodes, threads));
+    file.provenance = provenance(seed, run_steps, wall, eval.as_ref());
+    if steps_at != run_steps {
+        if let Some(e) = file.provenance.evaluation.as_mut() {
+            e.insert("selected_at_env_steps".into(), steps_at.into());
+        }
+    }
+    save_policy(&file, out)?;
+    Ok(eval)
+}
+
 /// [`evaluate`] split over `threads` scoped threads (episode seeds and
 /// results are those of the sequential call).
 pub fn evaluate_parallel(
@@ -237,8 +316,12 @@ fn ppo(a: PpoArgs) -> Result<ExitCode> {
             provenance(a.seed, ppo.env_steps, wall, None),
         )
     };
-    // (failures, mean return, file) of the best validated checkpoint.
-    let mut best: Option<(usize, f64, PolicyFile)> = None;
+    let mut selector = Selector::new(
+        &eval_scenario,
+        a.select_seed,
+        a.select_episodes,
+        cfg.threads,
+    );
     let mut next_select = a.select_every.max(a.select_after);
     while ppo.env_steps < a.steps {
         let k = ppo.iteration % venvs.len();
@@ -247,25 +330,7 @@ fn ppo(a: PpoArgs) -> Result<ExitCode> {
         let mut val = (String::new(), String::new());
         if a.select_every > 0 && (ppo.env_steps >= next_select || last) {
             next_select = ppo.env_steps + a.select_every;
-            let file = snapshot(&ppo, t0.elapsed().as_secs_f64())?;
-            let v = evaluate_parallel(
-                &file,
-                &eval_scenario,
-                a.select_seed,
-                a.select_episodes,
-                cfg.threads,
-            );
-            let fails = (v.failure_rate * v.episodes as f64).round() as usize;
-            val = (
-                format!("{:.3}", v.mean_return),
-                format!("{:.4}", v.failure_rate),
-            );
-            let better = best
-                .as_ref()
-                .is_none_or(|(f, m, _)| fails < *f || (fails == *f && v.mean_return > *m));
-            if better {
-                best = Some((fails, v.mean_return, file));
-            }
+            val = selector.score(snapshot(&ppo, t0.elapsed().as_secs_f64())?);
         }
         curve.row(&[
             s.env_steps.to_string(),
@@ -296,28 +361,20 @@ fn ppo(a: PpoArgs) -> Result<ExitCode> {
     let wall = t0.elapsed().as_secs_f64();
     bar.finish_and_clear();
     drop(venvs);
-    let file = match best {
-        Some((fails, mean, file)) => {
-            eprintln!(
-                "selected the checkpoint at {} env steps: {fails} failures in {} validation episodes from seed {}, mean return {mean:.1}",
-                file.provenance.env_steps, a.select_episodes, a.select_seed
-            );
-            file
-        }
+    let file = match selector.take() {
+        Some(f) => f,
         None => snapshot(&ppo, wall)?,
     };
-    let steps_at = file.provenance.env_steps;
-    let eval = (a.eval_episodes > 0)
-        .then(|| evaluate_parallel(&file, &eval_scenario, 1000, a.eval_episodes, cfg.threads));
-    let mut file = file;
-    // Steps and wall time are the run's (what it cost to find this policy).
-    file.provenance = provenance(a.seed, ppo.env_steps, wall, eval.as_ref());
-    if steps_at != ppo.env_steps {
-        if let Some(e) = file.provenance.evaluation.as_mut() {
-            e.insert("selected_at_env_steps".into(), steps_at.into());
-        }
-    }
-    save_policy(&file, &a.out)?;
+    let eval = finish_file(
+        file,
+        a.seed,
+        ppo.env_steps,
+        wall,
+        &eval_scenario,
+        a.eval_episodes,
+        cfg.threads,
+        &a.out,
+    )?;
     eprintln!(
         "trained {} env steps in {:.1} s ({:.0} steps/s); wrote {} and {}",
         ppo.env_steps,
@@ -467,7 +524,7 @@ fn distill(a: DistillArgs) -> Result<ExitCode> {
             provenance(a.seed, l.env_steps, wall, None),
         )
     };
-    let mut best: Option<(usize, f64, PolicyFile)> = None;
+    let mut selector = Selector::new(&eval_scenario, a.select_seed, a.select_episodes, a.threads);
     while learner.env_steps < a.steps {
         let s = learner.round(&mut venvs);
         let last = learner.env_steps >= a.steps;
@@ -476,25 +533,7 @@ fn distill(a: DistillArgs) -> Result<ExitCode> {
             && s.round > a.select_after
             && (s.round.is_multiple_of(a.select_every) || last)
         {
-            let file = snapshot(&learner, t0.elapsed().as_secs_f64())?;
-            let v = evaluate_parallel(
-                &file,
-                &eval_scenario,
-                a.select_seed,
-                a.select_episodes,
-                a.threads,
-            );
-            let fails = (v.failure_rate * v.episodes as f64).round() as usize;
-            val = (
-                format!("{:.3}", v.mean_return),
-                format!("{:.4}", v.failure_rate),
-            );
-            let better = best
-                .as_ref()
-                .is_none_or(|(f, m, _)| fails < *f || (fails == *f && v.mean_return > *m));
-            if better {
-                best = Some((fails, v.mean_return, file));
-            }
+            val = selector.score(snapshot(&learner, t0.elapsed().as_secs_f64())?);
         }
         curve.row(&[
             s.env_steps.to_string(),
@@ -527,27 +566,20 @@ fn distill(a: DistillArgs) -> Result<ExitCode> {
     let wall = t0.elapsed().as_secs_f64();
     bar.finish_and_clear();
     drop(venvs);
-    let file = match best {
-        Some((fails, mean, file)) => {
-            eprintln!(
-                "selected the checkpoint at {} env steps: {fails} failures in {} validation episodes from seed {}, mean return {mean:.1}",
-                file.provenance.env_steps, a.select_episodes, a.select_seed
-            );
-            file
-        }
+    let file = match selector.take() {
+        Some(f) => f,
         None => snapshot(&learner, wall)?,
     };
-    let steps_at = file.provenance.env_steps;
-    let eval = (a.eval_episodes > 0)
-        .then(|| evaluate_parallel(&file, &eval_scenario, 1000, a.eval_episodes, a.threads));
-    let mut file = file;
-    file.provenance = provenance(a.seed, learner.env_steps, wall, eval.as_ref());
-    if steps_at != learner.env_steps {
-        if let Some(e) = file.provenance.evaluation.as_mut() {
-            e.insert("selected_at_env_steps".into(), steps_at.into());
-        }
-    }
-    save_policy(&file, &a.out)?;
+    let eval = finish_file(
+        file,
+        a.seed,
+        learner.env_steps,
+        wall,
+        &eval_scenario,
+        a.eval_episodes,
+        a.threads,
+        &a.out,
+    )?;
     eprintln!(
         "distilled {} env steps ({} labelled samples, {} rounds) in {:.1} s ({:.0} steps/s); wrote {} and {}",
         learner.env_steps,
@@ -990,26 +1022,18 @@ fn run_learner(
         trained.model.clone(),
         params.clone(),
         normaliser.clone(),
-        provenance(a.seed, trained.env_steps, wall, None),
+        provenance(a.seed, steps_at, wall, None),
     )?;
-    let eval = (a.eval_episodes > 0).then(|| {
-        let mut p = file.policy();
-        evaluate(
-            &mut p,
-            |s| scenario.episode_params(s),
-            1000,
-            a.eval_episodes,
-        )
-        .0
-    });
-    let mut file = file;
-    file.provenance = provenance(a.seed, trained.env_steps, wall, eval.as_ref());
-    if steps_at != trained.env_steps {
-        if let Some(e) = file.provenance.evaluation.as_mut() {
-            e.insert("selected_at_env_steps".into(), steps_at.into());
-        }
-    }
-    save_policy(&file, &a.out)?;
+    let eval = finish_file(
+        file,
+        a.seed,
+        trained.env_steps,
+        wall,
+        &scenario,
+        a.eval_episodes,
+        a.threads,
+        &a.out,
+    )?;
     eprintln!(
         "{}: trained {} env steps ({} episodes) in {:.1} s ({:.0} steps/s); wrote {} and {}",
         learner.name(),
