@@ -45,7 +45,7 @@ use metafly::companion::{
     Companion, CompanionConfig, Event, HandBack, OnShutdown, Pilot, SafetyEnvelope,
 };
 use metafly::io::url::DEFAULT_COMPANION;
-use metafly::io::{Connection, Driver, DriverOptions, IoError, Link, Note};
+use metafly::io::{Connection, Driver, IoError, Link, Note};
 use metafly::learn::adapt::{
     adapt_offline, choose, AdaptConfig, Adapter, Choice, InnerStepReport, Segment, SegmentEnd,
 };
@@ -57,7 +57,7 @@ use metafly::mav::LinkStats;
 use metafly::policy::PolicyFile;
 use metafly::sim::obs::{failure, Failure, FAILURE_REWARD};
 
-use super::fly::{runtime, seconds, COMPANION_COMPID};
+use super::fly::{runtime, seconds};
 use super::link_opts;
 use super::record::step_reward;
 
@@ -645,21 +645,7 @@ impl Signals {
         let s = Arc::new(Signals::default());
         let s2 = s.clone();
         tokio::spawn(async move {
-            #[cfg(unix)]
-            let term = async {
-                match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-                    Ok(mut t) => {
-                        t.recv().await;
-                    }
-                    Err(_) => std::future::pending().await,
-                }
-            };
-            #[cfg(not(unix))]
-            let term = std::future::pending::<()>();
-            tokio::select! {
-                _ = tokio::signal::ctrl_c() => {}
-                _ = term => {}
-            }
+            super::fly::interrupted().await;
             s2.fired.store(true, Ordering::SeqCst);
             s2.notify.notify_waiters();
         });
@@ -834,18 +820,8 @@ async fn online(a: &AdaptArgs, s: Setup) -> Result<ExitCode> {
         a.steps,
         steps_per_inner as f64 / RATE_HZ
     );
-    let mut driver = Driver::new(
-        companion,
-        link_opts::signer_for(own_sysid, COMPANION_COMPID, signing.as_ref()),
-        vec![link],
-        tlog,
-        DriverOptions {
-            peer_timeout: Some(timeout),
-            silence_timeout: Some(timeout),
-            latency_samples: 0,
-        },
-    );
-    let keeper = link_opts::enable(&mut driver, signing.as_ref())?;
+    let (driver, keeper) =
+        link_opts::companion_driver(companion, own_sysid, signing.as_ref(), link, tlog, timeout)?;
     let mut on = Online {
         driver,
         keeper,

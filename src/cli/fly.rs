@@ -24,7 +24,7 @@ use clap::Args;
 use metafly::companion::{Companion, CompanionConfig, DoneReason, Event, Request, Step};
 use metafly::io::url::DEFAULT_COMPANION;
 use metafly::io::usage::{Usage, UsageSummary};
-use metafly::io::{Connection, Driver, DriverOptions, IoError, Link, Note};
+use metafly::io::{Connection, IoError, Link, Note};
 use metafly::mav::proto::{AckResult, Mode};
 use metafly::mav::tlog::TlogWriter;
 use metafly::mav::LinkStats;
@@ -203,6 +203,14 @@ pub async fn stop_signal(duration: Option<Duration>, why: Rc<Cell<Option<Stop>>>
             None => std::future::pending().await,
         }
     };
+    tokio::select! {
+        _ = interrupted() => why.set(Some(Stop::Signal)),
+        _ = timer => why.set(Some(Stop::Duration)),
+    }
+}
+
+/// Resolves at Ctrl-C (SIGINT) or SIGTERM.
+pub async fn interrupted() {
     #[cfg(unix)]
     let term = async {
         match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
@@ -215,9 +223,8 @@ pub async fn stop_signal(duration: Option<Duration>, why: Rc<Cell<Option<Stop>>>
     #[cfg(not(unix))]
     let term = std::future::pending::<()>();
     tokio::select! {
-        _ = tokio::signal::ctrl_c() => why.set(Some(Stop::Signal)),
-        _ = term => why.set(Some(Stop::Signal)),
-        _ = timer => why.set(Some(Stop::Duration)),
+        _ = tokio::signal::ctrl_c() => {}
+        _ = term => {}
     }
 }
 
@@ -303,19 +310,8 @@ async fn fly(cfg: FlyConfig) -> Result<ExitCode> {
         Some((p, w)) => (Some(p), Some(w)),
         None => (None, None),
     };
-    let mut driver = Driver::new(
-        companion,
-        link_opts::signer_for(own_sysid, COMPANION_COMPID, signing.as_ref()),
-        vec![link],
-        tlog,
-        DriverOptions {
-            peer_timeout: Some(timeout),
-            silence_timeout: Some(timeout),
-            latency_samples: 0,
-        },
-    );
-
-    let keeper = link_opts::enable(&mut driver, signing.as_ref())?;
+    let (mut driver, keeper) =
+        link_opts::companion_driver(companion, own_sysid, signing.as_ref(), link, tlog, timeout)?;
     let why = Rc::new(Cell::new(None));
     let start_usage = Usage::now();
     let mut seen: Vec<EpisodeSeen> = Vec::new();

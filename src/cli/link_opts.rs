@@ -11,9 +11,10 @@ use std::time::{Duration, SystemTime};
 use anyhow::{Context, Result};
 use clap::Args;
 
-use metafly::io::{Driver, Endpoint};
+use metafly::companion::Companion;
+use metafly::io::{Driver, DriverOptions, Endpoint, Link};
 use metafly::mav::signing::{timestamp_from_unix_micros, Signer, SigningConfig, SigningKey};
-use metafly::mav::tlog::unix_micros;
+use metafly::mav::tlog::{unix_micros, TlogWriter};
 use metafly::mav::Encoder;
 
 /// How far ahead of the last used timestamp the file's reservation is put
@@ -200,6 +201,32 @@ pub fn signer_for(sysid: u8, compid: u8, signing: Option<&LinkSigning>) -> Encod
         e.set_signer(Some(Signer::new(&s.config)));
     }
     e
+}
+
+/// The driver of a companion command (`fly`, `record`, `adapt`): one link,
+/// the companion's encoder (signing when asked), `timeout` for a vehicle
+/// that is never heard or goes silent; signing enabled as [`enable`] does.
+pub fn companion_driver(
+    companion: Companion,
+    sysid: u8,
+    signing: Option<&LinkSigning>,
+    link: Link,
+    tlog: Option<TlogWriter<std::fs::File>>,
+    timeout: Duration,
+) -> Result<(Driver<Companion>, Option<TimestampKeeper>)> {
+    let mut driver = Driver::new(
+        companion,
+        signer_for(sysid, super::fly::COMPANION_COMPID, signing),
+        vec![link],
+        tlog,
+        DriverOptions {
+            peer_timeout: Some(timeout),
+            silence_timeout: Some(timeout),
+            latency_samples: 0,
+        },
+    );
+    let keeper = enable(&mut driver, signing)?;
+    Ok((driver, keeper))
 }
 
 /// Runs `fut` (a driver's run) with the keeper renewing the reservation

@@ -34,7 +34,7 @@ use clap::Args;
 use metafly::companion::pairs::{Pairer, Transition};
 use metafly::companion::{Companion, CompanionConfig, Event, OnShutdown, Pilot};
 use metafly::io::url::DEFAULT_COMPANION;
-use metafly::io::{Connection, Driver, DriverOptions, IoError, Link, Note};
+use metafly::io::{Connection, IoError, Link, Note};
 use metafly::learn::demos::{DemoHeader, DemoPair, DemoWriter};
 use metafly::mav::proto::{AckResult, Mode};
 use metafly::mav::tlog::TlogWriter;
@@ -42,7 +42,7 @@ use metafly::policy::Policy;
 use metafly::sim::obs::{failure, shaped_reward, FAILURE_REWARD};
 use metafly::sim::{Action, Obs};
 
-use super::fly::{runtime, seconds, stop_signal, Stop, COMPANION_COMPID};
+use super::fly::{runtime, seconds, stop_signal, Stop};
 use super::link_opts;
 
 #[derive(Args, Debug)]
@@ -289,18 +289,8 @@ async fn record(
         a.out.display(),
         super::fly::signing_text(signing.as_ref())
     );
-    let mut driver = Driver::new(
-        companion,
-        link_opts::signer_for(own_sysid, COMPANION_COMPID, signing.as_ref()),
-        vec![link],
-        tlog,
-        DriverOptions {
-            peer_timeout: Some(timeout),
-            silence_timeout: Some(timeout),
-            latency_samples: 0,
-        },
-    );
-    let keeper = link_opts::enable(&mut driver, signing.as_ref())?;
+    let (mut driver, keeper) =
+        link_opts::companion_driver(companion, own_sysid, signing.as_ref(), link, tlog, timeout)?;
     let why = Rc::new(Cell::new(None));
     let enough = Rc::new(tokio::sync::Notify::new());
     let writer = RefCell::new(Some(writer));
