@@ -2,7 +2,8 @@
 //! against `sitl/pymavlink_sim.py` signing with pymavlink's own
 //! implementation (the same passphrase flies; a wrong key is refused by
 //! either side), and against `metafly sitl` (a signing vehicle refuses an
-//! unsigned companion; the persisted timestamp only moves forward).
+//! unsigned companion; the persisted timestamp only moves forward), and
+//! `record` / `adapt` signing against pymavlink.
 
 mod fly_support;
 
@@ -241,4 +242,75 @@ fn signed_fly_against_signed_sitl_and_the_timestamp_file_moves_forward() {
     // One timestamp per frame sent, all above the stored one.
     let sent = s["frames_sent"].as_u64().unwrap();
     assert!(after >= ahead + sent, "{after} vs {ahead} + {sent}");
+}
+
+#[test]
+fn record_and_adapt_sign_against_pymavlink_signing() {
+    let dir = tempdir();
+    let pass = "metafly record and adapt";
+    // record: the vehicle's AUTO flies, every frame both ways signed.
+    let out = dir.path().join("signed.jsonl");
+    let port = free_udp_port();
+    let mut rec = {
+        let mut cmd = metafly();
+        cmd.args(["record", "--connect", &format!("udpin:127.0.0.1:{port}")])
+            .args([
+                "--out",
+                out.to_str().unwrap(),
+                "--pairs",
+                "120",
+                "--json",
+                "-q",
+            ])
+            .args(["--sign-passphrase", pass]);
+        Proc::spawn("metafly record", &mut cmd)
+    };
+    let mut sim = python_sim(&[
+        "--connect",
+        &format!("udpout:127.0.0.1:{port}"),
+        "--episodes",
+        "1",
+        "--seed",
+        "1005",
+        "--sign-passphrase",
+        pass,
+    ]);
+    let status = rec.wait(LONG);
+    assert!(status.success(), "{status}: {}", rec.stderr());
+    let s = last_json(&mut rec);
+    assert_eq!(s["pairs"], 120, "{s}");
+    assert_eq!(s["link"]["signed_frames"], s["link"]["frames"], "{s}");
+    assert_eq!(s["link"]["unsigned"], 0, "{s}");
+    assert_eq!(metafly::learn::demos::read(&out).unwrap().pairs.len(), 120);
+    assert!(sim.wait(LONG).success(), "{}", sim.stderr());
+    // adapt with a wrong key hears nothing it accepts: it gives up, keeps
+    // the input and writes nothing.
+    let port = free_udp_port();
+    let adapted = dir.path().join("adapted.json");
+    let _sim = python_sim(&[
+        "--connect",
+        &format!("udpout:127.0.0.1:{port}"),
+        "--lockstep",
+        "--sign-passphrase",
+        pass,
+    ]);
+    let mut ad = {
+        let mut cmd = metafly();
+        cmd.args(["adapt", "--connect", &format!("udpin:127.0.0.1:{port}")])
+            .args(["--lockstep", "--steps", "1", "--timeout", "3", "-q"])
+            .args([
+                "--policy",
+                root().join("policies/meta.json").to_str().unwrap(),
+            ])
+            .args(["--demos", out.to_str().unwrap()])
+            .args(["--out", adapted.to_str().unwrap()])
+            .args(["--sign-passphrase", "another passphrase"]);
+        Proc::spawn("metafly adapt", &mut cmd)
+    };
+    let status = ad.wait(LONG);
+    let err = ad.stderr();
+    assert!(!status.success(), "{err}");
+    // The vehicle's frames arrived and every one was refused.
+    assert!(err.contains(" 0 valid frames"), "{err}");
+    assert!(!adapted.exists());
 }
