@@ -91,6 +91,10 @@ pub const CHOOSE_EPISODES: usize = 10;
 pub const EVAL_SEED: u64 = 1000;
 /// First validation seed of the keep-the-better choice.
 pub const CHOOSE_SEED: u64 = 7000;
+/// First episode seed of the validation block on which the adaptation
+/// defaults were chosen ([`validate`]), disjoint from the evaluation
+/// episodes, so the reported figures are not a selection.
+pub const VALIDATION_SEED: u64 = 5000;
 
 /// `episodes` AUTO demonstrations on `scenario` from episode seed `first`
 /// (the pilot reset per episode, as the SITL's AUTO starts each flight).
@@ -169,6 +173,7 @@ pub fn adapt_and_evaluate(
     sc: &Scenario,
     cfg: &AdaptConfig,
     seed: u64,
+    eval_seed: u64,
     n_eval: usize,
     eval_at: &[u32],
     log: &mut dyn FnMut(&str),
@@ -195,11 +200,51 @@ pub fn adapt_and_evaluate(
             ));
         }
         if eval_at.contains(&r.step) || r.step == cfg.steps {
-            let e = evaluate_on(&mut ad.policy().policy(), sc, EVAL_SEED, n_eval, |_| {});
+            let e = evaluate_on(&mut ad.policy().policy(), sc, eval_seed, n_eval, |_| {});
             out.push((r.step, e, compute));
         }
     }
     Ok((ad.policy(), out))
+}
+
+/// K = 5 of `cfg` with `demo_episodes` AUTO demo episodes per seed, scored
+/// on the validation block [`VALIDATION_SEED`].. (never the evaluation
+/// episodes): per scenario of [`SCENARIOS`], the mean % of AUTO's return
+/// and the mean failure rate (%) over `seeds`. This is what configurations
+/// are chosen on.
+pub fn validate(
+    meta: &PolicyFile,
+    cfg: &AdaptConfig,
+    demo_episodes: usize,
+    seeds: u64,
+    n_eval: usize,
+    log: &mut dyn FnMut(&str),
+) -> Result<Vec<(f64, f64)>, AdaptExperimentError> {
+    let mut out = Vec::new();
+    for name in SCENARIOS {
+        let sc = Scenario::shipped(name)?;
+        let auto = evaluate_auto(&sc, VALIDATION_SEED, n_eval);
+        let (mut p, mut f) = (Vec::new(), Vec::new());
+        for seed in 0..seeds {
+            let demos = auto_demos(&sc, demo_seed_base(seed), demo_episodes);
+            let (_, ev) = adapt_and_evaluate(
+                meta,
+                &demos,
+                &sc,
+                cfg,
+                seed,
+                VALIDATION_SEED,
+                n_eval,
+                &[],
+                log,
+            )?;
+            let (_, e, _) = ev.last().cloned().expect("K >= 1 evaluates once");
+            p.push(100.0 * e.mean_return / auto.mean_return);
+            f.push(100.0 * e.failure_rate);
+        }
+        out.push((mean_ci(&p).0, mean_ci(&f).0));
+    }
+    Ok(out)
 }
 
 /// The alternatives measured against the default (name, configuration).
@@ -264,6 +309,39 @@ pub fn alternatives() -> Vec<(&'static str, AdaptConfig)> {
                 ..d()
             },
         ),
+        (
+            "all actor weights, lr 3e-5",
+            AdaptConfig {
+                trainable: Trainable::All,
+                bc_lr: 3e-5,
+                policy_lr: 3e-5,
+                ..d()
+            },
+        ),
+        (
+            "all actor weights + proximal L2 1.0 to the meta-parameters",
+            AdaptConfig {
+                trainable: Trainable::All,
+                prox_l2: 1.0,
+                ..d()
+            },
+        ),
+        (
+            "other actor weights at 0.03x the biases' step",
+            AdaptConfig {
+                other_lr_scale: 0.03,
+                ..d()
+            },
+        ),
+        (
+            "recovery demo pairs (t < 60) drawn 3x as often in BC",
+            AdaptConfig {
+                bc_early_steps: 60,
+                bc_early_weight: 3.0,
+                ..d()
+            },
+        ),
+        ("bc_lr 1e-3", AdaptConfig { bc_lr: 1e-3, ..d() }),
         (
             "all weights + plain BC + no discriminator pretraining",
             AdaptConfig {
@@ -349,8 +427,17 @@ pub fn run(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Report, AdaptExperi
             let dp = demos.pairs.len();
             push(&mut rows, "meta", seed, 0, 0, dp, unadapted.clone(), 0.0);
             // Meta-policy adaptation, evaluated after K = 1, 3, 5.
-            let (adapted, evals) =
-                adapt_and_evaluate(&meta, &demos, &sc, &cfg, seed, n_eval, &[1, 3, 5], log)?;
+            let (adapted, evals) = adapt_and_evaluate(
+                &meta,
+                &demos,
+                &sc,
+                &cfg,
+                seed,
+                EVAL_SEED,
+                n_eval,
+                &[1, 3, 5],
+                log,
+            )?;
             for (k, e, c) in evals {
                 let flight = k as usize * FLIGHT_STEPS_PER_INNER;
                 push(&mut rows, "meta + adaptation", seed, k, flight, dp, e, c);
@@ -667,6 +754,7 @@ fn alternatives_table(
                     sc,
                     &cfg,
                     seed,
+                    EVAL_SEED,
                     n_eval,
                     &[],
                     log,

@@ -195,6 +195,20 @@ pub struct AdaptConfig {
     pub max_bc_loss: f64,
     /// Consecutive rollbacks before [`AdaptError::Diverged`].
     pub max_rollbacks: u32,
+    /// Proximal regularisation: `prox_l2 · ½‖θ − θ_meta‖²` on the trainable
+    /// actor parameters is added to every behaviour-cloning and PPO step
+    /// (iMAML-style: adaptation stays near the meta-parameters; 0 = off).
+    pub prox_l2: f64,
+    /// Demo pairs with step index `t` below this (the recovery right after
+    /// the throw) are drawn `bc_early_weight` times as often into the
+    /// behaviour-cloning minibatches (0 = uniform).
+    pub bc_early_steps: u32,
+    /// Relative sampling weight of those early demo pairs (≥ 1).
+    pub bc_early_weight: f64,
+    /// The actor parameters outside `trainable` move too, by this fraction
+    /// of each Adam step (0 = frozen): the non-trainable weights get a
+    /// learning rate `other_lr_scale` times the trainable ones'.
+    pub other_lr_scale: f64,
 }
 
 impl Default for AdaptConfig {
@@ -228,6 +242,10 @@ impl Default for AdaptConfig {
             max_kl: 0.5,
             max_bc_loss: 2.0,
             max_rollbacks: 3,
+            prox_l2: 0.0,
+            bc_early_steps: 0,
+            bc_early_weight: 1.0,
+            other_lr_scale: 0.0,
         }
     }
 }
@@ -262,6 +280,8 @@ impl AdaptConfig {
             ("vf_coef", self.vf_coef),
             ("ent_coef", self.ent_coef),
             ("bc_weight", self.bc_weight),
+            ("prox_l2", self.prox_l2),
+            ("other_lr_scale", self.other_lr_scale),
         ] {
             if !(v >= 0.0 && v.is_finite()) {
                 return bad(format!("{k} must be finite and >= 0, got {v}"));
@@ -271,6 +291,12 @@ impl AdaptConfig {
             return bad(format!(
                 "min_log_std must be finite, got {}",
                 self.min_log_std
+            ));
+        }
+        if !(self.bc_early_weight >= 1.0 && self.bc_early_weight.is_finite()) {
+            return bad(format!(
+                "bc_early_weight must be finite and >= 1, got {}",
+                self.bc_early_weight
             ));
         }
         if self.max_rollbacks == 0 {
@@ -557,6 +583,10 @@ pub struct Adapter {
     samples_used: u64,
     rollbacks_in_a_row: u32,
     pretrain: (f64, f64),
+    /// The meta-policy's actor parameters (the proximal anchor).
+    anchor: Vec<f32>,
+    /// Cumulative behaviour-cloning sampling weights of the demo pairs.
+    bc_cdf: Vec<f64>,
 }
 
 /// Rollout tensors of one inner step.
@@ -607,6 +637,7 @@ impl Adapter {
         }
         // Failure ends only matter for DAC's absorbing rows, which are off.
         let expert = ExpertData::from_pairs(&demos.pairs, u32::MAX)?;
+        let (early_steps, early_weight) = (cfg.bc_early_steps, cfg.bc_early_weight);
         let model = policy.model();
         let actor = model.actor.clone();
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x6164_6170);
@@ -695,6 +726,15 @@ impl Adapter {
             samples_used: 0,
             rollbacks_in_a_row: 0,
             pretrain: (f64::NAN, f64::NAN),
+            anchor: policy.actor_params().to_vec(),
+            bc_cdf: demos
+                .pairs
+                .iter()
+                .scan(0.0, |c, p| {
+                    *c += if p.t < early_steps { early_weight } else { 1.0 };
+                    Some(*c)
+                })
+                .collect(),
         };
         let d = ad.pretrain_discriminator();
         let bc = ad.behaviour_cloning();
@@ -1081,7 +1121,9 @@ impl Adapter {
             self.actor
                 .backward_batch(&self.params[..a], &mut ws, &d, &mut g, None);
             self.mask_actor(&mut g);
+            let before = self.frozen_before();
             self.bc_adam.step(&mut self.params[..a], &g);
+            self.scale_frozen(before);
         }
         total / self.cfg.bc_steps as f64
     }
@@ -1089,19 +1131,65 @@ impl Adapter {
     /// Zeroes the actor gradients outside the trainable range (Adam then
     /// leaves those parameters exactly where they are).
     fn mask_actor(&self, g: &mut [f32]) {
+        if self.cfg.prox_l2 > 0.0 {
+            let w = self.cfg.prox_l2 as f32;
+            for ((g, p), a) in g.iter_mut().zip(&self.params).zip(&self.anchor) {
+                *g += w * (p - a);
+            }
+        }
+        if self.cfg.other_lr_scale > 0.0 {
+            return;
+        }
         let mut from = 0;
         for r in &self.trainable {
             g[from..r.start].fill(0.0);
             from = r.end;
         }
-        g[from..].fill(0.0);
+        g[from..self.a_len()].fill(0.0);
+    }
+
+    /// The actor parameters before an Adam step when the non-trainable
+    /// ones move at a reduced rate (`other_lr_scale > 0`).
+    fn frozen_before(&self) -> Option<Vec<f32>> {
+        (self.cfg.other_lr_scale > 0.0).then(|| self.params[..self.a_len()].to_vec())
+    }
+
+    /// Shrinks the last Adam step of the non-trainable actor parameters to
+    /// `other_lr_scale` of its length.
+    fn scale_frozen(&mut self, before: Option<Vec<f32>>) {
+        let Some(before) = before else { return };
+        let s = self.cfg.other_lr_scale as f32;
+        let mut from = 0;
+        let ends: Vec<_> = self
+            .trainable
+            .iter()
+            .map(|r| (r.start, r.end))
+            .chain(std::iter::once((before.len(), before.len())))
+            .collect();
+        for (start, end) in ends {
+            for (p, b) in self.params[from..start]
+                .iter_mut()
+                .zip(&before[from..start])
+            {
+                *p = b + s * (*p - b);
+            }
+            from = end;
+        }
     }
 
     fn demo_minibatch(&mut self, m: usize, xb: &mut Vec<f32>, ab: &mut Vec<f32>) {
         xb.clear();
         ab.clear();
+        let total = *self.bc_cdf.last().expect("non-empty demos");
         for _ in 0..m {
-            let k = self.rng.random_range(0..self.expert.len());
+            let k = if self.cfg.bc_early_steps == 0 {
+                self.rng.random_range(0..self.expert.len())
+            } else {
+                let u = self.rng.random_range(0.0..total);
+                self.bc_cdf
+                    .partition_point(|&c| c <= u)
+                    .min(self.expert.len() - 1)
+            };
             xb.extend_from_slice(&self.expert_x[k * OBS_DIM..(k + 1) * OBS_DIM]);
             ab.extend_from_slice(&self.expert.actions[k]);
         }
@@ -1293,7 +1381,9 @@ impl Adapter {
                 );
                 self.mask_actor(&mut grads[..a]);
                 let gn = clip_grad_norm(&mut grads, cfg.max_grad_norm);
+                let before = self.frozen_before();
                 self.adam.step(&mut self.params, &grads);
+                self.scale_frozen(before);
                 f.policy_loss += pl * inv_m;
                 f.value_loss += vl as f64;
                 f.approx_kl += kl * inv_m;
@@ -1590,6 +1680,51 @@ mod tests {
             Adapter::new(&policy, &good, bad_cfg, 0),
             Err(AdaptError::Config(_))
         ));
+        for bad in [
+            AdaptConfig {
+                prox_l2: -1.0,
+                ..AdaptConfig::default()
+            },
+            AdaptConfig {
+                other_lr_scale: f64::NAN,
+                ..AdaptConfig::default()
+            },
+            AdaptConfig {
+                bc_early_weight: 0.5,
+                ..AdaptConfig::default()
+            },
+        ] {
+            assert!(matches!(bad.validate(), Err(AdaptError::Config(_))));
+        }
+    }
+
+    #[test]
+    fn frozen_parameters_move_only_at_their_reduced_rate() {
+        let policy = small_policy(4);
+        let demos = demos("heavy", 1);
+        // The first layer's weights: frozen under InOutBiases.
+        let moved = |cfg: AdaptConfig| {
+            let ad = Adapter::new(&policy, &demos, cfg, 3).unwrap();
+            let first = ad.actor.layers()[0];
+            (first.w_offset..first.b_offset)
+                .map(|i| (ad.params[i] - ad.anchor[i]).abs())
+                .sum::<f32>()
+        };
+        let base = AdaptConfig {
+            bc_early_steps: 30,
+            bc_early_weight: 3.0,
+            ..fast_cfg()
+        };
+        assert_eq!(moved(base.clone()), 0.0);
+        let slow = moved(AdaptConfig {
+            other_lr_scale: 0.01,
+            ..base.clone()
+        });
+        let fast = moved(AdaptConfig {
+            other_lr_scale: 1.0,
+            ..base
+        });
+        assert!(slow > 0.0 && fast > 10.0 * slow, "{slow} vs {fast}");
     }
 
     #[test]
