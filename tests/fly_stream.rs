@@ -49,6 +49,10 @@ fn tcpout_flies_to_the_target() {
         &format!("tcpout:127.0.0.1:{tcp_port}"),
         "--lockstep",
         "--json",
+        // The Python vehicle starts after the stream connects; on a loaded
+        // machine its pymavlink import alone can take seconds.
+        "--timeout",
+        "30",
     ]);
     let (stream, _) = listener.accept().unwrap();
     stream
@@ -72,6 +76,10 @@ fn tcpin_flies_to_the_target() {
         &format!("tcpin:127.0.0.1:{tcp_port}"),
         "--lockstep",
         "--json",
+        // The Python vehicle starts after the stream connects; on a loaded
+        // machine its pymavlink import alone can take seconds.
+        "--timeout",
+        "30",
     ]);
     let end = Instant::now() + LONG;
     let stream = loop {
@@ -109,6 +117,10 @@ fn serial_over_a_pseudo_terminal_flies_to_the_target() {
         &format!("serial:{path}:921600"),
         "--lockstep",
         "--json",
+        // The Python vehicle starts after the stream connects; on a loaded
+        // machine its pymavlink import alone can take seconds.
+        "--timeout",
+        "30",
     ]);
     let sim = lockstep_sim(bridge.udp_port, "1008");
     let s = finish(fly, sim);

@@ -57,9 +57,9 @@ pub struct DemoArgs {
 /// One episode's path as the companion saw it over MAVLink.
 #[derive(Clone, Debug, Default)]
 pub struct Track {
-    /// (x north, altitude) \[m\] per answered state.
+    /// (x north, altitude) (m) per answered state.
     pub points: Vec<(f64, f64)>,
-    /// (x, altitude) of the target \[m\].
+    /// (x, altitude) of the target (m).
     pub target: Option<(f64, f64)>,
 }
 

@@ -35,7 +35,7 @@ use super::link_opts::{self, LinkSigning, SigningArgs};
 /// Component id of a companion computer (MAV_COMP_ID_ONBOARD_COMPUTER).
 pub const COMPANION_COMPID: u8 = 191;
 
-/// A target `X,Z` \[m\] (z down: `4,-5` is 5 m up).
+/// A target `X,Z` (m) (z down: `4,-5` is 5 m up).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct TargetArg(pub [f32; 2]);
 
@@ -69,7 +69,7 @@ pub struct FlyArgs {
     /// Policy file to fly.
     #[arg(long)]
     pub policy: PathBuf,
-    /// Fly to this target X,Z \[m\] (z down) instead of the vehicle's.
+    /// Fly to this target X,Z (m) (z down) instead of the vehicle's.
     #[arg(long, allow_hyphen_values = true)]
     pub target: Option<TargetArg>,
     /// Episodes to fly, re-arming between them (for simulators).
@@ -90,7 +90,7 @@ pub struct FlyArgs {
     /// The vehicle's system id (0: the first system heard).
     #[arg(long, default_value_t = 1)]
     pub sysid: u8,
-    /// A state older than this is stale: setpoints stop \[ms\].
+    /// A state older than this is stale: setpoints stop (ms).
     #[arg(long, default_value_t = 100)]
     pub stale_ms: u64,
     /// Print one JSON summary on stdout at exit.

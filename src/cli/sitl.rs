@@ -50,7 +50,7 @@ pub struct SitlArgs {
     /// Exit after this many finished episodes (0: never).
     #[arg(long, default_value_t = 0)]
     pub episodes: u64,
-    /// Fixed target X,Z \[m\] (z down) for every episode instead of the scenario's.
+    /// Fixed target X,Z (m) (z down) for every episode instead of the scenario's.
     #[arg(long, allow_hyphen_values = true)]
     pub target: Option<TargetArg>,
     /// Record every frame both ways into this .tlog.
