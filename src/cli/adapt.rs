@@ -238,16 +238,11 @@ impl Collector {
                 self.close();
                 self.pairer.reset();
             }
-            Event::Step(s) => self.pairer.step((**s).clone()),
-            Event::Servo {
-                time_usec,
-                servo_raw,
-            } => {
-                if let Some(tr) = self.pairer.servo(*time_usec, *servo_raw) {
+            e => {
+                if let Some(tr) = self.pairer.on_event(e) {
                     self.on_transition(tr);
                 }
             }
-            _ => {}
         }
     }
 
@@ -364,16 +359,11 @@ impl Scorer {
             {
                 self.abort(Failure::NonFinite);
             }
-            Event::Step(s) => self.pairer.step((**s).clone()),
-            Event::Servo {
-                time_usec,
-                servo_raw,
-            } => {
-                if let Some(tr) = self.pairer.servo(*time_usec, *servo_raw) {
+            e => {
+                if let Some(tr) = self.pairer.on_event(e) {
                     self.on_transition(tr);
                 }
             }
-            _ => {}
         }
     }
 

@@ -140,16 +140,11 @@ impl Recorder {
             }
             Event::EpisodeStarted(_) => self.new_episode(&mut out, false),
             Event::EpisodeEnded(_) => self.new_episode(&mut out, true),
-            Event::Step(s) => self.pairer.step((**s).clone()),
-            Event::Servo {
-                time_usec,
-                servo_raw,
-            } => {
-                if let Some(tr) = self.pairer.servo(*time_usec, *servo_raw) {
+            e => {
+                if let Some(tr) = self.pairer.on_event(e) {
                     self.on_transition(&tr, &mut out)
                 }
             }
-            _ => {}
         }
         out
     }

@@ -96,6 +96,23 @@ impl Pairer {
         })
     }
 
+    /// Feeds a companion event: [`Event::Step`](super::Event::Step) and
+    /// [`Event::Servo`](super::Event::Servo) go to [`Self::step`] and
+    /// [`Self::servo`]; every other event is ignored here.
+    pub fn on_event(&mut self, e: &super::Event) -> Option<Transition> {
+        match e {
+            super::Event::Step(s) => {
+                self.step((**s).clone());
+                None
+            }
+            super::Event::Servo {
+                time_usec,
+                servo_raw,
+            } => self.servo(*time_usec, *servo_raw),
+            _ => None,
+        }
+    }
+
     /// Forgets everything (an episode boundary).
     pub fn reset(&mut self) {
         self.prev = None;

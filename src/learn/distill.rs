@@ -52,7 +52,7 @@ use serde::{Deserialize, Serialize};
 
 use super::ppo::fold_normaliser;
 use crate::control::ObsPilot;
-use crate::nn::{clip_grad_norm, Activation, ActorCritic, Adam, AdamConfig, Mlp, MlpWorkspace};
+use crate::nn::{clip_grad_norm, Activation, ActorCritic, Adam, AdamConfig, MlpWorkspace};
 use crate::nn::{clip_unit, Real};
 use crate::policy::normaliser::{Normaliser, RunningStats};
 use crate::policy::MlpPolicy;
@@ -210,16 +210,7 @@ impl DistillConfig {
 
     /// The actor-critic architecture of this configuration.
     pub fn model(&self) -> ActorCritic {
-        let sizes = |out| {
-            let mut s = vec![OBS_DIM];
-            s.extend(&self.hidden);
-            s.push(out);
-            s
-        };
-        ActorCritic {
-            actor: Mlp::new(&sizes(ACT_DIM), self.activation).expect("validated widths"),
-            critic: Some(Mlp::new(&sizes(1), self.activation).expect("validated widths")),
-        }
+        ActorCritic::mlp(OBS_DIM, &self.hidden, ACT_DIM, self.activation).expect("validated widths")
     }
 
     /// β of round `round` (0-based).
@@ -831,6 +822,7 @@ mod tests {
     use super::*;
     use crate::control::eval::evaluate_policy;
     use crate::learn::eval::evaluate;
+    use crate::nn::Mlp;
     use crate::policy::Policy;
     use crate::sim::params::TaskParams;
 

@@ -240,16 +240,7 @@ impl PpoConfig {
 
     /// The actor-critic architecture of this configuration.
     pub fn model(&self) -> ActorCritic {
-        let sizes = |out| {
-            let mut s = vec![OBS_DIM];
-            s.extend(&self.hidden);
-            s.push(out);
-            s
-        };
-        ActorCritic {
-            actor: Mlp::new(&sizes(ACT_DIM), self.activation).expect("validated widths"),
-            critic: Some(Mlp::new(&sizes(1), self.activation).expect("validated widths")),
-        }
+        ActorCritic::mlp(OBS_DIM, &self.hidden, ACT_DIM, self.activation).expect("validated widths")
     }
 }
 

@@ -56,6 +56,30 @@ impl ActorCritic {
         }
     }
 
+    /// Actor `obs-hidden…-act` and critic `obs-hidden…-1`, the same hidden
+    /// widths and activation in both; `None` if a width is zero or there
+    /// are no hidden layers.
+    pub fn mlp(
+        obs_dim: usize,
+        hidden: &[usize],
+        act_dim: usize,
+        activation: Activation,
+    ) -> Option<ActorCritic> {
+        if hidden.is_empty() {
+            return None;
+        }
+        let sizes = |out| {
+            let mut s = vec![obs_dim];
+            s.extend(hidden);
+            s.push(out);
+            s
+        };
+        Some(ActorCritic {
+            actor: Mlp::new(&sizes(act_dim), activation).ok()?,
+            critic: Some(Mlp::new(&sizes(1), activation).ok()?),
+        })
+    }
+
     /// Action dimensions (the actor's output width).
     pub fn act_dim(&self) -> usize {
         self.actor.outputs()
@@ -127,6 +151,14 @@ mod tests {
     use super::*;
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
+
+    #[test]
+    fn mlp_builds_both_heads_and_refuses_bad_widths() {
+        let m = ActorCritic::mlp(8, &[64, 64], 2, Activation::Tanh).unwrap();
+        assert_eq!(m, ActorCritic::mlp_64x64(8, 2, Activation::Tanh));
+        assert!(ActorCritic::mlp(8, &[], 2, Activation::Tanh).is_none());
+        assert!(ActorCritic::mlp(8, &[64, 0], 2, Activation::Tanh).is_none());
+    }
 
     #[test]
     fn ranges_tile_the_vector() {
