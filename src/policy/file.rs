@@ -4,8 +4,9 @@
 //!
 //! ```text
 //! {
-//!   "format": "metafly-policy/1",
+//!   "format": "metafly-policy/1",            ("metafly-policy/2" with a history)
 //!   "obs_layout": "drone2d-obs/1",            (must equal crate::sim::OBS_LAYOUT)
+//!   "history": { "len": 8, "layout": "drone2d-hist/1" },   (version 2 only, required there)
 //!   "action_mapping": "a in [-1,1]^2 -> ...",  (must equal ACTION_MAPPING)
 //!   "actor":  { "sizes": [8, 64, 64, 2], "activation": "tanh",
 //!               "layers": [ { "inputs": 8, "outputs": 64,
@@ -18,6 +19,13 @@
 //!                   "env_steps": n, "wall_time_s": t, "evaluation": {...} }
 //! }
 //! ```
+//!
+//! **Versions.** Version 2 adds the `history` field: the policy's inputs
+//! are the current observation and the last `len` steps
+//! ([`super::history`]), so the actor, critic and normaliser have
+//! `8 + 10·len` inputs. A memoryless policy is written as version 1, exactly
+//! as before, so every version-1 file loads, flies, adapts and saves
+//! unchanged; this build reads both.
 //!
 //! Weights are written as f32 in their shortest round-trip form, one
 //! matrix row per line, so files stay small (≈ 0.1 MB for actor and critic)
@@ -33,13 +41,16 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use serde::{Deserialize, Serialize};
 use serde_json::ser::{CompactFormatter, Formatter};
 
+use super::history::{HistorySpec, HISTORY_LAYOUT, HISTORY_MAX};
 use super::mlp_policy::MlpPolicy;
 use super::normaliser::{Normaliser, NormaliserError};
 use crate::nn::{Activation, ActorCritic, Mlp};
 use crate::sim::{ACT_DIM, OBS_DIM, OBS_LAYOUT};
 
-/// Value of the `format` field this build reads and writes.
+/// Value of the `format` field of a memoryless policy (version 1).
 pub const POLICY_FORMAT: &str = "metafly-policy/1";
+/// Value of the `format` field of a policy with a history (version 2).
+pub const POLICY_FORMAT_V2: &str = "metafly-policy/2";
 
 /// The action convention every policy file declares (see [`crate::frames`]).
 pub use crate::frames::ACTION_MAPPING;
@@ -107,10 +118,30 @@ pub enum PolicyFileError {
     #[error("not a metafly policy file: no \"format\" field (expected \"{POLICY_FORMAT}\")")]
     MissingFormat,
     /// A `format` this build does not read.
-    #[error("unsupported policy format {found}, this build reads \"{POLICY_FORMAT}\"")]
+    #[error(
+        "unsupported policy format {found}, this build reads \"{POLICY_FORMAT}\" and \"{POLICY_FORMAT_V2}\""
+    )]
     UnsupportedFormat {
         /// The field's JSON text.
         found: String,
+    },
+    /// A version-2 file without its `history` field.
+    #[error("field \"history\": missing; a \"{POLICY_FORMAT_V2}\" file declares its history")]
+    MissingHistory,
+    /// A version-1 file with a `history` field.
+    #[error("field \"history\": not part of \"{POLICY_FORMAT}\" (use \"{POLICY_FORMAT_V2}\")")]
+    UnexpectedHistory,
+    /// A history laid out differently from this build's.
+    #[error("field \"history.layout\": \"{found}\" does not match this build's \"{HISTORY_LAYOUT}\"")]
+    HistoryLayout {
+        /// The file's layout.
+        found: String,
+    },
+    /// A history length the companion cannot serve.
+    #[error("field \"history.len\": {len} is not in 1..={HISTORY_MAX} (the longest history this build keeps)")]
+    HistoryLength {
+        /// The declared length.
+        len: usize,
     },
     /// Observations laid out differently from this build's.
     #[error("policy observation layout \"{found}\" does not match this build's \"{OBS_LAYOUT}\"")]
@@ -203,12 +234,13 @@ pub struct PolicyFile {
     model: ActorCritic,
     params: Vec<f32>,
     normaliser: Normaliser,
+    history: HistorySpec,
     /// Where the policy came from.
     pub provenance: Provenance,
 }
 
 impl PolicyFile {
-    /// Checks and bundles a trained model: the actor must map
+    /// Checks and bundles a trained memoryless model: the actor must map
     /// [`OBS_DIM`] → [`ACT_DIM`], the critic (if any) [`OBS_DIM`] → 1, and
     /// `params` must have the model's length with only finite values.
     pub fn new(
@@ -217,9 +249,32 @@ impl PolicyFile {
         normaliser: Normaliser,
         provenance: Provenance,
     ) -> Result<PolicyFile, PolicyFileError> {
-        check_arch("actor", &model.actor, ACT_DIM)?;
+        PolicyFile::with_history(model, params, normaliser, HistorySpec::NONE, provenance)
+    }
+
+    /// [`PolicyFile::new`] for a model over the history layout `history`:
+    /// actor, critic and normaliser take `history.input_dim()` inputs.
+    pub fn with_history(
+        model: ActorCritic,
+        params: Vec<f32>,
+        normaliser: Normaliser,
+        history: HistorySpec,
+        provenance: Provenance,
+    ) -> Result<PolicyFile, PolicyFileError> {
+        if history.len > HISTORY_MAX {
+            return Err(PolicyFileError::HistoryLength { len: history.len });
+        }
+        let inputs = history.input_dim();
+        check_arch("actor", &model.actor, inputs, ACT_DIM)?;
         if let Some(c) = &model.critic {
-            check_arch("critic", c, 1)?;
+            check_arch("critic", c, inputs, 1)?;
+        }
+        if normaliser.dim() != inputs {
+            return Err(PolicyFileError::Shape {
+                what: "normaliser mean/var".into(),
+                expected: inputs,
+                found: normaliser.dim(),
+            });
         }
         if params.len() != model.n_params() {
             return Err(PolicyFileError::Shape {
@@ -244,8 +299,14 @@ impl PolicyFile {
             model,
             params,
             normaliser,
+            history,
             provenance,
         })
+    }
+
+    /// The history layout the policy's inputs follow.
+    pub fn history(&self) -> HistorySpec {
+        self.history
     }
 
     /// Architecture and parameter layout.
@@ -280,19 +341,32 @@ impl PolicyFile {
 
     /// The deterministic flight policy (normalise → actor → clip).
     pub fn policy(&self) -> MlpPolicy {
-        MlpPolicy::new(
+        MlpPolicy::with_history(
             &self.model.actor,
             self.actor_params(),
             self.normaliser.clone(),
+            self.history,
         )
     }
 
     /// The file's JSON text (see the module docs for the layout).
     pub fn to_json(&self) -> String {
         let parts = self.model.split(&self.params);
+        let (format, history) = if self.history.is_none() {
+            (POLICY_FORMAT, None)
+        } else {
+            (
+                POLICY_FORMAT_V2,
+                Some(HistoryRepr {
+                    len: self.history.len,
+                    layout: HISTORY_LAYOUT.into(),
+                }),
+            )
+        };
         let repr = Repr {
-            format: POLICY_FORMAT.into(),
+            format: format.into(),
             obs_layout: OBS_LAYOUT.into(),
+            history,
             action_mapping: ACTION_MAPPING.into(),
             actor: NetRepr::of(&self.model.actor, parts.actor),
             log_std: parts.log_std.to_vec(),
@@ -323,27 +397,43 @@ impl PolicyFile {
         // here with their position), so that a different version is reported
         // as such rather than as whatever schema difference it has.
         let probe: Probe = serde_json::from_slice(text).map_err(json_error)?;
-        match probe.format {
+        let version = match probe.format {
             None => return Err(PolicyFileError::MissingFormat),
-            Some(serde_json::Value::String(s)) if s == POLICY_FORMAT => {}
+            Some(serde_json::Value::String(s)) if s == POLICY_FORMAT => 1,
+            Some(serde_json::Value::String(s)) if s == POLICY_FORMAT_V2 => 2,
             Some(other) => {
                 return Err(PolicyFileError::UnsupportedFormat {
                     found: other.to_string(),
                 })
             }
-        }
+        };
         let r: Repr = serde_json::from_slice(text).map_err(json_error)?;
         if r.obs_layout != OBS_LAYOUT {
             return Err(PolicyFileError::ObsLayout {
                 found: r.obs_layout,
             });
         }
+        let history = match (version, r.history) {
+            (1, None) => HistorySpec::NONE,
+            (1, Some(_)) => return Err(PolicyFileError::UnexpectedHistory),
+            (_, None) => return Err(PolicyFileError::MissingHistory),
+            (_, Some(h)) => {
+                if h.layout != HISTORY_LAYOUT {
+                    return Err(PolicyFileError::HistoryLayout { found: h.layout });
+                }
+                if h.len == 0 || h.len > HISTORY_MAX {
+                    return Err(PolicyFileError::HistoryLength { len: h.len });
+                }
+                HistorySpec::new(h.len)
+            }
+        };
+        let inputs = history.input_dim();
         if r.action_mapping != ACTION_MAPPING {
             return Err(PolicyFileError::ActionMapping {
                 found: r.action_mapping,
             });
         }
-        let (actor, mut params) = r.actor.into_params("actor", ACT_DIM)?;
+        let (actor, mut params) = r.actor.into_params("actor", inputs, ACT_DIM)?;
         if r.log_std.len() != ACT_DIM {
             return Err(PolicyFileError::Shape {
                 what: "log_std".into(),
@@ -355,7 +445,7 @@ impl PolicyFile {
         params.extend_from_slice(&r.log_std);
         let critic = match r.critic {
             Some(c) => {
-                let (m, p) = c.into_params("critic", 1)?;
+                let (m, p) = c.into_params("critic", inputs, 1)?;
                 params.extend_from_slice(&p);
                 Some(m)
             }
@@ -363,23 +453,20 @@ impl PolicyFile {
         };
         let n = &r.normaliser;
         for (what, v) in [("normaliser mean", &n.mean), ("normaliser var", &n.var)] {
-            if v.len() != OBS_DIM {
+            if v.len() != inputs {
                 return Err(PolicyFileError::Shape {
                     what: what.into(),
-                    expected: OBS_DIM,
+                    expected: inputs,
                     found: v.len(),
                 });
             }
         }
-        let normaliser = Normaliser::new(
-            std::array::from_fn(|i| n.mean[i]),
-            std::array::from_fn(|i| n.var[i]),
-            n.count,
-        )?;
-        PolicyFile::new(
+        let normaliser = Normaliser::new(n.mean.clone(), n.var.clone(), n.count)?;
+        PolicyFile::with_history(
             ActorCritic { actor, critic },
             params,
             normaliser,
+            history,
             r.provenance,
         )
     }
@@ -410,12 +497,22 @@ impl PolicyFile {
     }
 }
 
-fn check_arch(net: &'static str, mlp: &Mlp, outputs: usize) -> Result<(), PolicyFileError> {
-    if mlp.inputs() != OBS_DIM || mlp.outputs() != outputs {
+fn check_arch(
+    net: &'static str,
+    mlp: &Mlp,
+    inputs: usize,
+    outputs: usize,
+) -> Result<(), PolicyFileError> {
+    if mlp.inputs() != inputs || mlp.outputs() != outputs {
+        let what = if inputs == OBS_DIM {
+            format!("{OBS_DIM} observations")
+        } else {
+            format!("{inputs} history inputs")
+        };
         return Err(PolicyFileError::Architecture {
             net,
             sizes: mlp.sizes().to_vec(),
-            reason: format!("must map {OBS_DIM} observations to {outputs} outputs"),
+            reason: format!("must map {what} to {outputs} outputs"),
         });
     }
     Ok(())
@@ -458,6 +555,8 @@ struct Probe {
 struct Repr {
     format: String,
     obs_layout: String,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    history: Option<HistoryRepr>,
     action_mapping: String,
     actor: NetRepr,
     log_std: Vec<f32>,
@@ -483,6 +582,13 @@ struct LayerRepr {
     /// `outputs` rows of `inputs` values.
     w: Vec<Vec<f32>>,
     b: Vec<f32>,
+}
+
+#[derive(Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct HistoryRepr {
+    len: usize,
+    layout: String,
 }
 
 #[derive(Serialize, Deserialize)]
@@ -517,6 +623,7 @@ impl NetRepr {
     fn into_params(
         self,
         net: &'static str,
+        inputs: usize,
         outputs: usize,
     ) -> Result<(Mlp, Vec<f32>), PolicyFileError> {
         let mlp =
@@ -525,7 +632,7 @@ impl NetRepr {
                 sizes: self.sizes.clone(),
                 reason: e.to_string(),
             })?;
-        check_arch(net, &mlp, outputs)?;
+        check_arch(net, &mlp, inputs, outputs)?;
         let shape = |what: String, expected: usize, found: usize| {
             if expected == found {
                 Ok(())
@@ -772,8 +879,8 @@ mod tests {
             .iter_mut()
             .for_each(|p| *p += rng.random_range(-0.1f32..0.1));
         let normaliser = Normaliser::new(
-            std::array::from_fn(|i| 0.1 * i as f64 - 0.3),
-            std::array::from_fn(|i| 0.05 + 0.2 * i as f64),
+            std::array::from_fn::<f64, OBS_DIM, _>(|i| 0.1 * i as f64 - 0.3),
+            std::array::from_fn::<f64, OBS_DIM, _>(|i| 0.05 + 0.2 * i as f64),
             12345,
         )
         .unwrap();
@@ -796,6 +903,80 @@ mod tests {
             ),
         };
         PolicyFile::new(model, params, normaliser, provenance).unwrap()
+    }
+
+    /// A version-2 sample: 2×32 tanh over a history of `len` steps.
+    fn history_file(len: usize) -> PolicyFile {
+        let mut rng = ChaCha8Rng::seed_from_u64(23);
+        let spec = HistorySpec::new(len);
+        let d = spec.input_dim();
+        let model = ActorCritic::mlp(d, &[32, 32], ACT_DIM, Activation::Tanh).unwrap();
+        let params: Vec<f32> = model.init(-0.5, &mut rng);
+        let normaliser = Normaliser::new(
+            (0..d).map(|i| 0.01 * i as f64).collect::<Vec<_>>(),
+            (0..d).map(|i| 0.5 + 0.01 * i as f64).collect::<Vec<_>>(),
+            99,
+        )
+        .unwrap();
+        PolicyFile::with_history(model, params, normaliser, spec, Provenance::default()).unwrap()
+    }
+
+    #[test]
+    fn version_2_round_trips_with_its_history_and_version_1_stays_version_1() {
+        let f = history_file(4);
+        let text = f.to_json();
+        assert!(text.starts_with("{\n  \"format\": \"metafly-policy/2\",\n"));
+        let v: Value = serde_json::from_str(&text).unwrap();
+        assert_eq!(v["history"], json!({"len": 4, "layout": "drone2d-hist/1"}));
+        let g = PolicyFile::from_json(text.as_bytes()).unwrap();
+        assert_eq!(f, g);
+        assert_eq!(g.history(), HistorySpec::new(4));
+        assert_eq!(g.to_json(), text);
+        let (mut pf, mut pg) = (f.policy(), g.policy());
+        let mut rng = ChaCha8Rng::seed_from_u64(6);
+        for _ in 0..50 {
+            let o = obs(&mut rng);
+            assert_eq!(pf.act(&o).map(f32::to_bits), pg.act(&o).map(f32::to_bits));
+        }
+        // A memoryless file is written as version 1, byte for byte as before.
+        let v1 = sample_file(Activation::Tanh, true);
+        assert_eq!(v1.history(), HistorySpec::NONE);
+        assert!(v1.to_json().contains("\"format\": \"metafly-policy/1\""));
+        assert!(!v1.to_json().contains("\"history\""));
+    }
+
+    #[test]
+    fn version_2_refuses_bad_histories_and_mismatched_shapes() {
+        let edited = |edit: &dyn Fn(&mut Value)| {
+            let mut v: Value = serde_json::from_str(&history_file(4).to_json()).unwrap();
+            edit(&mut v);
+            PolicyFile::from_json(serde_json::to_string(&v).unwrap().as_bytes()).unwrap_err()
+        };
+        let e = edited(&|v| v["history"]["layout"] = json!("drone2d-hist/9"));
+        assert!(matches!(e, PolicyFileError::HistoryLayout { .. }), "{e}");
+        assert!(e.to_string().contains("history.layout"), "{e}");
+        for len in [0, HISTORY_MAX + 1, 100_000] {
+            let e = edited(&|v| v["history"]["len"] = json!(len));
+            assert!(matches!(e, PolicyFileError::HistoryLength { .. }), "{e}");
+            assert!(e.to_string().contains("history.len"), "{e}");
+        }
+        // A length that does not match the actor's inputs.
+        let e = edited(&|v| v["history"]["len"] = json!(3));
+        assert!(
+            matches!(&e, PolicyFileError::Architecture { net: "actor", .. }),
+            "{e}"
+        );
+        assert!(e.to_string().contains("38 history inputs"), "{e}");
+        // A normaliser of the memoryless size.
+        let e = edited(&|v| {
+            v["normaliser"]["mean"] = json!(vec![0.0; 8]);
+            v["normaliser"]["var"] = json!(vec![1.0; 8]);
+        });
+        assert!(matches!(e, PolicyFileError::Shape { .. }), "{e}");
+        let e = edited(&|v| {
+            v.as_object_mut().unwrap().remove("history");
+        });
+        assert!(matches!(e, PolicyFileError::MissingHistory), "{e}");
     }
 
     fn obs(rng: &mut ChaCha8Rng) -> Obs {
@@ -883,12 +1064,18 @@ mod tests {
             v.as_object_mut().unwrap().remove("format");
         });
         assert!(matches!(e, PolicyFileError::MissingFormat), "{e}");
-        let e = load_edited(|v| v["format"] = json!("metafly-policy/2"));
+        let e = load_edited(|v| v["format"] = json!("metafly-policy/3"));
         assert!(
-            matches!(&e, PolicyFileError::UnsupportedFormat { found } if found == "\"metafly-policy/2\""),
+            matches!(&e, PolicyFileError::UnsupportedFormat { found } if found == "\"metafly-policy/3\""),
             "{e}"
         );
         assert!(e.to_string().contains("metafly-policy/1"));
+        assert!(e.to_string().contains("metafly-policy/2"));
+        // A version-2 file must declare its history; version 1 must not.
+        let e = load_edited(|v| v["format"] = json!("metafly-policy/2"));
+        assert!(matches!(e, PolicyFileError::MissingHistory), "{e}");
+        let e = load_edited(|v| v["history"] = json!({"len": 4, "layout": HISTORY_LAYOUT}));
+        assert!(matches!(e, PolicyFileError::UnexpectedHistory), "{e}");
         let e = load_edited(|v| v["format"] = json!(1));
         assert!(
             matches!(e, PolicyFileError::UnsupportedFormat { .. }),

@@ -1,30 +1,54 @@
-//! The flight policy: frozen normaliser → actor network (single-sample
-//! SIMD path) → deterministic action `clip(mean, −1, 1)`.
+//! The flight policy: history features ([`super::history`]) → frozen
+//! normaliser → actor network (single-sample SIMD path) → deterministic
+//! action `clip(mean, −1, 1)`.
 
+use super::history::{History, HistorySpec};
 use super::normaliser::Normaliser;
 use super::Policy;
 use crate::nn::{clip_unit, InferenceMlp, Mlp};
-use crate::sim::{Action, Obs, ACT_DIM, OBS_DIM};
+use crate::sim::{Action, Obs, ACT_DIM};
 
-/// A deterministic MLP policy; allocation-free per call.
+/// A deterministic MLP policy, with its own history of what it observed and
+/// commanded; allocation-free per call.
 #[derive(Clone, Debug)]
 pub struct MlpPolicy {
     normaliser: Normaliser,
     net: InferenceMlp,
+    history: History,
+    raw: Vec<f64>,
+    x: Vec<f32>,
 }
 
 impl MlpPolicy {
-    /// Packs `actor_params` (laid out as `actor`, which must map
-    /// [`OBS_DIM`] inputs to [`ACT_DIM`] outputs; panics otherwise).
+    /// A memoryless policy: packs `actor_params` (laid out as `actor`,
+    /// which must map [`crate::sim::OBS_DIM`] inputs to [`ACT_DIM`]
+    /// outputs; panics otherwise).
     pub fn new(actor: &Mlp, actor_params: &[f32], normaliser: Normaliser) -> MlpPolicy {
+        MlpPolicy::with_history(actor, actor_params, normaliser, HistorySpec::NONE)
+    }
+
+    /// A policy over the history layout `history`: `actor` must map
+    /// `history.input_dim()` inputs to [`ACT_DIM`] outputs and the
+    /// normaliser have as many dimensions (panics otherwise).
+    pub fn with_history(
+        actor: &Mlp,
+        actor_params: &[f32],
+        normaliser: Normaliser,
+        history: HistorySpec,
+    ) -> MlpPolicy {
+        let d = history.input_dim();
         assert!(
-            actor.inputs() == OBS_DIM && actor.outputs() == ACT_DIM,
-            "policy actor must be {OBS_DIM} -> {ACT_DIM}, got {:?}",
-            actor.sizes()
+            actor.inputs() == d && actor.outputs() == ACT_DIM && normaliser.dim() == d,
+            "policy actor must be {d} -> {ACT_DIM} with a {d}-dim normaliser, got {:?} and {}",
+            actor.sizes(),
+            normaliser.dim()
         );
         MlpPolicy {
             normaliser,
             net: InferenceMlp::new(actor, actor_params),
+            history: History::new(history),
+            raw: vec![0.0; d],
+            x: vec![0.0; d],
         }
     }
 
@@ -33,22 +57,36 @@ impl MlpPolicy {
         &self.normaliser
     }
 
-    /// The Gaussian mean for `obs` (normalised here), before clipping.
+    /// The history layout.
+    pub fn history_spec(&self) -> HistorySpec {
+        self.history.spec()
+    }
+
+    /// The Gaussian mean for `obs` after the current history (normalised
+    /// here), before clipping. Does not record anything.
     #[inline]
     pub fn mean(&mut self, obs: &Obs) -> [f32; ACT_DIM] {
-        let x = self.normaliser.apply(obs);
+        self.history.features(obs, &mut self.raw);
+        self.normaliser.apply_into(&self.raw, &mut self.x);
         let mut y = [0.0f32; ACT_DIM];
-        self.net.forward(&x, &mut y);
+        self.net.forward(&self.x, &mut y);
         y
     }
 }
 
 impl Policy for MlpPolicy {
     /// `clip(mean(obs), −1, 1)`; a NaN mean (only possible from a NaN
-    /// observation) becomes 0.
+    /// observation) becomes 0. The observation and the returned action join
+    /// the history.
     #[inline]
     fn act(&mut self, obs: &Obs) -> Action {
-        self.mean(obs).map(clip_unit)
+        let a = self.mean(obs).map(clip_unit);
+        self.history.push(obs, a);
+        a
+    }
+
+    fn reset(&mut self) {
+        self.history.reset();
     }
 }
 
@@ -56,6 +94,7 @@ impl Policy for MlpPolicy {
 mod tests {
     use super::*;
     use crate::nn::{Activation, ActorCritic, MlpWorkspace};
+    use crate::sim::OBS_DIM;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
@@ -90,5 +129,41 @@ mod tests {
         }
         assert!(clipped > 10, "the test must exercise clipping");
         assert_eq!(pol.act(&[f64::NAN; OBS_DIM]), [0.0; ACT_DIM]);
+    }
+
+    #[test]
+    fn a_history_policy_sees_its_past_and_forgets_it_on_reset() {
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let spec = HistorySpec::new(3);
+        let ac = ActorCritic::mlp_64x64(spec.input_dim(), ACT_DIM, Activation::Tanh);
+        let p: Vec<f32> = ac.init(0.0, &mut rng);
+        let actor = ac.split(&p).actor.to_vec();
+        let norm = Normaliser::identity_dim(spec.input_dim());
+        let mut pol = MlpPolicy::with_history(&ac.actor, &actor, norm, spec);
+        let obs: Vec<Obs> = (0..6)
+            .map(|_| std::array::from_fn(|_| rng.random_range(-1.0..1.0)))
+            .collect();
+        let first: Vec<Action> = obs.iter().map(|o| pol.act(o)).collect();
+        // The same observation after a different past gives another action.
+        let mut fresh = pol.clone();
+        fresh.reset();
+        assert_ne!(fresh.act(&obs[5]), first[5]);
+        // After a reset the sequence replays exactly.
+        pol.reset();
+        let again: Vec<Action> = obs.iter().map(|o| pol.act(o)).collect();
+        assert_eq!(first, again);
+        // And equals the network on hand-built features.
+        let mut h = History::new(spec);
+        let mut ws = MlpWorkspace::<f32>::new();
+        for (o, a) in obs.iter().zip(&first) {
+            let mut f = vec![0.0; spec.input_dim()];
+            h.features(o, &mut f);
+            let x: Vec<f32> = f.iter().map(|&v| v as f32).collect();
+            let m = ac.actor.forward_batch(&actor, &x, &mut ws).to_vec();
+            for i in 0..ACT_DIM {
+                assert!((m[i].clamp(-1.0, 1.0) - a[i]).abs() < 1e-5);
+            }
+            h.push(o, *a);
+        }
     }
 }

@@ -1,12 +1,17 @@
 //! Policies: the [`Policy`] trait that the companion, evaluation and the
-//! trainers drive, the frozen observation [`Normaliser`], the flight
-//! [`MlpPolicy`] and the versioned [`PolicyFile`].
+//! trainers drive, the policy's [`history`] of recent steps, the frozen
+//! input [`Normaliser`], the flight [`MlpPolicy`] and the versioned
+//! [`PolicyFile`].
 
 pub mod file;
+pub mod history;
 mod mlp_policy;
 pub mod normaliser;
 
-pub use file::{PolicyFile, PolicyFileError, Provenance, ACTION_MAPPING, POLICY_FORMAT};
+pub use file::{
+    PolicyFile, PolicyFileError, Provenance, ACTION_MAPPING, POLICY_FORMAT, POLICY_FORMAT_V2,
+};
+pub use history::{History, HistoryLanes, HistorySpec, HISTORY_LAYOUT};
 pub use mlp_policy::MlpPolicy;
 pub use normaliser::{Normaliser, NormaliserError, RunningStats, NORM_CLIP, NORM_EPS};
 
@@ -14,7 +19,14 @@ use crate::sim::{Action, Obs};
 
 /// Anything that maps an observation to an action in [-1, 1]².
 pub trait Policy: Send {
-    /// The deterministic action for `obs`. Implementations must return finite
-    /// values in [-1, 1] for any finite observation.
+    /// The deterministic action for `obs`, one control step after the
+    /// previous call. Implementations must return finite values in [-1, 1]
+    /// for any finite observation.
     fn act(&mut self, obs: &Obs) -> Action;
+
+    /// Forgets everything kept between steps: called at a new episode, a
+    /// mode change and a lost link, so that a policy with a history never
+    /// reads a past that is not this flight's. Memoryless policies keep the
+    /// default, which does nothing.
+    fn reset(&mut self) {}
 }

@@ -148,13 +148,15 @@ impl RunningStats {
     }
 }
 
-/// Frozen observation normaliser (see the module docs).
+/// Frozen input normaliser (see the module docs): [`OBS_DIM`] dimensions
+/// for a memoryless policy, the history layout's input dimension
+/// ([`super::history::HistorySpec::input_dim`]) for one with history.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Normaliser {
-    mean: [f64; OBS_DIM],
-    var: [f64; OBS_DIM],
+    mean: Vec<f64>,
+    var: Vec<f64>,
     count: u64,
-    std: [f64; OBS_DIM],
+    std: Vec<f64>,
 }
 
 impl Default for Normaliser {
@@ -164,18 +166,31 @@ impl Default for Normaliser {
 }
 
 impl Normaliser {
-    /// Mean 0, variance 1: what a fresh policy uses.
+    /// Mean 0, variance 1 over [`OBS_DIM`] inputs: what a fresh
+    /// memoryless policy uses.
     pub fn identity() -> Normaliser {
-        Normaliser::new([0.0; OBS_DIM], [1.0; OBS_DIM], 0).expect("valid")
+        Normaliser::identity_dim(OBS_DIM)
+    }
+
+    /// Mean 0, variance 1 over `dim` inputs.
+    pub fn identity_dim(dim: usize) -> Normaliser {
+        Normaliser::new(vec![0.0; dim], vec![1.0; dim], 0).expect("valid")
     }
 
     /// A normaliser from explicit statistics; `count` is the number of
     /// samples they came from (provenance only, 0 for the identity).
     pub fn new(
-        mean: [f64; OBS_DIM],
-        var: [f64; OBS_DIM],
+        mean: impl Into<Vec<f64>>,
+        var: impl Into<Vec<f64>>,
         count: u64,
     ) -> Result<Normaliser, NormaliserError> {
+        let (mean, var): (Vec<f64>, Vec<f64>) = (mean.into(), var.into());
+        if mean.is_empty() || var.len() != mean.len() {
+            return Err(NormaliserError::Dimension {
+                expected: mean.len().max(1),
+                found: var.len(),
+            });
+        }
         for (field, values) in [("mean", &mean), ("var", &var)] {
             if let Some((dim, &value)) = values.iter().enumerate().find(|(_, v)| !v.is_finite()) {
                 return Err(NormaliserError::NonFinite { field, dim, value });
@@ -184,45 +199,40 @@ impl Normaliser {
         if let Some((dim, &value)) = var.iter().enumerate().find(|(_, v)| **v < 0.0) {
             return Err(NormaliserError::NegativeVariance { dim, value });
         }
+        let std = var.iter().map(|v| (v + NORM_EPS).sqrt()).collect();
         Ok(Normaliser {
             mean,
             var,
             count,
-            std: var.map(|v| (v + NORM_EPS).sqrt()),
+            std,
         })
     }
 
-    /// Freezes gathered statistics.
+    /// Freezes gathered statistics (of any dimension).
     pub fn from_stats(stats: &RunningStats) -> Result<Normaliser, NormaliserError> {
-        if stats.dim() != OBS_DIM {
-            return Err(NormaliserError::Dimension {
-                expected: OBS_DIM,
-                found: stats.dim(),
-            });
-        }
         if stats.count() == 0 {
             return Err(NormaliserError::Empty);
         }
-        let var = stats.variance();
-        Normaliser::new(
-            std::array::from_fn(|i| stats.mean()[i]),
-            std::array::from_fn(|i| var[i]),
-            stats.count(),
-        )
+        Normaliser::new(stats.mean().to_vec(), stats.variance(), stats.count())
+    }
+
+    /// Number of inputs.
+    pub fn dim(&self) -> usize {
+        self.mean.len()
     }
 
     /// Per-dimension mean.
-    pub fn mean(&self) -> &[f64; OBS_DIM] {
+    pub fn mean(&self) -> &[f64] {
         &self.mean
     }
 
     /// Per-dimension variance.
-    pub fn var(&self) -> &[f64; OBS_DIM] {
+    pub fn var(&self) -> &[f64] {
         &self.var
     }
 
     /// Per-dimension scale `sqrt(var + 1e-8)` that inputs are divided by.
-    pub fn std(&self) -> &[f64; OBS_DIM] {
+    pub fn std(&self) -> &[f64] {
         &self.std
     }
 
@@ -232,12 +242,24 @@ impl Normaliser {
     }
 
     /// `clip((o − mean) / sqrt(var + 1e-8), −10, 10)`, computed in f64 and
-    /// rounded to f32 (the networks' input precision). NaN stays NaN.
+    /// rounded to f32 (the networks' input precision). NaN stays NaN. For
+    /// an observation normaliser ([`OBS_DIM`] inputs; panics otherwise).
     #[inline]
     pub fn apply(&self, obs: &Obs) -> [f32; OBS_DIM] {
-        std::array::from_fn(|i| {
-            ((obs[i] - self.mean[i]) / self.std[i]).clamp(-NORM_CLIP, NORM_CLIP) as f32
-        })
+        assert_eq!(self.dim(), OBS_DIM, "Normaliser::apply on a history normaliser");
+        let mut out = [0.0f32; OBS_DIM];
+        self.apply_into(obs, &mut out);
+        out
+    }
+
+    /// [`Normaliser::apply`] for inputs of any dimension: `x` and `out`
+    /// have [`Normaliser::dim`] values.
+    #[inline]
+    pub fn apply_into(&self, x: &[f64], out: &mut [f32]) {
+        assert!(x.len() == self.dim() && out.len() == self.dim(), "normaliser input length");
+        for (((o, &v), &m), &s) in out.iter_mut().zip(x).zip(&self.mean).zip(&self.std) {
+            *o = ((v - m) / s).clamp(-NORM_CLIP, NORM_CLIP) as f32;
+        }
     }
 
     /// [`Normaliser::apply`] over many observations into `out`
@@ -245,7 +267,17 @@ impl Normaliser {
     pub fn apply_rows(&self, obs: &[Obs], out: &mut [f32]) {
         assert_eq!(out.len(), obs.len() * OBS_DIM, "output length");
         for (o, row) in obs.iter().zip(out.chunks_exact_mut(OBS_DIM)) {
-            row.copy_from_slice(&self.apply(o));
+            self.apply_into(o, row);
+        }
+    }
+
+    /// [`Normaliser::apply_into`] over rows of [`Normaliser::dim`] values
+    /// (`x` and `out` row-major, the same number of rows).
+    pub fn apply_flat(&self, x: &[f64], out: &mut [f32]) {
+        let d = self.dim();
+        assert_eq!(x.len(), out.len(), "normaliser rows");
+        for (xr, or) in x.chunks_exact(d).zip(out.chunks_exact_mut(d)) {
+            self.apply_into(xr, or);
         }
     }
 }
@@ -373,11 +405,20 @@ mod tests {
             Err(NormaliserError::Empty)
         );
         assert!(matches!(
-            Normaliser::from_stats(&RunningStats::new(3)),
+            Normaliser::new(vec![0.0; 3], vec![1.0; 2], 1),
             Err(NormaliserError::Dimension {
-                expected: 8,
-                found: 3
+                expected: 3,
+                found: 2
             })
         ));
+        // Statistics of any dimension freeze (history inputs).
+        let mut s3 = RunningStats::new(3);
+        s3.push(&[1.0, 2.0, 3.0]);
+        s3.push(&[3.0, 2.0, 1.0]);
+        let n3 = Normaliser::from_stats(&s3).unwrap();
+        assert_eq!(n3.dim(), 3);
+        let mut out = [0.0f32; 3];
+        n3.apply_into(&[2.0, 2.0, 2.0], &mut out);
+        assert_eq!(out, [0.0; 3]);
     }
 }

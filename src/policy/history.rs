@@ -1,0 +1,301 @@
+//! The policy's recent past: the one builder of history-aware network
+//! inputs, used alike by training (one [`History`] per env lane), evaluation
+//! and the companion in flight.
+//!
+//! Mass, motor gains, wind and above all motor lag cannot be told from one
+//! observation: the same state and command give a different next state on a
+//! heavier drone, and with lagging motors the thrust actually produced
+//! depends on the commands of the last few steps. A window of what happened
+//! lets the network infer them.
+//!
+//! # Layout `drone2d-hist/1`
+//!
+//! For a history of length `H` the network input is
+//!
+//! ```text
+//! [ o_t (8) | Δo_1 (8), a_{t−1} (2) | Δo_2 (8), a_{t−2} (2) | … | Δo_H, a_{t−H} ]
+//!   Δo_k = o_{t−k+1} − o_{t−k}
+//! ```
+//!
+//! `o` are the drone2d observations ([`crate::sim::obs::observe`], in
+//! [−1, 1]) and `a_{t−k}` the action applied after `o_{t−k}` (the clipped
+//! command that drove the motors). Differences rather than raw past
+//! observations, because what tells the dynamics apart is how the state
+//! changed under a command, and a difference of nearby observations is tiny
+//! next to their spread: normalised as raw values it would be lost.
+//!
+//! **Padding.** At an episode start (and after every reset) there is no
+//! past: missing entries have `Δo = 0` and `a = −1`, "motors off", which is
+//! what the vehicle really did during the throw's motor-off steps before a
+//! policy's first command. `H = 0` is the memoryless layout: the input is
+//! `o_t` alone, exactly as in `metafly-policy/1` files.
+
+use crate::sim::{Action, Obs, ACT_DIM, OBS_DIM};
+
+/// Name of the input layout written into policy files with a history.
+pub const HISTORY_LAYOUT: &str = "drone2d-hist/1";
+
+/// Longest history a policy file may declare (inputs grow by 10 per step;
+/// 64 steps ≈ 1.07 s at 60 Hz, far beyond the slowest motor lag accepted).
+pub const HISTORY_MAX: usize = 64;
+
+/// The action that pads a history with no past ("motors off").
+pub const PAD_ACTION: Action = [-1.0; ACT_DIM];
+
+/// The history a policy consumes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub struct HistorySpec {
+    /// Past steps kept (`H`; 0 = memoryless).
+    pub len: usize,
+}
+
+impl HistorySpec {
+    /// The memoryless layout (`H = 0`).
+    pub const NONE: HistorySpec = HistorySpec { len: 0 };
+
+    /// A history of `len` steps.
+    pub fn new(len: usize) -> HistorySpec {
+        HistorySpec { len }
+    }
+
+    /// Network inputs of this layout: `8 + 10·H`.
+    pub fn input_dim(&self) -> usize {
+        OBS_DIM + self.len * (OBS_DIM + ACT_DIM)
+    }
+
+    /// True for `H = 0`.
+    pub fn is_none(&self) -> bool {
+        self.len == 0
+    }
+}
+
+/// A ring of the last `H` (observation, applied action) pairs.
+#[derive(Clone, Debug, PartialEq)]
+pub struct History {
+    spec: HistorySpec,
+    obs: Vec<Obs>,
+    actions: Vec<Action>,
+    /// Index of the newest entry.
+    head: usize,
+    /// Entries held (≤ H).
+    filled: usize,
+}
+
+impl History {
+    /// An empty history of `spec.len` steps.
+    pub fn new(spec: HistorySpec) -> History {
+        History {
+            spec,
+            obs: vec![[0.0; OBS_DIM]; spec.len],
+            actions: vec![PAD_ACTION; spec.len],
+            head: 0,
+            filled: 0,
+        }
+    }
+
+    /// The layout.
+    pub fn spec(&self) -> HistorySpec {
+        self.spec
+    }
+
+    /// Entries held (at most `H`).
+    pub fn filled(&self) -> usize {
+        self.filled
+    }
+
+    /// Forgets the past (new episode, mode change, lost link).
+    pub fn reset(&mut self) {
+        self.filled = 0;
+    }
+
+    /// Records that `action` was applied after observing `obs`.
+    pub fn push(&mut self, obs: &Obs, action: Action) {
+        let h = self.spec.len;
+        if h == 0 {
+            return;
+        }
+        self.head = (self.head + 1) % h;
+        self.obs[self.head] = *obs;
+        self.actions[self.head] = action;
+        self.filled = (self.filled + 1).min(h);
+    }
+
+    /// Writes the network input for the current observation `obs` into
+    /// `out` (`spec.input_dim()` values, layout in the module docs).
+    pub fn features(&self, obs: &Obs, out: &mut [f64]) {
+        let h = self.spec.len;
+        assert_eq!(out.len(), self.spec.input_dim(), "history feature length");
+        out[..OBS_DIM].copy_from_slice(obs);
+        let mut newer = *obs;
+        for k in 0..h {
+            let row = &mut out[OBS_DIM + k * (OBS_DIM + ACT_DIM)..][..OBS_DIM + ACT_DIM];
+            if k < self.filled {
+                let i = (self.head + h - k) % h;
+                let older = &self.obs[i];
+                for d in 0..OBS_DIM {
+                    row[d] = newer[d] - older[d];
+                }
+                row[OBS_DIM] = self.actions[i][0] as f64;
+                row[OBS_DIM + 1] = self.actions[i][1] as f64;
+                newer = *older;
+            } else {
+                row[..OBS_DIM].fill(0.0);
+                row[OBS_DIM] = PAD_ACTION[0] as f64;
+                row[OBS_DIM + 1] = PAD_ACTION[1] as f64;
+            }
+        }
+    }
+}
+
+/// One [`History`] per env lane, for batched rollouts: features for every
+/// lane in one flat row-major buffer.
+#[derive(Clone, Debug)]
+pub struct HistoryLanes {
+    lanes: Vec<History>,
+}
+
+impl HistoryLanes {
+    /// `n` empty histories of layout `spec`.
+    pub fn new(spec: HistorySpec, n: usize) -> HistoryLanes {
+        HistoryLanes {
+            lanes: vec![History::new(spec); n],
+        }
+    }
+
+    /// The layout.
+    pub fn spec(&self) -> HistorySpec {
+        self.lanes.first().map_or(HistorySpec::NONE, History::spec)
+    }
+
+    /// Lanes.
+    pub fn len(&self) -> usize {
+        self.lanes.len()
+    }
+
+    /// True without lanes.
+    pub fn is_empty(&self) -> bool {
+        self.lanes.is_empty()
+    }
+
+    /// Lane `j`'s history.
+    pub fn lane(&self, j: usize) -> &History {
+        &self.lanes[j]
+    }
+
+    /// Forgets lane `j`'s past (its episode ended).
+    pub fn reset(&mut self, j: usize) {
+        self.lanes[j].reset();
+    }
+
+    /// Records the applied actions after observing `obs` (one per lane).
+    pub fn push(&mut self, obs: &[Obs], actions: &[Action]) {
+        assert!(obs.len() == self.lanes.len() && actions.len() == self.lanes.len());
+        for ((h, o), a) in self.lanes.iter_mut().zip(obs).zip(actions) {
+            h.push(o, *a);
+        }
+    }
+
+    /// Every lane's input for its current observation, row-major into
+    /// `out` (resized to `lanes × input_dim`).
+    pub fn features(&self, obs: &[Obs], out: &mut Vec<f64>) {
+        let d = self.spec().input_dim();
+        assert_eq!(obs.len(), self.lanes.len(), "one observation per lane");
+        out.resize(obs.len() * d, 0.0);
+        for ((h, o), row) in self.lanes.iter().zip(obs).zip(out.chunks_exact_mut(d)) {
+            h.features(o, row);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn o(v: f64) -> Obs {
+        std::array::from_fn(|i| v + i as f64 * 0.01)
+    }
+
+    #[test]
+    fn memoryless_layout_is_the_observation() {
+        let h = History::new(HistorySpec::NONE);
+        let mut out = vec![0.0; 8];
+        h.features(&o(0.3), &mut out);
+        assert_eq!(out, o(0.3).to_vec());
+        assert_eq!(HistorySpec::NONE.input_dim(), OBS_DIM);
+    }
+
+    #[test]
+    fn features_follow_the_documented_layout() {
+        let spec = HistorySpec::new(3);
+        assert_eq!(spec.input_dim(), 38);
+        let mut h = History::new(spec);
+        let mut out = vec![f64::NAN; 38];
+        // Empty: padding only.
+        h.features(&o(0.5), &mut out);
+        for k in 0..3 {
+            let row = &out[8 + 10 * k..8 + 10 * (k + 1)];
+            assert_eq!(&row[..8], &[0.0; 8]);
+            assert_eq!(&row[8..], &[-1.0, -1.0]);
+        }
+        h.push(&o(0.1), [0.25, -0.5]);
+        h.push(&o(0.2), [0.5, 0.75]);
+        h.features(&o(0.4), &mut out);
+        assert_eq!(&out[..8], &o(0.4));
+        // k = 1: o_t − o_{t−1} = 0.4 − 0.2, a_{t−1}.
+        for d in 0..8 {
+            assert!((out[8 + d] - 0.2).abs() < 1e-12);
+            assert!((out[18 + d] - 0.1).abs() < 1e-12);
+        }
+        assert_eq!(&out[16..18], &[0.5, 0.75]);
+        assert_eq!(&out[26..28], &[0.25, -0.5]);
+        assert_eq!(&out[28..36], &[0.0; 8]);
+        assert_eq!(&out[36..38], &[-1.0, -1.0]);
+    }
+
+    #[test]
+    fn the_ring_keeps_only_the_last_steps_and_reset_forgets() {
+        let mut h = History::new(HistorySpec::new(2));
+        for k in 0..5 {
+            h.push(&o(k as f64), [k as f32 / 10.0, 0.0]);
+        }
+        assert_eq!(h.filled(), 2);
+        let mut out = vec![0.0; 28];
+        h.features(&o(5.0), &mut out);
+        assert!((out[8] - 1.0).abs() < 1e-12 && (out[18] - 1.0).abs() < 1e-12);
+        assert_eq!(out[16], 0.4f32 as f64);
+        assert_eq!(out[26], 0.3f32 as f64);
+        h.reset();
+        assert_eq!(h.filled(), 0);
+        let mut fresh = vec![0.0; 28];
+        History::new(HistorySpec::new(2)).features(&o(5.0), &mut fresh);
+        h.features(&o(5.0), &mut out);
+        assert_eq!(out, fresh);
+    }
+
+    #[test]
+    fn lanes_match_single_histories() {
+        let spec = HistorySpec::new(2);
+        let mut lanes = HistoryLanes::new(spec, 2);
+        let mut singles = [History::new(spec), History::new(spec)];
+        for t in 0..4 {
+            let obs = [o(t as f64), o(-(t as f64))];
+            let acts = [[0.1 * t as f32, 0.0], [0.0, -0.1 * t as f32]];
+            lanes.push(&obs, &acts);
+            for j in 0..2 {
+                singles[j].push(&obs[j], acts[j]);
+            }
+            if t == 2 {
+                lanes.reset(1);
+                singles[1].reset();
+            }
+        }
+        let obs = [o(9.0), o(8.0)];
+        let mut flat = Vec::new();
+        lanes.features(&obs, &mut flat);
+        for j in 0..2 {
+            let mut one = vec![0.0; 28];
+            singles[j].features(&obs[j], &mut one);
+            assert_eq!(&flat[28 * j..28 * (j + 1)], &one[..]);
+        }
+    }
+}
