@@ -24,7 +24,7 @@ use rand_chacha::ChaCha8Rng;
 use crate::nn::{
     Activation, ActorCritic, Adam, AdamConfig, Backend, InferenceMlp, Mlp, MlpWorkspace,
 };
-use crate::policy::{MlpPolicy, Normaliser, Policy};
+use crate::policy::{HistorySpec, MlpPolicy, Normaliser, Policy};
 use crate::sim::{Obs, OBS_DIM};
 
 /// One backend's batched figures.
@@ -53,6 +53,9 @@ pub struct NnReport {
     pub inference_ns: Vec<(Activation, Backend, f64)>,
     /// `(activation, ns per MlpPolicy::act)`: normalise + forward + clip.
     pub policy_act_ns: Vec<(Activation, f64)>,
+    /// `(history length, hidden widths, activation, ns per MlpPolicy::act)`
+    /// of history policies: features + normalise + forward + clip + record.
+    pub history_act_ns: Vec<(usize, Vec<usize>, Activation, f64)>,
     /// nalgebra static-matrix forward with `f32::tanh` \[ns\].
     pub nalgebra_tanh_ns: f64,
     /// nalgebra static-matrix forward with relu \[ns\].
@@ -187,6 +190,7 @@ pub fn run() -> NnReport {
         clock: clock_name(),
         inference_ns: Vec::new(),
         policy_act_ns: Vec::new(),
+        history_act_ns: Vec::new(),
         nalgebra_tanh_ns: 0.0,
         nalgebra_relu_ns: 0.0,
         batched: Vec::new(),
@@ -230,6 +234,24 @@ pub fn run() -> NnReport {
             Activation::Tanh => report.nalgebra_tanh_ns = ns,
             Activation::Relu => report.nalgebra_relu_ns = ns,
         }
+    }
+
+    for (len, hidden, act) in [
+        (8, vec![64, 64], Activation::Tanh),
+        (8, vec![128, 128], Activation::Relu),
+        (16, vec![128, 128], Activation::Relu),
+    ] {
+        let spec = HistorySpec::new(len);
+        let ac = ActorCritic::mlp(spec.input_dim(), &hidden, 2, act).expect("sizes");
+        let p: Vec<f32> = ac.init(0.0, &mut rng);
+        let norm = Normaliser::identity_dim(spec.input_dim());
+        let mut policy = MlpPolicy::with_history(&ac.actor, ac.split(&p).actor, norm, spec);
+        let mut i = 0;
+        let ns = time_ns(min, reps, || {
+            black_box(policy.act(black_box(&obs[i & 255])));
+            i += 1;
+        });
+        report.history_act_ns.push((len, hidden, act, ns));
     }
 
     let mlp = Mlp::new(&[8, 64, 64, 2], Activation::Tanh).expect("sizes");
@@ -325,6 +347,17 @@ impl fmt::Display for NnReport {
                 "  {:<5} best      MlpPolicy::act         {:>8.1} ns  (normalise + forward + clip)",
                 format!("{act:?}"),
                 ns
+            )?;
+        }
+        for (len, hidden, act, ns) in &self.history_act_ns {
+            let sizes: Vec<String> = hidden.iter().map(|h| h.to_string()).collect();
+            writeln!(
+                f,
+                "  {:<5} best      MlpPolicy::act         {:>8.1} ns  (history {len}: {}-{}-2 actor, features + normalise + forward + clip + record)",
+                format!("{act:?}"),
+                ns,
+                HistorySpec::new(*len).input_dim(),
+                sizes.join("-")
             )?;
         }
         let best_inf = |a: Activation| {

@@ -273,6 +273,12 @@ fn ppo(a: PpoArgs) -> Result<ExitCode> {
                 "{}: has no critic to continue PPO with",
                 p.display()
             );
+            anyhow::ensure!(
+                f.history().is_none(),
+                "{}: reads a history of {} steps; PPO trains memoryless policies only",
+                p.display(),
+                f.history().len
+            );
             Ppo::from_parts(
                 cfg.clone(),
                 f.model().clone(),
@@ -517,10 +523,11 @@ fn distill(a: DistillArgs) -> Result<ExitCode> {
     let bar = steps_bar(a.steps);
     let t0 = Instant::now();
     let snapshot = |l: &Distiller, wall: f64| {
-        PolicyFile::new(
+        PolicyFile::with_history(
             l.model.clone(),
             l.params.clone(),
             l.normaliser.clone(),
+            l.cfg.history_spec(),
             provenance(a.seed, l.env_steps, wall, None),
         )
     };
@@ -780,6 +787,12 @@ fn load_init(path: &Option<PathBuf>) -> Result<Option<metafly::experiments::runs
         f.model().critic.is_some(),
         "{}: has no critic to continue training with",
         p.display()
+    );
+    anyhow::ensure!(
+        f.history().is_none(),
+        "{}: reads a history of {} steps; GAIL and Reptile train memoryless policies only",
+        p.display(),
+        f.history().len
     );
     Ok(Some(metafly::experiments::runs::Start {
         model: f.model().clone(),

@@ -366,6 +366,9 @@ pub struct CompanionStats {
     pub rejected_acks: u64,
     /// Times the safety envelope handed control back to AUTO.
     pub envelope_trips: u64,
+    /// Times the policy's history was reset before it acted (first state of
+    /// a flight, after a gap, a mode change, a lost link or a hand-back).
+    pub history_resets: u64,
 }
 
 impl CompanionStats {
@@ -657,7 +660,19 @@ pub struct Companion {
     following: bool,
     /// The last two complete states: time stamp and the thrust sent for it.
     answered: [Option<(u32, Option<[f32; 2]>)>; 2],
+    /// `time_boot_ms` of the state the policy last acted on, while its
+    /// history is this flight's continuous past; `None` after anything that
+    /// breaks that (see [`HISTORY_GAP_MS`]).
+    policy_step: Option<u32>,
 }
+
+/// A state more than this after the one the policy last acted on \[ms\]
+/// (two 60 Hz periods and some jitter) means states were lost: the policy's
+/// history is reset rather than read across the gap, as it is at a new
+/// episode, a mode or arming change, a lost link and whenever the policy did
+/// not fly a state (envelope, AUTO). A state not newer than that one is a
+/// duplicate or out of order and resets it too.
+pub const HISTORY_GAP_MS: u32 = 40;
 
 impl Companion {
     /// A companion flying `policy`. The first HEARTBEAT is queued at once;
@@ -671,6 +686,7 @@ impl Companion {
             trip: None,
             following: false,
             answered: [None, None],
+            policy_step: None,
             cfg: config,
             policy,
             tx: VecDeque::new(),
@@ -1067,6 +1083,7 @@ impl Companion {
         self.mode = mode;
         self.custom_mode = custom_mode;
         if changed {
+            self.policy_step = None;
             self.events.push_back(Event::VehicleMode {
                 armed,
                 mode,
@@ -1090,9 +1107,10 @@ impl Companion {
 
     fn track_episode(&mut self, armed: bool) {
         if armed != self.in_episode {
-            // A new flight: the envelope starts afresh.
+            // A new flight: the envelope and the policy's history start afresh.
             self.trip = None;
             self.following = false;
+            self.policy_step = None;
         }
         if armed && !self.in_episode {
             self.in_episode = true;
@@ -1340,6 +1358,7 @@ impl Companion {
             self.cfg.box_size_px,
         );
         if !self.envelope(now, &state) {
+            self.policy_step = None;
             if self.cfg.step_events {
                 self.events.push_back(Event::Step(Box::new(Step {
                     time_boot_ms: t,
@@ -1352,6 +1371,14 @@ impl Companion {
             }
             return;
         }
+        let continuous = self
+            .policy_step
+            .is_some_and(|p| t > p && t - p <= HISTORY_GAP_MS);
+        if !continuous {
+            self.policy.reset();
+            self.stats.history_resets += 1;
+        }
+        self.policy_step = Some(t);
         let action = self.policy.act(&obs);
         if !action.iter().all(|a| a.is_finite()) {
             self.stats.nonfinite_actions += 1;
@@ -1387,6 +1414,7 @@ impl Companion {
             if let Some(rx) = self.last_state_rx {
                 if now.saturating_duration_since(rx) >= self.cfg.stale_after {
                     self.stale = true;
+                    self.policy_step = None;
                     self.stats.link_losses += 1;
                     self.events.push_back(Event::LinkLost);
                 }

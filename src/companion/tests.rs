@@ -1453,3 +1453,94 @@ fn the_envelope_looks_ahead_at_the_velocity() {
     // the prediction leaves it.
     assert_eq!(e.check(&at(-0.2, -2.0), [8.0, 8.0], 1.0), None);
 }
+
+/// Counts the calls a policy gets and the resets between them.
+#[derive(Clone, Default)]
+struct Counting {
+    log: Arc<Mutex<Vec<char>>>,
+}
+impl Policy for Counting {
+    fn act(&mut self, _: &Obs) -> Action {
+        self.log.lock().unwrap().push('a');
+        [0.0, 0.0]
+    }
+    fn reset(&mut self) {
+        self.log.lock().unwrap().push('R');
+    }
+}
+
+impl Counting {
+    /// The log since the last call, as a string ("RaaaR..").
+    fn take(&self) -> String {
+        std::mem::take(&mut *self.log.lock().unwrap())
+            .into_iter()
+            .collect()
+    }
+}
+
+#[test]
+fn the_policy_history_is_reset_at_each_break_in_the_flight_and_only_then() {
+    let p = Counting::default();
+    let mut r = Rig::with_policy(CompanionConfig::default(), Box::new(p.clone()));
+    r.heartbeat(false, Mode::Idle);
+    r.target(4.0, -4.0);
+    r.at(100);
+    r.state(100);
+    // The first state of a flight starts a fresh history.
+    assert_eq!(p.take(), "Ra");
+    r.heartbeat(true, Mode::Offboard);
+    // Arming and the mode change break the sequence: one reset, then steady.
+    let t = r.fly(116, 10);
+    assert_eq!(p.take(), "Raaaaaaaaaa");
+    // A duplicate re-sent state and an older, reordered one: no new act and
+    // no reset (the duplicate is re-answered from the cache).
+    r.state(t - STEP_MS);
+    r.state(t - 3 * STEP_MS);
+    assert_eq!(p.take(), "");
+    // One lost state (a 32 ms gap) is still a continuous history; two lost
+    // states (48 ms) are not.
+    let t = r.fly(t + STEP_MS, 2);
+    assert_eq!(p.take(), "aa");
+    let t = r.fly(t + 2 * STEP_MS, 3);
+    assert_eq!(p.take(), "Raaa");
+    // A lost link, then states again: a fresh history.
+    r.at(u64::from(t) + 200);
+    assert!(r.c.status().stale);
+    r.fly(t + 200, 2);
+    let log = p.take();
+    assert!(log.starts_with('R') && log.matches('R').count() == 1, "{log}");
+    assert!(r.c.stats().history_resets >= 4);
+}
+
+#[test]
+fn the_policy_history_is_reset_when_the_envelope_hands_back() {
+    let p = Counting::default();
+    let mut r = Rig::with_policy(enveloped(), Box::new(p.clone()));
+    r.heartbeat(false, Mode::Idle);
+    r.target(4.0, -4.0);
+    r.at(100);
+    r.state(100);
+    r.heartbeat(true, Mode::Offboard);
+    state_at(&mut r, 116, 4.0, -3.0, 0.0, [1500, 1500]);
+    state_at(&mut r, 132, 4.0, -3.0, 0.0, [1500, 1500]);
+    assert!(r.c.policy_flies());
+    assert_eq!(p.take(), "RaRaa");
+    // Near the floor: handed back to AUTO, the policy is not asked.
+    state_at(&mut r, 148, 4.0, -0.4, 0.0, [1500, 1500]);
+    r.heartbeat(true, Mode::Auto);
+    for k in 0..20u32 {
+        let t = 164 + 16 * k;
+        r.at(u64::from(t));
+        state_at(&mut r, t, 4.0, -3.0, 0.0, [1400, 1400]);
+    }
+    assert_eq!(p.take(), "");
+    r.at(700);
+    state_at(&mut r, 700, 4.0, -3.0, 0.0, [1400, 1400]);
+    r.heartbeat(true, Mode::Offboard);
+    r.at(716);
+    state_at(&mut r, 716, 4.0, -3.0, 0.0, [1400, 1400]);
+    r.at(732);
+    state_at(&mut r, 732, 4.0, -3.0, 0.0, [1400, 1400]);
+    // Back in OFFBOARD the policy flies from a fresh history.
+    assert_eq!(p.take(), "Raa");
+}

@@ -149,6 +149,7 @@ pub fn evaluate_policy<P: Policy + ?Sized>(
     let episodes = seeds
         .map(|seed| {
             let mut obs = env.reset_seeded(seed);
+            policy.reset();
             on_reset(policy);
             let mut ret = 0.0;
             loop {

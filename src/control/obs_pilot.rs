@@ -130,4 +130,8 @@ impl Policy for ObsPilot {
         let (s, target) = state_from_obs(obs, self.params.mdp.box_size);
         self.auto.act(&s, target)
     }
+
+    fn reset(&mut self) {
+        ObsPilot::reset(self);
+    }
 }

@@ -321,6 +321,15 @@ pub enum AdaptError {
         /// The policy's (this build's) layout.
         expected: String,
     },
+    /// The policy reads a history of past steps, which on-site adaptation
+    /// does not rebuild from flights and demonstrations yet.
+    #[error(
+        "the policy reads a history of {len} past steps (metafly-policy/2); on-site adaptation of history policies is not supported by this build"
+    )]
+    HistoryPolicy {
+        /// The policy's history length.
+        len: usize,
+    },
     /// The demos' action mapping is not the policy's.
     #[error("demonstrations use action mapping {found:?}, the policy uses {expected:?}")]
     ActionMapping {
@@ -623,6 +632,11 @@ impl Adapter {
         seed: u64,
     ) -> Result<Adapter, AdaptError> {
         cfg.validate()?;
+        if !policy.history().is_none() {
+            return Err(AdaptError::HistoryPolicy {
+                len: policy.history().len,
+            });
+        }
         if demos.header.obs_layout != OBS_LAYOUT {
             return Err(AdaptError::ObsLayout {
                 found: demos.header.obs_layout.clone(),

@@ -498,6 +498,7 @@ pub fn generate<E>(
         let mut obs = scenario.reset(&mut env, seed);
         let mut pilot = None;
         let policy = expert.for_episode(&scenario.episode_params(seed), &mut pilot);
+        policy.reset();
         summary.episodes += 1;
         let mut ret = 0.0;
         let mut t = 0u32;

@@ -54,11 +54,12 @@ use super::ppo::fold_normaliser;
 use crate::control::ObsPilot;
 use crate::nn::{clip_grad_norm, Activation, ActorCritic, Adam, AdamConfig, MlpWorkspace};
 use crate::nn::{clip_unit, Real};
+use crate::policy::history::{HistoryLanes, HistorySpec};
 use crate::policy::normaliser::{Normaliser, RunningStats};
 use crate::policy::MlpPolicy;
 use crate::sim::scenario::Scenario;
 use crate::sim::vec_env::{EpisodeEnd, EpisodeStats, VecEnv};
-use crate::sim::{Action, Obs, ACT_DIM, OBS_DIM};
+use crate::sim::{Action, Obs, ACT_DIM};
 
 /// Errors of the distillation learner's configuration and inputs.
 #[derive(Debug, thiserror::Error)]
@@ -119,6 +120,13 @@ pub struct DistillConfig {
     /// Refit the normaliser from the data set after round 0 and every this
     /// many rounds (0 = only after round 0).
     pub normalise_every: usize,
+    /// Past steps the student sees (`H` of [`crate::policy::history`]; 0 =
+    /// memoryless, a `metafly-policy/1` file).
+    pub history: usize,
+    /// Probability per step that an env's history is forgotten mid-episode,
+    /// so that the student also flies well right after the companion resets
+    /// it (a gap in the states, a hand-back).
+    pub history_reset_prob: f64,
     /// Fit the critic to the rollouts' discounted returns.
     pub fit_value: bool,
     /// Discount of the value targets.
@@ -151,6 +159,8 @@ impl Default for DistillConfig {
             early_weight: 2.0,
             saturation_aware: true,
             normalise_every: 0,
+            history: 0,
+            history_reset_prob: 0.0,
             fit_value: true,
             gamma: 0.99,
             reward_scale: 0.05,
@@ -188,6 +198,7 @@ impl DistillConfig {
             ("beta_decay", self.beta_decay),
             ("lr_final_frac", self.lr_final_frac),
             ("gamma", self.gamma),
+            ("history_reset_prob", self.history_reset_prob),
         ] {
             if !(0.0..=1.0).contains(&v) {
                 return err(format!("{k} must lie in [0, 1], got {v}"));
@@ -205,12 +216,30 @@ impl DistillConfig {
         if self.hidden.is_empty() || self.hidden.contains(&0) {
             return err("hidden widths must be positive".into());
         }
+        if self.history > crate::policy::history::HISTORY_MAX {
+            return err(format!(
+                "history must be at most {}, got {}",
+                crate::policy::history::HISTORY_MAX,
+                self.history
+            ));
+        }
         Ok(())
+    }
+
+    /// The history layout of the student's inputs.
+    pub fn history_spec(&self) -> HistorySpec {
+        HistorySpec::new(self.history)
     }
 
     /// The actor-critic architecture of this configuration.
     pub fn model(&self) -> ActorCritic {
-        ActorCritic::mlp(OBS_DIM, &self.hidden, ACT_DIM, self.activation).expect("validated widths")
+        ActorCritic::mlp(
+            self.history_spec().input_dim(),
+            &self.hidden,
+            ACT_DIM,
+            self.activation,
+        )
+        .expect("validated widths")
     }
 
     /// β of round `round` (0-based).
@@ -293,8 +322,11 @@ pub fn masked_value_loss<T: Real>(values: &[T], targets: &[T], d_values: &mut [T
 /// The aggregated DAgger data set: every labelled sample of every round.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Dataset {
-    /// Raw observations the labels were made on.
-    pub obs: Vec<Obs>,
+    /// Inputs per sample (the history layout's input dimension).
+    pub dim: usize,
+    /// The student's raw inputs (history features, unnormalised) the labels
+    /// were made on, `dim` per sample.
+    pub x: Vec<f64>,
     /// The teacher's actions (labels), in [−1, 1]².
     pub labels: Vec<Action>,
     /// Loss weights.
@@ -306,30 +338,44 @@ pub struct Dataset {
 }
 
 impl Dataset {
+    /// An empty data set of `dim` inputs per sample.
+    pub fn new(dim: usize) -> Dataset {
+        Dataset {
+            dim,
+            ..Dataset::default()
+        }
+    }
+
     /// Samples held.
     pub fn len(&self) -> usize {
-        self.obs.len()
+        self.labels.len()
     }
 
     /// True when empty.
     pub fn is_empty(&self) -> bool {
-        self.obs.is_empty()
+        self.labels.is_empty()
+    }
+
+    /// Sample `i`'s raw inputs.
+    pub fn input(&self, i: usize) -> &[f64] {
+        &self.x[i * self.dim..(i + 1) * self.dim]
     }
 
     /// Appends one sample with an unknown return; returns its index.
-    pub fn push(&mut self, obs: Obs, label: Action, weight: f32, round: u32) -> usize {
-        self.obs.push(obs);
+    pub fn push(&mut self, x: &[f64], label: Action, weight: f32, round: u32) -> usize {
+        assert_eq!(x.len(), self.dim, "sample input length");
+        self.x.extend_from_slice(x);
         self.labels.push(label);
         self.weights.push(weight);
         self.returns.push(f32::NAN);
         self.round.push(round);
-        self.obs.len() - 1
+        self.labels.len() - 1
     }
 
-    /// Per-dimension statistics of every observation held.
+    /// Per-dimension statistics of every input held.
     pub fn obs_stats(&self) -> RunningStats {
-        let mut s = RunningStats::new(OBS_DIM);
-        s.push_rows(self.obs.as_flattened());
+        let mut s = RunningStats::new(self.dim);
+        s.push_rows(&self.x);
         s
     }
 }
@@ -383,6 +429,7 @@ struct Stream {
     teachers: Vec<ObsPilot>,
     pending: Vec<Pending>,
     ep_step: Vec<u32>,
+    history: HistoryLanes,
 }
 
 impl Stream {
@@ -393,6 +440,17 @@ impl Stream {
         self.teachers[j].reset();
         self.pending[j].steps.clear();
         self.ep_step[j] = 0;
+        self.history.reset(j);
+    }
+
+    fn empty() -> Stream {
+        Stream {
+            scenario: Scenario::default(),
+            teachers: Vec::new(),
+            pending: Vec::new(),
+            ep_step: Vec::new(),
+            history: HistoryLanes::new(HistorySpec::NONE, 0),
+        }
     }
 }
 
@@ -438,14 +496,8 @@ impl Distiller {
         let model = cfg.model();
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let params = model.init::<f32, _>(cfg.log_std_init, &mut rng);
-        Self::from_parts(
-            cfg,
-            model,
-            params,
-            Normaliser::identity(),
-            seed,
-            total_steps,
-        )
+        let normaliser = Normaliser::identity_dim(cfg.history_spec().input_dim());
+        Self::from_parts(cfg, model, params, normaliser, seed, total_steps)
     }
 
     /// A learner continuing from a given model (it must have a critic).
@@ -468,6 +520,14 @@ impl Distiller {
                 model.n_params()
             )));
         }
+        let d = cfg.history_spec().input_dim();
+        if model.actor.inputs() != d || normaliser.dim() != d {
+            return Err(DistillError::Model(format!(
+                "it takes {} inputs, a history of {} steps needs {d}",
+                model.actor.inputs(),
+                cfg.history
+            )));
+        }
         let adam = |n| {
             Adam::new(
                 n,
@@ -485,7 +545,7 @@ impl Distiller {
             model,
             params,
             normaliser,
-            data: Dataset::default(),
+            data: Dataset::new(d),
             env_steps: 0,
             episodes: 0,
             round: 0,
@@ -502,10 +562,11 @@ impl Distiller {
 
     /// The deterministic flight policy of the current student.
     pub fn policy(&self) -> MlpPolicy {
-        MlpPolicy::new(
+        MlpPolicy::with_history(
             &self.model.actor,
             &self.params[self.model.actor_range()],
             self.normaliser.clone(),
+            self.cfg.history_spec(),
         )
     }
 
@@ -522,6 +583,7 @@ impl Distiller {
             scenario,
             pending: vec![Pending::default(); n],
             ep_step: vec![0; n],
+            history: HistoryLanes::new(self.cfg.history_spec(), n),
         };
         for j in 0..n {
             st.start_episode(j, venv.episode_seed(j));
@@ -555,20 +617,15 @@ impl Distiller {
     ) -> (Vec<EpisodeStats>, f64, f64) {
         let n = self.cfg.n_envs;
         assert_eq!(venv.len(), n, "VecEnv size must equal n_envs");
-        let mut st = std::mem::replace(
-            &mut self.streams[stream],
-            Stream {
-                scenario: Scenario::default(),
-                teachers: Vec::new(),
-                pending: Vec::new(),
-                ep_step: Vec::new(),
-            },
-        );
+        let mut st = std::mem::replace(&mut self.streams[stream], Stream::empty());
         let round = self.round as u32;
         let mut finished = Vec::new();
         let mut labels = vec![Label::default(); n];
         let mut executed: Vec<Action> = vec![[0.0; 2]; n];
-        let mut x = vec![0.0f32; n * OBS_DIM];
+        let d = self.cfg.history_spec().input_dim();
+        let mut raw = Vec::with_capacity(n * d);
+        let mut x = vec![0.0f32; n * d];
+        let mut term_raw = vec![0.0; d];
         let (mut recov, mut disagree) = (0usize, 0usize);
         let gamma = self.cfg.gamma;
         for _ in 0..self.cfg.round_steps {
@@ -583,7 +640,8 @@ impl Distiller {
                 });
             // Student means for all envs in one batch (only needed when
             // some step may fly the student, but always cheap).
-            self.normaliser.apply_rows(&obs, &mut x);
+            st.history.features(&obs, &mut raw);
+            self.normaliser.apply_flat(&raw, &mut x);
             let means = self.model.actor.forward_batch(
                 &self.params[self.model.actor_range()],
                 &x,
@@ -603,8 +661,18 @@ impl Distiller {
             for j in 0..n {
                 st.teachers[j].applied(executed[j]);
                 let w = self.weight(st.ep_step[j], labels[j].recovering);
-                let idx = self.data.push(obs[j], labels[j].action, w, round);
+                let idx = self
+                    .data
+                    .push(&raw[j * d..(j + 1) * d], labels[j].action, w, round);
                 st.pending[j].steps.push((idx, 0.0));
+            }
+            st.history.push(&obs, &executed);
+            if self.cfg.history_reset_prob > 0.0 {
+                for j in 0..n {
+                    if self.rng.random::<f64>() < self.cfg.history_reset_prob {
+                        st.history.reset(j);
+                    }
+                }
             }
             venv.step(&executed);
             for j in 0..n {
@@ -617,7 +685,10 @@ impl Distiller {
                     // Value target: discounted scaled return, bootstrapped
                     // from the critic at a time-limit cut (as PPO does).
                     let mut g = match venv.terminal_obs(j) {
-                        Some(term) if venv.truncated()[j] => self.value(term),
+                        Some(term) if venv.truncated()[j] => {
+                            st.history.lane(j).features(term, &mut term_raw);
+                            self.value(&term_raw)
+                        }
                         _ => 0.0,
                     };
                     for &(idx, r) in st.pending[j].steps.iter().rev() {
@@ -640,9 +711,11 @@ impl Distiller {
         )
     }
 
-    /// The critic's value of a raw observation (scaled reward units).
-    pub fn value(&mut self, obs: &Obs) -> f64 {
-        let x = self.normaliser.apply(obs);
+    /// The critic's value of raw inputs (history features; scaled reward
+    /// units).
+    pub fn value(&mut self, raw: &[f64]) -> f64 {
+        let mut x = vec![0.0f32; raw.len()];
+        self.normaliser.apply_into(raw, &mut x);
         let critic = self.model.critic.as_ref().expect("critic");
         let p = &self.params[self.model.critic_range().expect("critic")];
         critic.forward_batch(p, &x, &mut self.ws_critic)[0] as f64
@@ -697,7 +770,8 @@ impl Distiller {
         let m = self.cfg.batch_size;
         let n = self.data.len();
         let mut idx = vec![0usize; m];
-        let mut mb_obs = vec![0.0f32; m * OBS_DIM];
+        let d = self.data.dim;
+        let mut mb_obs = vec![0.0f32; m * d];
         let mut mb_lab = vec![0.0f32; m * ACT_DIM];
         let mut mb_w = vec![0.0f32; m];
         let mut mb_ret = vec![0.0f32; m];
@@ -715,8 +789,8 @@ impl Distiller {
                 *i = self.rng.random_range(0..n);
             }
             for (k, &i) in idx.iter().enumerate() {
-                mb_obs[k * OBS_DIM..(k + 1) * OBS_DIM]
-                    .copy_from_slice(&self.normaliser.apply(&self.data.obs[i]));
+                self.normaliser
+                    .apply_into(self.data.input(i), &mut mb_obs[k * d..(k + 1) * d]);
                 mb_lab[k * ACT_DIM..(k + 1) * ACT_DIM].copy_from_slice(&self.data.labels[i]);
                 mb_w[k] = self.data.weights[i];
                 mb_ret[k] = self.data.returns[i];
@@ -825,6 +899,7 @@ mod tests {
     use crate::nn::Mlp;
     use crate::policy::Policy;
     use crate::sim::params::TaskParams;
+    use crate::sim::OBS_DIM;
 
     fn fd_check(f: impl Fn(&[f64]) -> f64, x: &[f64], d: &[f64]) {
         let h = 1e-6;
@@ -1082,7 +1157,7 @@ mod tests {
         assert_eq!(s1.beta, 0.0);
         assert_eq!(d.data.len(), 2 * cfg.round_len());
         // Round 0's samples are kept as they were.
-        assert_eq!(d.data.obs[..first.len()], first.obs[..]);
+        assert_eq!(d.data.x[..first.x.len()], first.x[..]);
         assert_eq!(d.data.labels[..first.len()], first.labels[..]);
         assert!(d.data.round[first.len()..].iter().all(|&r| r == 1));
         // Round 1 flew the (barely trained) student, whose actions differ

@@ -97,6 +97,7 @@ pub fn run_episode(
     seed: u64,
 ) -> EpisodeOutcome {
     let mut obs = env.reset_with(params, draws, seed);
+    policy.reset();
     let mut ret = 0.0;
     loop {
         let a = policy.act(&obs);

@@ -149,6 +149,7 @@ pub fn fly_demos_by(
         let mut obs = scenario.reset(&mut env, seed);
         let mut pilot = None;
         let flier = expert.for_episode(&scenario.episode_params(seed), &mut pilot);
+        flier.reset();
         let mut ret = 0.0;
         for t in 0u32.. {
             let mut a = flier.act(&obs);
