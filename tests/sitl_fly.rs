@@ -140,3 +140,50 @@ fn bad_sitl_arguments_are_refused_before_anything_runs() {
         assert!(out.stdout.is_empty());
     }
 }
+
+/// A policy with a history (`metafly-policy/2`) flies the SITL through
+/// `metafly fly` like any other: the companion builds the history from the
+/// states it receives and resets it at each flight. The fixture is the
+/// history-8 student of docs/results.md (its critic removed); on laggy
+/// seeds 1002 and 1003 `metafly eval` has it arrive within 0.14 m.
+#[test]
+fn a_history_policy_flies_the_sitl_in_lockstep() {
+    let policy = fixture("history-h8.json");
+    let port = free_udp_port();
+    let mut cmd = metafly();
+    cmd.arg("fly").arg("--policy").arg(&policy).args([
+        "--connect",
+        &format!("udpin:127.0.0.1:{port}"),
+        "--lockstep",
+        "--episodes",
+        "2",
+        "--json",
+    ]);
+    let mut fly = Proc::spawn("metafly fly", &mut cmd);
+    let mut sitl = sitl(&[
+        "--connect",
+        &format!("udpout:127.0.0.1:{port}"),
+        "--lockstep",
+        "--episodes",
+        "2",
+        "--scenario",
+        "laggy",
+        "--seed",
+        "1002",
+    ]);
+    let status = fly.wait(LONG);
+    assert!(status.success(), "{status}: {}", fly.stderr());
+    for ep in json_lines(&mut sitl, 2, LONG) {
+        assert_eq!(ep["reason"], "time_limit", "{ep}");
+        assert!(ep["final_distance_m"].as_f64().unwrap() <= 0.5, "{ep}");
+        assert_eq!(ep["offboard_steps"], ep["steps"], "{ep}");
+    }
+    assert!(sitl.wait(LONG).success(), "{}", sitl.stderr());
+    let s = last_json(&mut fly);
+    assert_eq!(s["episodes_flown"], 2, "{s}");
+    // At least one fresh history per flight, and no resets in mid-flight
+    // (lockstep loses no state): a handful per flight at the most, from the
+    // arming and mode changes around its start.
+    let resets = s["companion"]["history_resets"].as_u64().unwrap();
+    assert!((2..=8).contains(&resets), "{s}");
+}

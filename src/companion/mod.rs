@@ -1237,6 +1237,11 @@ impl Companion {
             Some((_, Some(u))) => raw == [thrust_to_pwm(u[0]), thrust_to_pwm(u[1])],
             _ => false,
         };
+        if !self.following {
+            // The motors did not fly our last setpoint (the motor-off fall
+            // after a throw, AUTO): the step is not in the policy's past.
+            self.policy_step = None;
+        }
     }
 
     fn note_answer(&mut self, t: u32, thrust: Option<[f32; 2]>) {

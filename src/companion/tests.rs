@@ -1508,7 +1508,10 @@ fn the_policy_history_is_reset_at_each_break_in_the_flight_and_only_then() {
     assert!(r.c.status().stale);
     r.fly(t + 200, 2);
     let log = p.take();
-    assert!(log.starts_with('R') && log.matches('R').count() == 1, "{log}");
+    assert!(
+        log.starts_with('R') && log.matches('R').count() == 1,
+        "{log}"
+    );
     assert!(r.c.stats().history_resets >= 4);
 }
 
@@ -1537,10 +1540,17 @@ fn the_policy_history_is_reset_when_the_envelope_hands_back() {
     r.at(700);
     state_at(&mut r, 700, 4.0, -3.0, 0.0, [1400, 1400]);
     r.heartbeat(true, Mode::Offboard);
-    r.at(716);
-    state_at(&mut r, 716, 4.0, -3.0, 0.0, [1400, 1400]);
-    r.at(732);
-    state_at(&mut r, 732, 4.0, -3.0, 0.0, [1400, 1400]);
-    // Back in OFFBOARD the policy flies from a fresh history.
-    assert_eq!(p.take(), "Raa");
+    for t in [716, 732, 748] {
+        r.at(u64::from(t));
+        state_at(&mut r, t, 4.0, -3.0, 0.0, [1500, 1500]);
+    }
+    // Back in OFFBOARD the policy flies from a fresh history, and keeps it
+    // once the servo outputs show the motors following its setpoints (the
+    // servo of 716 still shows AUTO's, so 732 starts afresh once more).
+    assert_eq!(p.take(), "RaRaa");
+    // Motors that stop following (AUTO took over without a heartbeat yet)
+    // break the history at the next state.
+    state_at(&mut r, 764, 4.0, -3.0, 0.0, [1400, 1400]);
+    state_at(&mut r, 780, 4.0, -3.0, 0.0, [1500, 1500]);
+    assert_eq!(p.take(), "aRa");
 }

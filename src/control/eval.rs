@@ -154,6 +154,9 @@ pub fn evaluate_policy<P: Policy + ?Sized>(
             let mut ret = 0.0;
             loop {
                 let r = env.step(policy.act(&obs));
+                if env.steps() == 1 {
+                    policy.history_break();
+                }
                 ret += r.reward;
                 obs = r.obs;
                 if r.done {

@@ -667,6 +667,13 @@ impl Distiller {
                 st.pending[j].steps.push((idx, 0.0));
             }
             st.history.push(&obs, &executed);
+            for j in 0..n {
+                // The first step spans the throw and fall: not a control
+                // period (see crate::policy::history).
+                if st.ep_step[j] == 0 {
+                    st.history.reset(j);
+                }
+            }
             if self.cfg.history_reset_prob > 0.0 {
                 for j in 0..n {
                     if self.rng.random::<f64>() < self.cfg.history_reset_prob {

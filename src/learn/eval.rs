@@ -102,6 +102,9 @@ pub fn run_episode(
     loop {
         let a = policy.act(&obs);
         let r = env.step(a);
+        if env.steps() == 1 {
+            policy.history_break();
+        }
         ret += r.reward;
         obs = r.obs;
         if r.done {

@@ -132,7 +132,9 @@ pub enum PolicyFileError {
     #[error("field \"history\": not part of \"{POLICY_FORMAT}\" (use \"{POLICY_FORMAT_V2}\")")]
     UnexpectedHistory,
     /// A history laid out differently from this build's.
-    #[error("field \"history.layout\": \"{found}\" does not match this build's \"{HISTORY_LAYOUT}\"")]
+    #[error(
+        "field \"history.layout\": \"{found}\" does not match this build's \"{HISTORY_LAYOUT}\""
+    )]
     HistoryLayout {
         /// The file's layout.
         found: String,

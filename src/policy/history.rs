@@ -29,6 +29,15 @@
 //! what the vehicle really did during the throw's motor-off steps before a
 //! policy's first command. `H = 0` is the memoryless layout: the input is
 //! `o_t` alone, exactly as in `metafly-policy/1` files.
+//!
+//! **Only control periods.** Every entry is one 60 Hz step whose command
+//! the motors really followed. The env runs the throw and its motor-off
+//! fall inside an episode's first `step`, so training and evaluation break
+//! the history after that step ([`super::Policy::history_break`]); a
+//! vehicle streams the fall at 60 Hz with the motors off, and the companion
+//! resets the history at every state whose servo outputs show that the
+//! motors did not follow its last setpoint. Both start the history at the
+//! first state flown with the motors on.
 
 use crate::sim::{Action, Obs, ACT_DIM, OBS_DIM};
 

@@ -88,6 +88,10 @@ impl Policy for MlpPolicy {
     fn reset(&mut self) {
         self.history.reset();
     }
+
+    fn history_break(&mut self) {
+        self.history.reset();
+    }
 }
 
 #[cfg(test)]

@@ -29,4 +29,13 @@ pub trait Policy: Send {
     /// reads a past that is not this flight's. Memoryless policies keep the
     /// default, which does nothing.
     fn reset(&mut self) {}
+
+    /// The step just flown was not one control period: the opening throw
+    /// and fall run inside an episode's first `step`, so that transition
+    /// never enters a history (a vehicle streams the fall at 60 Hz with
+    /// the motors off, and the companion starts the history after it; see
+    /// [`history`]). Called by training and evaluation after each episode's
+    /// first step. A history policy forgets its history; controllers that
+    /// keep a plan keep it (the default does nothing).
+    fn history_break(&mut self) {}
 }

@@ -246,7 +246,11 @@ impl Normaliser {
     /// an observation normaliser ([`OBS_DIM`] inputs; panics otherwise).
     #[inline]
     pub fn apply(&self, obs: &Obs) -> [f32; OBS_DIM] {
-        assert_eq!(self.dim(), OBS_DIM, "Normaliser::apply on a history normaliser");
+        assert_eq!(
+            self.dim(),
+            OBS_DIM,
+            "Normaliser::apply on a history normaliser"
+        );
         let mut out = [0.0f32; OBS_DIM];
         self.apply_into(obs, &mut out);
         out
@@ -256,7 +260,10 @@ impl Normaliser {
     /// have [`Normaliser::dim`] values.
     #[inline]
     pub fn apply_into(&self, x: &[f64], out: &mut [f32]) {
-        assert!(x.len() == self.dim() && out.len() == self.dim(), "normaliser input length");
+        assert!(
+            x.len() == self.dim() && out.len() == self.dim(),
+            "normaliser input length"
+        );
         for (((o, &v), &m), &s) in out.iter_mut().zip(x).zip(&self.mean).zip(&self.std) {
             *o = ((v - m) / s).clamp(-NORM_CLIP, NORM_CLIP) as f32;
         }

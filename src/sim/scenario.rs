@@ -207,7 +207,7 @@ pub struct Scenario {
 }
 
 /// The scenario files shipped in `sitl/scenarios/`, compiled in, as (name, TOML).
-pub const SHIPPED: [(&str, &str); 6] = [
+pub const SHIPPED: [(&str, &str); 8] = [
     ("default", include_str!("../../sitl/scenarios/default.toml")),
     ("heavy", include_str!("../../sitl/scenarios/heavy.toml")),
     (
@@ -219,6 +219,14 @@ pub const SHIPPED: [(&str, &str); 6] = [
     (
         "randomized",
         include_str!("../../sitl/scenarios/randomized.toml"),
+    ),
+    (
+        "very-heavy",
+        include_str!("../../sitl/scenarios/very-heavy.toml"),
+    ),
+    (
+        "very-laggy",
+        include_str!("../../sitl/scenarios/very-laggy.toml"),
     ),
 ];
 
