@@ -19,7 +19,7 @@
 //! | [`vehicle`] | the SITL vehicle state machine: modes, arming, AUTO controller, lockstep, episodes |
 //! | [`io`] | tokio drivers: UDP/TCP/serial links, timers, shutdown |
 //! | [`bench`](mod@bench) | `metafly bench` measurements |
-//! | [`experiments`] | the paper's experiments (Fig. 9–14, Table 3) as functions writing CSV and PNG, and the run driver of the four learners |
+//! | [`experiments`] | the paper's experiments (Fig. 9–14, Table 3) as functions writing CSV and PNG, the run driver of the four learners, and the recoverability labels (`experiments::recoverable`: which throws any action sequence survives, the search that decides it, the labels CSV, the excess failure rate) |
 //!
 //! Data flow in flight:
 //!

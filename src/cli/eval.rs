@@ -28,6 +28,11 @@ pub struct EvalArgs {
     /// Print one JSON object instead of a table.
     #[arg(long)]
     pub json: bool,
+    /// Recoverability labels CSV (`metafly experiment recoverable`) for the
+    /// excess failure rate; default docs/results/recoverable_<scenario>.csv
+    /// when it exists.
+    #[arg(long)]
+    pub labels: Option<std::path::PathBuf>,
 }
 
 pub fn run(a: EvalArgs) -> Result<ExitCode> {
@@ -41,9 +46,12 @@ pub fn run(a: EvalArgs) -> Result<ExitCode> {
         .filter(|o| o.failure.is_some())
         .map(|o| o.seed)
         .collect();
+    let excess =
+        super::recoverable::excess_for_eval(a.labels.as_deref(), &scenario.name, &outcomes)?;
     if a.json {
         let mut v = serde_json::to_value(&s)?;
-        v["failed_seeds"] = failed.into();
+        v["failed_seeds"] = failed.clone().into();
+        super::recoverable::add_excess_json(&mut v, &excess);
         v["policy"] = a.policy.to_string().into();
         v["scenario"] = scenario.name.clone().into();
         println!("{v}");
@@ -66,6 +74,7 @@ pub fn run(a: EvalArgs) -> Result<ExitCode> {
             "mean final distance m", s.mean_final_distance_m
         );
         println!("{:<22} {:?}", "failed seeds", failed);
+        super::recoverable::print_excess(&excess);
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -13,7 +13,7 @@ use metafly::experiments::figures::{self, Options, NAMES};
 
 #[derive(Args, Debug)]
 pub struct ExperimentArgs {
-    /// fig9 (with fig10), fig11, fig12, table3, fig13, fig14, adapt, or all (the paper's).
+    /// fig9 (with fig10), fig11, fig12, table3, fig13, fig14, adapt, recoverable, or all (the paper's).
     pub name: String,
     /// Tiny budgets (all experiments together in under two minutes); assert learning.
     #[arg(long)]
@@ -33,6 +33,23 @@ pub struct ExperimentArgs {
     /// Env threads per run.
     #[arg(long, default_value_t = 2)]
     pub threads: usize,
+    /// recoverable: scenario, a shipped name or a path to a .toml file.
+    #[arg(long, default_value = "default")]
+    pub scenario: String,
+    /// recoverable: episodes to label.
+    #[arg(long, default_value_t = 200)]
+    pub episodes: usize,
+    /// recoverable: seed of the first episode; episode i uses seed + i (as `metafly eval --seed`).
+    #[arg(long, default_value_t = 1000)]
+    pub seed: u64,
+    /// recoverable: a policy file whose survivals also prove an episode survivable (repeatable).
+    #[arg(long)]
+    pub certify: Vec<PathBuf>,
+    /// recoverable: no certificates (AUTO, policies); the search alone labels (calibration).
+    #[arg(long)]
+    pub search_only: bool,
+    #[command(flatten)]
+    pub budget: super::recoverable::BudgetArgs,
 }
 
 pub fn run(a: ExperimentArgs) -> Result<ExitCode> {
@@ -52,11 +69,22 @@ pub fn run(a: ExperimentArgs) -> Result<ExitCode> {
     let o = Options {
         quick: a.quick,
         seeds: a.seeds,
-        out_dir: out,
+        out_dir: out.clone(),
         expert: a.expert.clone(),
         policy: Some(a.policy.clone()),
         threads: a.threads,
     };
+    if a.name == "recoverable" {
+        return super::recoverable::run(super::recoverable::RecoverableArgs {
+            scenario: &a.scenario,
+            episodes: a.episodes,
+            seed: a.seed,
+            certify: &a.certify,
+            search_only: a.search_only,
+            budget: &a.budget,
+            out_dir: &out,
+        });
+    }
     let mut failed = false;
     for name in names {
         let t0 = Instant::now();

@@ -15,6 +15,7 @@ mod experiment;
 mod fly;
 mod link_opts;
 mod record;
+mod recoverable;
 mod sim;
 mod sitl;
 mod soak;

@@ -8,6 +8,10 @@
 //!   Table 3 (tasks × expert trajectories), Fig. 13/14 (few and noisy
 //!   demonstrations), each writing CSV and PNG and checking that learning
 //!   happened.
+//! * [`recoverable`]: which throws any action sequence survives (AUTO and
+//!   policy certificates, then an open-loop CEM search on the exact
+//!   simulator), cached as CSV labels that `metafly eval` reads to report
+//!   the excess failure rate (issue 11).
 //! * [`plot`]: PNG line plots with confidence bands and quiver plots.
 //! * [`stats`]: confidence intervals, resampling, moving averages, PCA.
 //! * [`runs`]: one training run of PPO, GAIL, Reptile or Reptile + GAIL with
@@ -17,5 +21,6 @@
 pub mod adapt;
 pub mod figures;
 pub mod plot;
+pub mod recoverable;
 pub mod runs;
 pub mod stats;

@@ -1,0 +1,333 @@
+//! `metafly experiment recoverable`: labels every episode of a scenario
+//! survivable or not (`metafly::experiments::recoverable`) and caches the
+//! labels as `recoverable_<scenario>.csv` in the output directory.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+
+use metafly::experiments::recoverable::{
+    excess, label_episodes, labels_path, Certify, Excess, LabelSet, Proof, SearchConfig,
+};
+use metafly::learn::eval::EpisodeOutcome;
+use metafly::policy::{Policy, PolicyFile};
+
+use super::bench::scenario_arg;
+use super::common::CODE_REVISION;
+
+/// The search budget flags (defaults: [`SearchConfig::default`]).
+#[derive(Args, Debug, Clone)]
+pub struct BudgetArgs {
+    /// Search: independent CEM restarts per episode.
+    #[arg(long, default_value_t = SearchConfig::default().restarts)]
+    pub restarts: usize,
+    /// Search: CEM iterations per restart.
+    #[arg(long, default_value_t = SearchConfig::default().iterations)]
+    pub iterations: usize,
+    /// Search: candidate action sequences per iteration.
+    #[arg(long, default_value_t = SearchConfig::default().samples)]
+    pub samples: usize,
+    /// Search: elite candidates refitted per iteration.
+    #[arg(long, default_value_t = SearchConfig::default().elites)]
+    pub elites: usize,
+    /// Search: steps each searched action is held.
+    #[arg(long, default_value_t = SearchConfig::default().hold)]
+    pub hold: usize,
+    /// Search: steps of the searched plan (a multiple of --hold).
+    #[arg(long, default_value_t = SearchConfig::default().horizon)]
+    pub horizon: usize,
+    /// Search: steps the cascade flies on after the plan in each score.
+    #[arg(long, default_value_t = SearchConfig::default().lookahead)]
+    pub lookahead: usize,
+    /// Search: seed of the search's random streams.
+    #[arg(long, default_value_t = SearchConfig::default().seed)]
+    pub search_seed: u64,
+}
+
+impl BudgetArgs {
+    fn config(&self) -> SearchConfig {
+        SearchConfig {
+            restarts: self.restarts,
+            iterations: self.iterations,
+            samples: self.samples,
+            elites: self.elites,
+            hold: self.hold,
+            horizon: self.horizon,
+            lookahead: self.lookahead,
+            seed: self.search_seed,
+            ..SearchConfig::default()
+        }
+    }
+}
+
+/// What `experiment recoverable` needs from the experiment flags.
+pub struct RecoverableArgs<'a> {
+    pub scenario: &'a str,
+    pub episodes: usize,
+    pub seed: u64,
+    pub certify: &'a [PathBuf],
+    pub search_only: bool,
+    pub budget: &'a BudgetArgs,
+    pub out_dir: &'a Path,
+}
+
+pub fn run(a: RecoverableArgs<'_>) -> Result<ExitCode> {
+    anyhow::ensure!(a.episodes > 0, "--episodes must be positive");
+    let cfg = a.budget.config();
+    cfg.validate()?;
+    let scenario = scenario_arg(a.scenario).context("loading the scenario")?;
+    let files: Vec<(String, PolicyFile)> = a
+        .certify
+        .iter()
+        .map(|p| {
+            PolicyFile::load(p)
+                .with_context(|| format!("loading certificate policy {}", p.display()))
+                .map(|f| (p.display().to_string(), f))
+        })
+        .collect::<Result<_>>()?;
+    let make = || -> Vec<(String, Box<dyn Policy>)> {
+        files
+            .iter()
+            .map(|(n, f)| (n.clone(), Box::new(f.policy()) as Box<dyn Policy>))
+            .collect()
+    };
+    let seeds: Vec<u64> = (0..a.episodes as u64).map(|i| a.seed + i).collect();
+    let last = a.seed + a.episodes as u64 - 1;
+    eprintln!(
+        "recoverable: scenario {} seeds {}..={} on {} threads",
+        scenario.name,
+        a.seed,
+        last,
+        rayon::current_num_threads()
+    );
+    eprintln!("search budget per episode: {}", cfg.describe());
+    let bar = ProgressBar::new(a.episodes as u64);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} episodes {msg}",
+        )
+        .expect("valid template"),
+    );
+    let t0 = Instant::now();
+    let total = AtomicU64::new(0);
+    let certify = if a.search_only {
+        anyhow::ensure!(
+            a.certify.is_empty(),
+            "--search-only takes no --certify policies"
+        );
+        eprintln!("--search-only: no certificates, the search alone decides");
+        Certify::SearchOnly
+    } else {
+        Certify::All
+    };
+    let labels = label_episodes(&scenario, &seeds, &cfg, &make, certify, &|l| {
+        let n = total.fetch_add(l.steps, Ordering::Relaxed) + l.steps;
+        bar.set_message(format!("{:.1} M sim steps", n as f64 * 1e-6));
+        if !l.survivable {
+            bar.println(format!(
+                "  seed {}: no survival found (longest {} steps, {:.1} M steps searched)",
+                l.seed,
+                l.best.steps,
+                l.steps as f64 * 1e-6
+            ));
+        }
+        bar.inc(1);
+    });
+    bar.finish_and_clear();
+    let wall = t0.elapsed().as_secs_f64();
+    let steps: u64 = labels.iter().map(|l| l.steps).sum();
+    let cmd: Vec<String> = std::env::args().collect();
+    let notes = vec![
+        format!("seeds: {}..={}", a.seed, last),
+        format!("search: {}", cfg.describe()),
+        if a.search_only {
+            "certificates: none (--search-only)".to_string()
+        } else {
+            format!(
+                "certificates: auto, obs_auto{}",
+                files
+                    .iter()
+                    .map(|(n, _)| format!(", policy:{n}"))
+                    .collect::<String>()
+            )
+        },
+        format!("code_revision: {CODE_REVISION}"),
+        format!("command: {}", cmd.join(" ")),
+        format!(
+            "sim_steps_total: {steps}; wall_time_s: {wall:.1}; threads: {}",
+            rayon::current_num_threads()
+        ),
+    ];
+    let set = LabelSet::new(&scenario.name, notes, labels);
+    let path = labels_path(a.out_dir, &scenario.name);
+    set.write(&path)?;
+
+    let count = |p: &dyn Fn(&Proof) -> bool| set.labels.values().filter(|l| p(&l.proof)).count();
+    let unsurv = set.unsurvivable();
+    println!(
+        "## recoverable: scenario {} seeds {}..={} ({wall:.1} s, {:.1} M simulated steps)",
+        scenario.name,
+        a.seed,
+        last,
+        steps as f64 * 1e-6
+    );
+    println!("search budget per episode: {}", cfg.describe());
+    println!(
+        "survivable {} (AUTO {}, AUTO from observations {}, policies {}, search {}), unsurvivable {}",
+        a.episodes - unsurv.len(),
+        count(&|p| *p == Proof::Auto),
+        count(&|p| *p == Proof::ObsAuto),
+        count(&|p| matches!(p, Proof::Policy(_))),
+        count(&|p| *p == Proof::Search),
+        unsurv.len()
+    );
+    println!("unsurvivable seeds {unsurv:?}");
+    for l in set.labels.values() {
+        if l.proof == Proof::Search || !l.survivable {
+            println!(
+                "  seed {}: {} by {} after {:.1} M steps; best {} steps, floor clearance {:.1} px, box clearance {:.1} px",
+                l.seed,
+                if l.survivable { "survivable" } else { "unsurvivable" },
+                l.proof.as_csv(),
+                l.steps as f64 * 1e-6,
+                l.best.steps,
+                l.best.floor_clearance_px,
+                l.best.box_clearance_px
+            );
+        }
+    }
+    println!("wrote {}", path.display());
+    Ok(ExitCode::SUCCESS)
+}
+
+/// The labels `metafly eval` measures against, and what they say.
+pub struct EvalExcess {
+    /// The labels file used, if any.
+    pub file: Option<PathBuf>,
+    /// The comparison (None without a labels file).
+    pub excess: Option<Excess>,
+}
+
+/// Reads the labels for `metafly eval` (`--labels`, else the scenario's
+/// default file when it exists) and compares the outcomes with them. A
+/// missing default file is a note on stderr, a missing or bad `--labels`
+/// file an error; label bugs are reported loudly on stderr.
+pub fn excess_for_eval(
+    labels: Option<&Path>,
+    scenario: &str,
+    outcomes: &[EpisodeOutcome],
+) -> Result<EvalExcess> {
+    let default = labels_path(Path::new("docs/results"), scenario);
+    let file = match labels {
+        Some(p) => p.to_path_buf(),
+        None if default.exists() => default,
+        None => {
+            eprintln!(
+                "note: no recoverability labels for scenario {scenario} ({} missing; make them with \
+                 `metafly experiment recoverable --scenario {scenario}`): excess_failure_rate is null",
+                default.display()
+            );
+            return Ok(EvalExcess {
+                file: None,
+                excess: None,
+            });
+        }
+    };
+    let set = LabelSet::read(&file)?;
+    anyhow::ensure!(
+        set.scenario == scenario,
+        "{} labels scenario {:?}, not the evaluated {scenario:?}",
+        file.display(),
+        set.scenario
+    );
+    let pairs: Vec<(u64, bool)> = outcomes
+        .iter()
+        .map(|o| (o.seed, o.failure.is_some()))
+        .collect();
+    let e = excess(&pairs, &set);
+    if !e.unlabelled_seeds.is_empty() {
+        eprintln!(
+            "note: {} of {} evaluated seeds have no label in {} (excess_failure_rate covers the labelled {})",
+            e.unlabelled_seeds.len(),
+            outcomes.len(),
+            file.display(),
+            e.labelled_episodes
+        );
+    }
+    if !e.label_bugs.is_empty() {
+        eprintln!(
+            "LABEL BUG: {} labels seeds {:?} unsurvivable, but this evaluation survived them; \
+             the labels are wrong there (re-run the search with a larger budget or this policy as --certify)",
+            file.display(),
+            e.label_bugs
+        );
+    }
+    Ok(EvalExcess {
+        file: Some(file),
+        excess: Some(e),
+    })
+}
+
+/// Adds the excess keys to `metafly eval --json`'s object (null without labels).
+pub fn add_excess_json(v: &mut serde_json::Value, e: &EvalExcess) {
+    let null = serde_json::Value::Null;
+    v["labels_file"] = e
+        .file
+        .as_ref()
+        .map_or(null.clone(), |f| f.display().to_string().into());
+    match &e.excess {
+        Some(x) => {
+            v["excess_failure_rate"] = x.excess_failure_rate.map_or(null.clone(), Into::into);
+            v["excess_failures"] = x.excess_failures.into();
+            v["labelled_episodes"] = x.labelled_episodes.into();
+            v["survivable_episodes"] = x.survivable_episodes.into();
+            v["unsurvivable_seeds"] = x.unsurvivable_seeds.clone().into();
+            v["label_bugs"] = x.label_bugs.clone().into();
+        }
+        None => {
+            for k in [
+                "excess_failure_rate",
+                "excess_failures",
+                "labelled_episodes",
+                "survivable_episodes",
+                "unsurvivable_seeds",
+                "label_bugs",
+            ] {
+                v[k] = null.clone();
+            }
+        }
+    }
+}
+
+/// Prints the excess lines of `metafly eval`'s table.
+pub fn print_excess(e: &EvalExcess) {
+    match (&e.file, &e.excess) {
+        (Some(f), Some(x)) => {
+            match x.excess_failure_rate {
+                Some(r) => println!("{:<22} {:>9.1}%", "excess failure rate", 100.0 * r),
+                None => println!("{:<22} {:>10}", "excess failure rate", "n/a"),
+            }
+            println!(
+                "{:<22} {} of {} labelled ({} survivable), labels {}",
+                "excess failures",
+                x.excess_failures,
+                x.labelled_episodes,
+                x.survivable_episodes,
+                f.display()
+            );
+            println!("{:<22} {:?}", "unsurvivable seeds", x.unsurvivable_seeds);
+            if !x.label_bugs.is_empty() {
+                println!(
+                    "{:<22} {:?} (labelled unsurvivable, survived)",
+                    "LABEL BUGS", x.label_bugs
+                );
+            }
+        }
+        _ => println!("{:<22} {:>10}", "excess failure rate", "no labels"),
+    }
+}
