@@ -63,8 +63,16 @@ fn labels_are_written_and_eval_reports_the_excess() {
     let labels = csv_path.to_str().unwrap();
     let v: serde_json::Value = serde_json::from_str(&ok(&run(
         &[
-            "eval", "--json", "--policy", "auto", "--episodes", "3", "--seed", "1038",
-            "--labels", labels,
+            "eval",
+            "--json",
+            "--policy",
+            "auto",
+            "--episodes",
+            "3",
+            "--seed",
+            "1038",
+            "--labels",
+            labels,
         ],
         &root(),
     )))
@@ -96,7 +104,10 @@ fn labels_are_written_and_eval_reports_the_excess() {
     let v: serde_json::Value = serde_json::from_str(&ok(&out)).unwrap();
     assert_eq!(v["labelled_episodes"], 3, "{v}");
     let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(stderr.contains("1 of 4 evaluated seeds have no label"), "{stderr}");
+    assert!(
+        stderr.contains("1 of 4 evaluated seeds have no label"),
+        "{stderr}"
+    );
     let failed: Vec<u64> = serde_json::from_value(v["failed_seeds"].clone()).unwrap();
     let excess = failed.iter().filter(|s| [1038, 1040].contains(*s)).count();
     assert_eq!(
@@ -138,7 +149,11 @@ fn eval_without_labels_says_so_and_bad_labels_are_refused() {
         "# scenario: windy\nseed,survivable,proof,sim_steps,best_steps,floor_clearance_px,box_clearance_px\n",
     )
     .unwrap();
-    for (file, want) in [(&bad, "header"), (&missing, "missing.csv"), (&other, "windy")] {
+    for (file, want) in [
+        (&bad, "header"),
+        (&missing, "missing.csv"),
+        (&other, "windy"),
+    ] {
         let out = run(
             &[
                 "eval",

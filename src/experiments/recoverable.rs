@@ -1038,34 +1038,40 @@ mod tests {
         assert!(a.actions.is_none());
     }
 
-    #[test]
-    fn a_found_sequence_replays_to_a_survival() {
-        // A throw the bare cascade fails (it crashes) but a short search
-        // saves: the returned actions, replayed on a fresh env, survive.
-        let ep = (1000..1100)
-            .map(default_ep)
-            .find(|ep| {
-                let mut env = ep.post_throw_env();
-                let mut c = Cascade::new(&ep.params);
-                let mut t = Track::START;
-                fly_on(&mut env, &mut t, |e| c.act(&e.frame_state(), e.target()));
-                t.failed && fly_auto(ep).survived
-            })
-            .expect("a seed the cascade fails and AUTO survives");
-        let r = search(&ep, &small());
-        let actions = r.actions.expect("the search saves it");
+    /// Replays `actions` from the post-throw state of `ep`: steps flown
+    /// and whether any failed.
+    fn replay(ep: &EpisodeSpec, actions: &[Action]) -> (u32, bool) {
         let mut env = ep.post_throw_env();
         let mut failed = false;
-        for a in &actions {
+        for a in actions {
             let s = env.step(*a);
             failed |= s.failure.is_some();
             if s.done {
                 break;
             }
         }
-        assert!(!failed);
-        assert_eq!(env.steps(), 500);
+        (env.steps(), failed)
+    }
+
+    #[test]
+    fn the_search_alone_saves_a_razor_thin_throw() {
+        // Default 1185: 16 of 17 PPO policies trained while tuning lost it
+        // (docs/learning.md). With no certificates the default search finds
+        // a full survival, and its actions replay to one on a fresh env.
+        let ep = default_ep(1185);
+        let l = label_episode(&ep, &SearchConfig::default(), &mut [], Certify::SearchOnly);
+        assert!(l.survivable, "{l:?}");
+        assert_eq!(l.proof, Proof::Search);
+        assert_eq!(l.best.steps, 500);
+        let r = search(&ep, &SearchConfig::default());
+        let actions = r.actions.expect("the search saves it");
         assert_eq!(actions.len(), 500);
+        assert_eq!(replay(&ep, &actions), (500, false));
+        // A small change of the found sequence is not a survival for free:
+        // the replay really tests the actions.
+        let mut cut = actions.clone();
+        cut.iter_mut().take(60).for_each(|a| *a = [-1.0, -1.0]);
+        assert!(replay(&ep, &cut).1, "motors off for a second should crash");
     }
 
     #[test]
@@ -1109,7 +1115,7 @@ mod tests {
             "default",
             vec!["search: restarts=1".into()],
             vec![
-                l(1, true, Proof::Auto, f(500, 12.25)),
+                l(1, true, Proof::Auto, f(500, 12.5)),
                 l(2, false, Proof::Exhausted, f(61, 0.5)),
                 l(
                     3,
@@ -1143,7 +1149,7 @@ mod tests {
             (good.replace("4,true,search", "x,true,search"), "seed"),
             (good.replace(CSV_HEADER, "seed,label"), "header"),
             (good.replace("# scenario: default\n", ""), "scenario"),
-            (good.replace(",12.25,", ",12.25,3,"), "7 fields"),
+            (good.replace(",12.50,", ",12.50,3,"), "7 fields"),
             (good.clone() + "1,true,auto,1,500,1.00,1.00\n", "twice"),
         ] {
             let e = LabelSet::parse(&bad, "f.csv").unwrap_err().to_string();
