@@ -68,7 +68,7 @@ const CLEARANCE_SCALE_PX: f64 = 100.0;
 /// Pixels one radian of tilt margin counts as in the clearance.
 const PX_PER_RAD: f64 = 100.0;
 /// Salt of the search's random streams ("recov").
-const SEARCH_STREAM: u64 = 0x7265_636f_76;
+const SEARCH_STREAM: u64 = 0x0072_6563_6f76;
 
 /// The budget and shape of the open-loop search.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -128,7 +128,7 @@ impl SearchConfig {
         if self.elites == 0 || self.elites > self.samples {
             return bad("elites must be in 1..=samples");
         }
-        if self.hold == 0 || self.horizon == 0 || self.horizon % self.hold != 0 {
+        if self.hold == 0 || self.horizon == 0 || !self.horizon.is_multiple_of(self.hold) {
             return bad("horizon must be a positive multiple of hold");
         }
         if !(self.sigma.is_finite() && self.sigma > 0.0) {
