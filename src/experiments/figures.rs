@@ -15,7 +15,7 @@
 use std::path::{Path, PathBuf};
 
 use super::plot::{self, line_plot, quiver_plot, Series};
-use super::runs::{train, CurvePoint, EvalSpec, Learner, RunError, Trained, CURVE_EVAL_SEED};
+use super::runs::{train, CurvePoint, EvalSpec, Learner, RunError, CURVE_EVAL_SEED};
 use super::stats::{arrow_coherence, band, linspace, mean_ci, moving_average, pca, project};
 use crate::learn::demos::Demonstrator;
 use crate::learn::gail::{ExpertData, GailConfig, GailError};
@@ -104,6 +104,22 @@ pub enum ExperimentError {
     /// A figure could not be drawn.
     #[error(transparent)]
     Plot(#[from] plot::PlotError),
+    /// The experiment does not split into independent runs.
+    #[error("experiment {0:?} cannot be swept run by run (sweepable: fig11, fig12)")]
+    NotSweepable(String),
+    /// A run index past the plan's end.
+    #[error("{experiment} has {runs} runs: there is no run {index}")]
+    NoSuchRun {
+        /// Experiment name.
+        experiment: String,
+        /// The index asked for.
+        index: usize,
+        /// Runs in the plan.
+        runs: usize,
+    },
+    /// A run record's text is malformed.
+    #[error("malformed run record: {0}")]
+    BadRecord(String),
 }
 
 /// Runs experiment `name`; `log` receives progress lines.
@@ -111,8 +127,7 @@ pub fn run(name: &str, o: &Options, log: &mut dyn FnMut(&str)) -> Result<Report,
     std::fs::create_dir_all(&o.out_dir).map_err(|e| io_err(&o.out_dir, e))?;
     match name {
         "fig9" | "fig10" => fig9(o, log),
-        "fig11" => fig11(o, log),
-        "fig12" => fig12(o, log),
+        "fig11" | "fig12" => run_serial(name, o, log),
         "table3" => table3(o, log),
         "fig13" => fig13(o, log),
         "fig14" => fig14(o, log),
@@ -236,11 +251,221 @@ fn union(pool: &ExpertPool) -> ExpertData {
     d
 }
 
-/// One labelled run.
-struct RunOut {
-    label: String,
-    seed: u64,
-    trained: Trained,
+/// One run of a sweepable experiment: which learner (by label) with which
+/// seed, at position `index` of [`plan`]'s list. A run is a pure function of
+/// (experiment, [`Options`], `index`): [`run_planned`] rebuilds its inputs
+/// from those alone, so runs can execute in any process or machine.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct RunSpec {
+    /// Experiment name (one of [`SWEEPABLE`]).
+    pub experiment: String,
+    /// Position in the plan (the serial run order).
+    pub index: usize,
+    /// The learner's label in the figure.
+    pub label: String,
+    /// The run's seed.
+    pub seed: u64,
+}
+
+/// What one run hands to [`merge`]: its label, seed and learning curve.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RunRecord {
+    /// The learner's label in the figure.
+    pub label: String,
+    /// The run's seed.
+    pub seed: u64,
+    /// Env steps spent.
+    pub env_steps: u64,
+    /// Training episodes started.
+    pub episodes: u64,
+    /// Every point of the run's curve.
+    pub curve: Vec<CurvePoint>,
+}
+
+/// Experiments that [`plan`], [`run_planned`] and [`merge`] split into
+/// independent runs (the others run only whole, through [`run`]).
+pub const SWEEPABLE: [&str; 2] = ["fig11", "fig12"];
+
+/// An experiment's runs with their inputs, in serial order.
+struct Plan {
+    name: &'static str,
+    /// Env steps per run.
+    steps: u64,
+    eval: EvalSpec,
+    runs: Vec<(String, Learner, u64)>,
+    /// Report lines that precede the merged results.
+    lines: Vec<String>,
+}
+
+fn build_plan(name: &str, o: &Options, log: &mut dyn FnMut(&str)) -> Result<Plan, ExperimentError> {
+    match name {
+        "fig11" => fig11_plan(o, log),
+        "fig12" => fig12_plan(o, log),
+        other => Err(ExperimentError::NotSweepable(other.to_string())),
+    }
+}
+
+/// The runs of sweepable experiment `name`, in the order the serial
+/// [`run`] executes them.
+pub fn plan(
+    name: &str,
+    o: &Options,
+    log: &mut dyn FnMut(&str),
+) -> Result<Vec<RunSpec>, ExperimentError> {
+    let p = build_plan(name, o, log)?;
+    Ok(p.runs
+        .iter()
+        .enumerate()
+        .map(|(index, (label, _, seed))| RunSpec {
+            experiment: p.name.to_string(),
+            index,
+            label: label.clone(),
+            seed: *seed,
+        })
+        .collect())
+}
+
+/// Runs run `index` of [`plan`]`(name, o)`.
+pub fn run_planned(
+    name: &str,
+    o: &Options,
+    index: usize,
+    log: &mut dyn FnMut(&str),
+) -> Result<RunRecord, ExperimentError> {
+    let p = build_plan(name, o, log)?;
+    let Some((label, learner, seed)) = p.runs.get(index) else {
+        return Err(ExperimentError::NoSuchRun {
+            experiment: p.name.to_string(),
+            index,
+            runs: p.runs.len(),
+        });
+    };
+    run_one(label, learner, *seed, p.steps, &p.eval, o, log)
+}
+
+/// Writes sweepable experiment `name`'s CSV and PNG files from the records
+/// of its runs (in plan order; missing runs are left out of the figures)
+/// and returns its report, exactly as the serial [`run`] does.
+pub fn merge(
+    name: &str,
+    o: &Options,
+    records: &[RunRecord],
+    log: &mut dyn FnMut(&str),
+) -> Result<Report, ExperimentError> {
+    std::fs::create_dir_all(&o.out_dir).map_err(|e| io_err(&o.out_dir, e))?;
+    let p = build_plan(name, o, log)?;
+    match p.name {
+        "fig11" => fig11_merge(&p, o, records),
+        _ => fig12_merge(&p, o, records),
+    }
+}
+
+/// Plans, runs every run in order, merges.
+fn run_serial(
+    name: &str,
+    o: &Options,
+    log: &mut dyn FnMut(&str),
+) -> Result<Report, ExperimentError> {
+    let p = build_plan(name, o, log)?;
+    let mut records = Vec::with_capacity(p.runs.len());
+    for (label, learner, seed) in &p.runs {
+        records.push(run_one(label, learner, *seed, p.steps, &p.eval, o, log)?);
+    }
+    match p.name {
+        "fig11" => fig11_merge(&p, o, &records),
+        _ => fig12_merge(&p, o, &records),
+    }
+}
+
+impl RunRecord {
+    /// First line of [`RunRecord::encode`]'s text.
+    const MAGIC: &'static str = "metafly-run-record/1";
+
+    /// The record as text that [`RunRecord::decode`] reads back bit for bit
+    /// (floats as their IEEE-754 bits, NaN included), for shipping results
+    /// between processes.
+    pub fn encode(&self) -> String {
+        let mut s = format!(
+            "{}\n{}\n{} {} {} {}\n",
+            Self::MAGIC,
+            self.label,
+            self.seed,
+            self.env_steps,
+            self.episodes,
+            self.curve.len()
+        );
+        for p in &self.curve {
+            let f = [
+                p.train_return,
+                p.train_failure,
+                p.eval_return,
+                p.eval_failure,
+                p.d_policy,
+                p.d_expert,
+                p.gail_reward,
+            ];
+            s += &format!("{} {} {}", p.iteration, p.env_steps, p.episodes);
+            for v in f {
+                s += &format!(" {:016x}", v.to_bits());
+            }
+            s.push('\n');
+        }
+        s
+    }
+
+    /// Reads [`RunRecord::encode`]'s text.
+    pub fn decode(text: &str) -> Result<RunRecord, ExperimentError> {
+        let bad = |what: &str| ExperimentError::BadRecord(what.to_string());
+        let mut lines = text.lines();
+        if lines.next() != Some(Self::MAGIC) {
+            return Err(bad("missing the metafly-run-record/1 header"));
+        }
+        let label = lines.next().ok_or_else(|| bad("no label"))?.to_string();
+        let head: Vec<u64> = lines
+            .next()
+            .ok_or_else(|| bad("no counts"))?
+            .split(' ')
+            .map(|v| v.parse().map_err(|_| bad("counts are not integers")))
+            .collect::<Result<_, _>>()?;
+        let [seed, env_steps, episodes, n] = head[..] else {
+            return Err(bad("expected 4 counts"));
+        };
+        let mut curve = Vec::with_capacity(n.min(1 << 20) as usize);
+        for l in lines {
+            let v: Vec<&str> = l.split(' ').collect();
+            if v.len() != 10 {
+                return Err(bad("a curve point needs 10 fields"));
+            }
+            let int = |s: &str| s.parse::<u64>().map_err(|_| bad("not an integer"));
+            let f = |s: &str| {
+                u64::from_str_radix(s, 16)
+                    .map(f64::from_bits)
+                    .map_err(|_| bad("not a hex float"))
+            };
+            curve.push(CurvePoint {
+                iteration: int(v[0])? as usize,
+                env_steps: int(v[1])?,
+                episodes: int(v[2])?,
+                train_return: f(v[3])?,
+                train_failure: f(v[4])?,
+                eval_return: f(v[5])?,
+                eval_failure: f(v[6])?,
+                d_policy: f(v[7])?,
+                d_expert: f(v[8])?,
+                gail_reward: f(v[9])?,
+            });
+        }
+        if curve.len() as u64 != n {
+            return Err(bad("curve length differs from its count"));
+        }
+        Ok(RunRecord {
+            label,
+            seed,
+            env_steps,
+            episodes,
+            curve,
+        })
+    }
 }
 
 fn run_one(
@@ -251,7 +476,7 @@ fn run_one(
     eval: &EvalSpec,
     o: &Options,
     log: &mut dyn FnMut(&str),
-) -> Result<RunOut, ExperimentError> {
+) -> Result<RunRecord, ExperimentError> {
     let trained = train(
         learner,
         None,
@@ -271,10 +496,12 @@ fn run_one(
         "{label} seed {seed}: {} env steps, {} episodes, final eval return {last:.0}",
         trained.env_steps, trained.episodes
     ));
-    Ok(RunOut {
+    Ok(RunRecord {
         label: label.to_string(),
         seed,
-        trained,
+        env_steps: trained.env_steps,
+        episodes: trained.episodes,
+        curve: trained.curve,
     })
 }
 
@@ -285,26 +512,25 @@ fn write_text(path: &Path, text: &str, r: &mut Report) -> Result<(), ExperimentE
 }
 
 /// Every evaluated point of every run, long format.
-fn write_curves(path: &Path, runs: &[RunOut], r: &mut Report) -> Result<(), ExperimentError> {
+fn write_curves(path: &Path, runs: &[RunRecord], r: &mut Report) -> Result<(), ExperimentError> {
     let mut s = format!("label,seed,{}\n", CurvePoint::CSV_HEADER);
     for run in runs {
-        for p in &run.trained.curve {
+        for p in &run.curve {
             s += &format!("{},{},{}\n", run.label, run.seed, p.csv_row().join(","));
         }
     }
     write_text(path, &s, r)
 }
 
-fn evaluated(run: &RunOut, x: impl Fn(&CurvePoint) -> f64) -> Vec<(f64, f64)> {
-    run.trained
-        .curve
+fn evaluated(run: &RunRecord, x: impl Fn(&CurvePoint) -> f64) -> Vec<(f64, f64)> {
+    run.curve
         .iter()
         .filter(|p| p.eval_return.is_finite())
         .map(|p| (x(p), p.eval_return))
         .collect()
 }
 
-fn labels(runs: &[RunOut]) -> Vec<String> {
+fn labels(runs: &[RunRecord]) -> Vec<String> {
     let mut l: Vec<String> = Vec::new();
     for r in runs {
         if !l.contains(&r.label) {
@@ -316,12 +542,12 @@ fn labels(runs: &[RunOut]) -> Vec<String> {
 
 /// Bands of eval return against env steps (common grid) and against
 /// training episodes (per label, up to the shortest run's episodes).
-fn bands(runs: &[RunOut], steps: u64) -> (Vec<Series>, Vec<Series>) {
+fn bands(runs: &[RunRecord], steps: u64) -> (Vec<Series>, Vec<Series>) {
     let grid = linspace(0.0, steps as f64, 10);
     let mut by_steps = Vec::new();
     let mut by_eps = Vec::new();
     for l in labels(runs) {
-        let mine: Vec<&RunOut> = runs.iter().filter(|r| r.label == l).collect();
+        let mine: Vec<&RunRecord> = runs.iter().filter(|r| r.label == l).collect();
         let s: Vec<Vec<(f64, f64)>> = mine
             .iter()
             .map(|r| evaluated(r, |p| p.env_steps as f64))
@@ -380,7 +606,7 @@ fn png(
 }
 
 /// First and last evaluation of a run.
-fn first_last(run: &RunOut) -> (f64, f64) {
+fn first_last(run: &RunRecord) -> (f64, f64) {
     let e = evaluated(run, |p| p.env_steps as f64);
     (
         e.first().map_or(f64::NAN, |p| p.1),
@@ -390,17 +616,17 @@ fn first_last(run: &RunOut) -> (f64, f64) {
 
 /// Summary rows `| label | start | final mean [CI] | episodes |` and the
 /// per-label final means.
-fn summary(runs: &[RunOut], r: &mut Report) -> Vec<(String, f64, f64)> {
+fn summary(runs: &[RunRecord], r: &mut Report) -> Vec<(String, f64, f64)> {
     r.lines
         .push("| learner | return at 0 steps | final return, mean [95% CI] | seeds | training episodes (mean) |".into());
     r.lines.push("| --- | --- | --- | --- | --- |".into());
     let mut out = Vec::new();
     for l in labels(runs) {
-        let mine: Vec<&RunOut> = runs.iter().filter(|x| x.label == l).collect();
+        let mine: Vec<&RunRecord> = runs.iter().filter(|x| x.label == l).collect();
         let fl: Vec<(f64, f64)> = mine.iter().map(|x| first_last(x)).collect();
         let (f0, _, _) = mean_ci(&fl.iter().map(|v| v.0).collect::<Vec<_>>());
         let (m, lo, hi) = mean_ci(&fl.iter().map(|v| v.1).collect::<Vec<_>>());
-        let eps = mine.iter().map(|x| x.trained.episodes as f64).sum::<f64>() / mine.len() as f64;
+        let eps = mine.iter().map(|x| x.episodes as f64).sum::<f64>() / mine.len() as f64;
         r.lines.push(format!(
             "| {l} | {f0:.0} | {m:.0} [{lo:.0}, {hi:.0}] | {} | {eps:.0} |",
             mine.len()
@@ -415,21 +641,17 @@ fn seeds(o: &Options, quick: usize, full: usize) -> Vec<u64> {
     (1..=n as u64).collect()
 }
 
-fn fig11(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Report, ExperimentError> {
-    let mut r = Report {
-        name: "fig11".into(),
-        ..Report::default()
-    };
+fn fig11_plan(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Plan, ExperimentError> {
     let steps: u64 = if o.quick { 200_000 } else { 2_000_000 };
     let (mut ex, src) = expert(o, log)?;
     let pool = pool(&mut ex, 100, 0.0, 7)?;
-    r.lines.push(format!(
+    let lines = vec![format!(
         "expert {src}: {} tasks, {} trajectories, {} pairs, mean demo return {:.0}",
         pool.tasks.len(),
         pool.trajectories(),
         pool.pairs(),
         pool.mean_return()
-    ));
+    )];
     let eval = eval_spec(steps, o.quick);
     let mut methods: Vec<(String, Learner)> = vec![
         (
@@ -477,11 +699,27 @@ fn fig11(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Report, ExperimentErr
     let mut runs = Vec::new();
     for seed in seeds(o, 1, 5) {
         for (label, l) in &methods {
-            runs.push(run_one(label, l, seed, steps, &eval, o, log)?);
+            runs.push((label.clone(), l.clone(), seed));
         }
     }
-    write_curves(&o.out_dir.join("fig11_runs.csv"), &runs, &mut r)?;
-    let (by_steps, by_eps) = bands(&runs, steps);
+    Ok(Plan {
+        name: "fig11",
+        steps,
+        eval,
+        runs,
+        lines,
+    })
+}
+
+fn fig11_merge(p: &Plan, o: &Options, runs: &[RunRecord]) -> Result<Report, ExperimentError> {
+    let mut r = Report {
+        name: "fig11".into(),
+        lines: p.lines.clone(),
+        ..Report::default()
+    };
+    let steps = p.steps;
+    write_curves(&o.out_dir.join("fig11_runs.csv"), runs, &mut r)?;
+    let (by_steps, by_eps) = bands(runs, steps);
     bands_csv(
         &o.out_dir.join("fig11_steps.csv"),
         "env_steps",
@@ -508,7 +746,7 @@ fn fig11(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Report, ExperimentErr
         &by_eps,
         &mut r,
     )?;
-    let s = summary(&runs, &mut r);
+    let s = summary(runs, &mut r);
     for (l, f0, m) in &s {
         if l == "Reptile+GAIL" || l == "GAIL" {
             r.check(
@@ -528,11 +766,7 @@ fn fig11(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Report, ExperimentErr
     Ok(r)
 }
 
-fn fig12(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Report, ExperimentError> {
-    let mut r = Report {
-        name: "fig12".into(),
-        ..Report::default()
-    };
+fn fig12_plan(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Plan, ExperimentError> {
     let steps: u64 = if o.quick { 160_000 } else { 1_000_000 };
     let (mut ex, _) = expert(o, log)?;
     let pool = pool(&mut ex, 100, 0.0, 7)?;
@@ -547,19 +781,26 @@ fn fig12(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Report, ExperimentErr
                 cfg: c,
                 pool: pool.clone(),
             };
-            runs.push(run_one(
-                &format!("N = {n}"),
-                &l,
-                seed,
-                steps,
-                &eval,
-                o,
-                log,
-            )?);
+            runs.push((format!("N = {n}"), l, seed));
         }
     }
-    write_curves(&o.out_dir.join("fig12_runs.csv"), &runs, &mut r)?;
-    let (by_steps, _) = bands(&runs, steps);
+    Ok(Plan {
+        name: "fig12",
+        steps,
+        eval,
+        runs,
+        lines: Vec::new(),
+    })
+}
+
+fn fig12_merge(p: &Plan, o: &Options, runs: &[RunRecord]) -> Result<Report, ExperimentError> {
+    let mut r = Report {
+        name: "fig12".into(),
+        lines: p.lines.clone(),
+        ..Report::default()
+    };
+    write_curves(&o.out_dir.join("fig12_runs.csv"), runs, &mut r)?;
+    let (by_steps, _) = bands(runs, p.steps);
     bands_csv(
         &o.out_dir.join("fig12_steps.csv"),
         "env_steps",
@@ -573,7 +814,7 @@ fn fig12(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Report, ExperimentErr
         &by_steps,
         &mut r,
     )?;
-    let s = summary(&runs, &mut r);
+    let s = summary(runs, &mut r);
     for (l, f0, m) in s {
         r.check(format!("{l} learned: {m:.0} > {f0:.0}"), m > f0);
     }
@@ -622,7 +863,6 @@ fn table3(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Report, ExperimentEr
         for seed in seeds(o, 1, 1) {
             let run = run_one(&format!("n={n} num={num}"), &l, seed, steps, &eval, o, log)?;
             let e: Vec<&CurvePoint> = run
-                .trained
                 .curve
                 .iter()
                 .filter(|p| p.eval_return.is_finite())
@@ -863,4 +1103,84 @@ fn fig9(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Report, ExperimentErro
         gret > pret,
     );
     Ok(r)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn run_records_round_trip_bit_for_bit() {
+        let p = |i: usize, e: f64| CurvePoint {
+            iteration: i,
+            env_steps: 4096 * i as u64,
+            episodes: 17 * i as u64,
+            train_return: 0.1 + i as f64 / 3.0,
+            train_failure: f64::NAN,
+            eval_return: e,
+            eval_failure: -0.0,
+            d_policy: f64::INFINITY,
+            d_expert: 1e-300,
+            gail_reward: f64::NAN,
+        };
+        let r = RunRecord {
+            label: "Reptile+GAIL without line 10".into(),
+            seed: u64::MAX,
+            env_steps: 200_704,
+            episodes: 913,
+            curve: vec![p(0, 123.456), p(1, f64::NAN), p(2, -7.0e12)],
+        };
+        let back = RunRecord::decode(&r.encode()).unwrap();
+        assert_eq!(back.label, r.label);
+        assert_eq!(
+            (back.seed, back.env_steps, back.episodes),
+            (r.seed, r.env_steps, r.episodes)
+        );
+        let bits = |r: &RunRecord| -> Vec<u64> {
+            r.curve
+                .iter()
+                .flat_map(|p| {
+                    [
+                        p.iteration as u64,
+                        p.env_steps,
+                        p.episodes,
+                        p.train_return.to_bits(),
+                        p.train_failure.to_bits(),
+                        p.eval_return.to_bits(),
+                        p.eval_failure.to_bits(),
+                        p.d_policy.to_bits(),
+                        p.d_expert.to_bits(),
+                        p.gail_reward.to_bits(),
+                    ]
+                })
+                .collect()
+        };
+        assert_eq!(bits(&back), bits(&r));
+        assert!(RunRecord::decode("nonsense").is_err());
+        let truncated: String = r
+            .encode()
+            .lines()
+            .take(4)
+            .map(|l| format!("{l}\n"))
+            .collect();
+        assert!(RunRecord::decode(&truncated).is_err());
+    }
+
+    #[test]
+    fn only_fig11_and_fig12_split_into_runs() {
+        let o = Options {
+            quick: true,
+            seeds: None,
+            out_dir: std::env::temp_dir(),
+            expert: PathBuf::from("does-not-matter.json"),
+            policy: None,
+            threads: 1,
+        };
+        for name in ["fig9", "table3", "nope"] {
+            assert!(matches!(
+                plan(name, &o, &mut |_| {}),
+                Err(ExperimentError::NotSweepable(_))
+            ));
+        }
+    }
 }

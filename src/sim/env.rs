@@ -346,11 +346,18 @@ impl<const L: usize> EnvLanes<L> {
     /// (the other lanes wait, unchanged), then all lanes run one action
     /// sub-step together.
     pub fn step(&mut self, actions: &[Action; L]) -> [StepResult; L] {
+        self.step_some(actions, &[true; L])
+    }
+
+    /// [`EnvLanes::step`] for the lanes with `active[k]` only: the others
+    /// keep their state exactly (as if not stepped at all) and get a
+    /// placeholder result (zero reward, not done, zero observation).
+    pub fn step_some(&mut self, actions: &[Action; L], active: &[bool; L]) -> [StepResult; L] {
         loop {
             let mut mask = [false; L];
             let mut any = false;
             for (k, lane) in self.lanes.iter_mut().enumerate() {
-                if lane.phase != Phase::Active {
+                if active[k] && lane.phase != Phase::Active {
                     lane.begin_substep(&mut self.drone, k, actions[k]);
                     mask[k] = true;
                     any = true;
@@ -363,12 +370,17 @@ impl<const L: usize> EnvLanes<L> {
         }
         let mut forces = [[0.0; 2]; L];
         for (k, lane) in self.lanes.iter_mut().enumerate() {
-            forces[k] = lane.begin_substep(&mut self.drone, k, actions[k]).forces;
+            if active[k] {
+                forces[k] = lane.begin_substep(&mut self.drone, k, actions[k]).forces;
+            }
         }
-        self.drone.step(DT);
+        // With every lane active this is exactly `step(DT)`.
+        self.drone.step_masked(DT, active);
         let mut out = [StepResult::PENDING; L];
         for (k, lane) in self.lanes.iter_mut().enumerate() {
-            out[k] = lane.finish_step(&self.drone, k, forces[k]);
+            if active[k] {
+                out[k] = lane.finish_step(&self.drone, k, forces[k]);
+            }
         }
         out
     }

@@ -211,6 +211,10 @@ struct Bufs {
     start: usize,
     slots: Vec<Slot>,
     actions: Vec<Action>,
+    /// Envs that sit out the current step ([`VecEnv::step_holding`]).
+    hold: Vec<bool>,
+    /// Some `hold` entry is set.
+    holding: bool,
     obs: Vec<Obs>,
     rewards: Vec<f64>,
     terminated: Vec<bool>,
@@ -251,7 +255,12 @@ fn step_group<const L: usize>(
             PARK_ACTION
         }
     });
-    let results = lanes.step(&actions);
+    let results = if b.holding {
+        let active: [bool; L] = std::array::from_fn(|k| k >= real || !b.hold[off + k]);
+        lanes.step_some(&actions, &active)
+    } else {
+        lanes.step(&actions)
+    };
     for (k, r) in results.iter().enumerate() {
         if k >= real {
             if r.done {
@@ -260,6 +269,13 @@ fn step_group<const L: usize>(
             continue;
         }
         let i = off + k;
+        if b.holding && b.hold[i] {
+            // Not stepped: its observation stays, nothing happened.
+            b.rewards[i] = 0.0;
+            b.terminated[i] = false;
+            b.truncated[i] = false;
+            continue;
+        }
         let slot = &mut b.slots[i];
         slot.ret += r.reward;
         slot.len += 1;
@@ -321,6 +337,8 @@ impl Chunk {
                 start,
                 slots,
                 actions: vec![[0.0; ACT_DIM]; len],
+                hold: vec![false; len],
+                holding: false,
                 obs: vec![[0.0; OBS_DIM]; len],
                 rewards: vec![0.0; len],
                 terminated: vec![false; len],
@@ -676,6 +694,36 @@ impl VecEnv {
             let mut ch = self.shared.lock(c);
             let (s, l) = (ch.b.start, ch.len());
             ch.b.actions.copy_from_slice(&actions[s..s + l]);
+            ch.b.holding = false;
+        }
+        self.step_prepared();
+    }
+
+    /// Like [`VecEnv::step_flat`], except that every env `j` with `hold[j]`
+    /// sits the step out: its state, episode and observation stay exactly
+    /// as they are, its action is ignored, and its reward is 0 with neither
+    /// flag set. This is what Gymnasium's next-step autoreset needs: an env
+    /// reset at an episode end is held for one step, then flies its new
+    /// episode from the reset observation. Results equal those of envs
+    /// that were never stepped, bit for bit.
+    ///
+    /// # Panics
+    /// If `actions.len() != 2 · self.len()` or `hold.len() != self.len()`.
+    pub fn step_holding(&mut self, actions: &[f32], hold: &[bool]) {
+        assert_eq!(actions.len(), ACT_DIM * self.shared.n, "two values per env");
+        assert_eq!(hold.len(), self.shared.n, "one hold flag per env");
+        let shared = &*self.shared;
+        for c in 0..shared.chunks.len() {
+            let mut ch = shared.lock(c);
+            let b = &mut ch.b;
+            let s = b.start;
+            for (i, a) in b.actions.iter_mut().enumerate() {
+                let k = (s + i) * ACT_DIM;
+                *a = [actions[k], actions[k + 1]];
+            }
+            let l = b.hold.len();
+            b.hold.copy_from_slice(&hold[s..s + l]);
+            b.holding = b.hold.iter().any(|&h| h);
         }
         self.step_prepared();
     }
@@ -695,6 +743,7 @@ impl VecEnv {
                 let k = (s + i) * ACT_DIM;
                 *a = [actions[k], actions[k + 1]];
             }
+            ch.b.holding = false;
         }
         self.step_prepared();
     }
@@ -928,6 +977,69 @@ mod tests {
             }
         }
         assert!(finished > n, "random actions end episodes quickly");
+    }
+
+    /// Held envs sit steps out exactly: every env equals a scalar env that
+    /// is simply not stepped while held (13 envs: a group of 8, of 4 and of
+    /// 1; a held env right after its reset keeps its opening sub-steps for
+    /// its first real step).
+    #[test]
+    fn held_envs_sit_the_step_out_bit_for_bit() {
+        let s = Scenario::shipped("randomized").unwrap();
+        let n = 13;
+        let base = 700;
+        for threads in [1, 2] {
+            let mut v = VecEnv::new(s.clone(), n, base, threads);
+            let mut singles: Vec<(Env, u64)> =
+                (0..n).map(|j| (s.make_env(base + j as u64).0, 0)).collect();
+            let mut rng = ChaCha8Rng::seed_from_u64(5);
+            let (mut held_after_reset, mut finished) = (0, 0);
+            let mut just_reset = vec![false; n];
+            for _ in 0..800 {
+                let a = actions(&mut rng, n);
+                let hold: Vec<bool> = (0..n)
+                    .map(|j| just_reset[j] || rng.random_range(0..10) == 0)
+                    .collect();
+                let before = v.obs().to_vec();
+                v.step_holding(a.as_flattened(), &hold);
+                for (j, (env, k)) in singles.iter_mut().enumerate() {
+                    if hold[j] {
+                        held_after_reset += usize::from(just_reset[j]);
+                        just_reset[j] = false;
+                        assert_eq!(v.obs()[j], before[j]);
+                        assert_eq!(v.rewards()[j], 0.0);
+                        assert!(!v.done(j));
+                        continue;
+                    }
+                    let r = env.step(a[j]);
+                    assert_eq!(v.rewards()[j].to_bits(), r.reward.to_bits());
+                    assert_eq!(v.terminated()[j], r.failure.is_some());
+                    assert_eq!(v.truncated()[j], r.time_limit());
+                    if r.done {
+                        assert_eq!(v.terminal_obs(j), Some(&r.obs));
+                        *k += 1;
+                        let o = s.reset(env, base + *k * n as u64 + j as u64);
+                        assert_eq!(v.obs()[j], o);
+                        just_reset[j] = true;
+                        finished += 1;
+                    } else {
+                        assert_eq!(v.obs()[j], r.obs);
+                    }
+                }
+            }
+            assert!(finished > n && held_after_reset > n, "{finished}");
+            // Plain steps after holding behave as before.
+            let a = actions(&mut rng, n);
+            v.step(&a);
+            for (j, (env, _)) in singles.iter_mut().enumerate() {
+                if !just_reset[j] {
+                    let r = env.step(a[j]);
+                    if !r.done {
+                        assert_eq!(v.obs()[j], r.obs);
+                    }
+                }
+            }
+        }
     }
 
     /// Every env of a lane-batched `VecEnv` (full groups of 8 and the
