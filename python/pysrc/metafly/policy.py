@@ -1,0 +1,79 @@
+"""metafly's flight policies and deterministic evaluation from Python.
+
+:meth:`Policy.load` reads a ``metafly-policy/1`` file (``policies/*.json``):
+the frozen observation normaliser and the actor network, flown
+deterministically (``clip(mean, -1, 1)``), exactly as the companion flies it.
+:func:`evaluate` is ``metafly eval --json``: the same episodes, the same
+numbers.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from typing import Any, Union
+
+import numpy as np
+
+from metafly import _metafly
+
+PathLike = Union[str, "os.PathLike[str]"]
+
+
+class Policy:
+    """A deterministic policy loaded from a policy file."""
+
+    def __init__(self, core: Any) -> None:
+        self._core = core
+
+    @classmethod
+    def load(cls, path: PathLike) -> "Policy":
+        """Loads ``path``; a missing, corrupt or incompatible file raises
+        ``ValueError`` naming the file and the problem."""
+        return cls(_metafly.CorePolicy(os.fspath(path)))
+
+    @property
+    def path(self) -> str:
+        """The file the policy was loaded from."""
+        return self._core.path
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """The action for one observation ``(8,)`` → ``(2,)`` float32, or for
+        a batch ``(n, 8)`` → ``(n, 2)``. Observations must be finite."""
+        a = np.asarray(obs, dtype=np.float64)
+        if a.ndim == 1:
+            return self._core.act_one(a)
+        if a.ndim == 2:
+            return self._core.act_batch(np.ascontiguousarray(a))
+        raise ValueError(f"observations must have shape (8,) or (n, 8), got {a.shape}")
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        return self.act(obs)
+
+    def __repr__(self) -> str:
+        return f"Policy.load({self.path!r})"
+
+
+def evaluate(
+    policy: Union[Policy, PathLike],
+    scenario: str = "sitl/scenarios/default.toml",
+    episodes: int = 200,
+    seed: int = 1000,
+) -> dict[str, Any]:
+    """Deterministic evaluation of ``policy`` (a :class:`Policy`, a policy
+    file path, or ``"auto"`` for the model-based AUTO controller) on
+    episodes ``seed, seed+1, ...`` of ``scenario`` (shipped name or
+    ``.toml`` path). Returns the object ``metafly eval --json`` prints:
+    ``episodes, mean_return, median_return, std_return, failure_rate,
+    mean_length, arrival_rate, mean_final_distance_m, first_seed,
+    failed_seeds, policy, scenario``."""
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes <= 0:
+        raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
+    if seed < 0:
+        raise ValueError(f"seed must be non-negative, got {seed}")
+    if isinstance(policy, Policy):
+        text = _metafly.evaluate_json(policy.path, scenario, episodes, seed, policy._core)
+    else:
+        text = _metafly.evaluate_json(os.fspath(policy), scenario, episodes, seed)
+    result: dict[str, Any] = json.loads(text)
+    return result
