@@ -53,14 +53,17 @@ class SweepOptions:
 
 def run_task(name: str, index: int, options: SweepOptions, fail: Optional[str]) -> str:
     """One run, as a Ray task executes it. ``fail`` is the fault-injection
-    hook of ``--inject-failure`` (tests of retries and failure reports):
-    ``LABEL`` fails this run on every attempt, ``LABEL:once`` only on the
-    first (a marker file in the output directory remembers the attempt)."""
+    hook of ``--inject-failure`` (tests of retries and failure reports): a
+    comma-separated list of ``LABEL`` (that run fails on every attempt) and
+    ``LABEL:once`` (only its first attempt fails; a marker file in the
+    output directory remembers the attempt)."""
     if fail:
         plan = _metafly.experiment_plan(name, **options.args())
         label = plan[index][1]
-        target, _, mode = fail.partition(":")
-        if label == target:
+        for item in fail.split(","):
+            target, _, mode = item.partition(":")
+            if label != target:
+                continue
             marker = Path(options.out_dir) / f".injected-failure-{index}"
             if mode != "once" or not marker.exists():
                 marker.touch()

@@ -1,0 +1,83 @@
+"""Policy.load / act and evaluate against `metafly eval --json`."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import metafly
+from metafly import Drone2dEnv, Policy
+
+
+def test_act_single_and_batched_agree(root: Path) -> None:
+    p = Policy.load(root / "policies" / "meta.json")
+    env = Drone2dEnv()
+    rows = []
+    obs, _ = env.reset(seed=1000)
+    for _ in range(50):
+        rows.append(obs)
+        a = p.act(obs)
+        assert a.shape == (2,) and a.dtype == np.float32 and np.all(np.abs(a) <= 1)
+        obs, *_ = env.step(a)
+    batch = p.act(np.stack(rows))
+    assert batch.shape == (50, 2)
+    assert np.array_equal(batch, np.stack([p.act(o) for o in rows]))
+    with pytest.raises(ValueError, match="shape"):
+        p.act(np.zeros(7))
+    with pytest.raises(ValueError, match="not finite"):
+        p.act(np.full((2, 8), np.nan))
+
+
+def _cli(metafly_bin: Path, root: Path, *args: str) -> dict:
+    out = subprocess.run(
+        [str(metafly_bin), "eval", "--json", *args],
+        cwd=root,
+        check=True,
+        capture_output=True,
+        text=True,
+    )
+    return json.loads(out.stdout)
+
+
+@pytest.mark.parametrize(
+    "policy, scenario, episodes, seed",
+    [
+        ("policies/meta.json", "sitl/scenarios/default.toml", 40, 1000),
+        ("policies/expert.json", "windy", 15, 77),
+        ("auto", "heavy", 5, 1000),
+    ],
+)
+def test_evaluate_equals_the_cli(metafly_bin: Path, root: Path, policy: str, scenario: str, episodes: int, seed: int) -> None:
+    want = _cli(metafly_bin, root, "--policy", policy, "--scenario", scenario, "--episodes", str(episodes), "--seed", str(seed))
+    path = policy if policy == "auto" else str(root / policy)
+    scen = scenario if "/" not in scenario else str(root / scenario)
+    got = metafly.evaluate(path, scenario=scen, episodes=episodes, seed=seed)
+    for key in ("policy", "scenario"):
+        got.pop(key), want.pop(key)
+    assert got == want
+    if policy != "auto":
+        loaded = metafly.evaluate(Policy.load(path), scenario=scen, episodes=episodes, seed=seed)
+        loaded.pop("policy"), loaded.pop("scenario")
+        assert loaded == want
+
+
+def test_bad_policy_files_raise_value_error(tmp_path: Path, root: Path) -> None:
+    with pytest.raises(ValueError, match="missing.json"):
+        Policy.load(tmp_path / "missing.json")
+    corrupt = tmp_path / "corrupt.json"
+    corrupt.write_bytes(b'{"format": "metafly-policy/1", "actor": [1, 2')
+    with pytest.raises(ValueError, match="corrupt.json"):
+        Policy.load(corrupt)
+    text = (root / "policies" / "meta.json").read_text()
+    wrong = tmp_path / "wrong.json"
+    wrong.write_text(text.replace("metafly-policy/1", "metafly-policy/9", 1))
+    with pytest.raises(ValueError, match="wrong.json"):
+        Policy.load(wrong)
+    with pytest.raises(ValueError, match="corrupt.json"):
+        metafly.evaluate(str(corrupt), episodes=1)
+    with pytest.raises(ValueError, match="episodes"):
+        metafly.evaluate("auto", episodes=0)
