@@ -290,7 +290,12 @@ struct CoreVecEnv {
 impl CoreVecEnv {
     #[new]
     #[pyo3(signature = (scenario, num_envs, autoreset_mode, threads=1))]
-    fn new(scenario: &str, num_envs: usize, autoreset_mode: &str, threads: usize) -> PyResult<Self> {
+    fn new(
+        scenario: &str,
+        num_envs: usize,
+        autoreset_mode: &str,
+        threads: usize,
+    ) -> PyResult<Self> {
         let scenario = scenario_arg(scenario)?;
         if num_envs == 0 {
             return Err(PyValueError::new_err("num_envs must be at least 1"));
@@ -690,7 +695,11 @@ fn report_dict<'py>(py: Python<'py>, r: &figures::Report) -> PyResult<Bound<'py,
     let d = PyDict::new(py);
     d.set_item("name", &r.name)?;
     d.set_item("lines", &r.lines)?;
-    let checks: Vec<(String, bool)> = r.checks.iter().map(|c| (c.what.clone(), c.passed)).collect();
+    let checks: Vec<(String, bool)> = r
+        .checks
+        .iter()
+        .map(|c| (c.what.clone(), c.passed))
+        .collect();
     d.set_item("checks", checks)?;
     let files: Vec<String> = r.files.iter().map(|f| f.display().to_string()).collect();
     d.set_item("files", files)?;
