@@ -56,14 +56,15 @@ class Policy:
 
 def evaluate(
     policy: Union[Policy, PathLike],
-    scenario: str = "sitl/scenarios/default.toml",
+    scenario: str = "default",
     episodes: int = 200,
     seed: int = 1000,
 ) -> dict[str, Any]:
     """Deterministic evaluation of ``policy`` (a :class:`Policy`, a policy
     file path, or ``"auto"`` for the model-based AUTO controller) on
     episodes ``seed, seed+1, ...`` of ``scenario`` (shipped name or
-    ``.toml`` path). Returns the object ``metafly eval --json`` prints:
+    ``.toml`` path; ``"default"`` is the compiled-in copy of
+    ``sitl/scenarios/default.toml``, the CLI's default). Returns the object ``metafly eval --json`` prints:
     ``episodes, mean_return, median_return, std_return, failure_rate,
     mean_length, arrival_rate, mean_final_distance_m, first_seed,
     failed_seeds, policy, scenario``."""
