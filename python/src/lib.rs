@@ -491,7 +491,8 @@ impl CoreVecEnv {
     }
 }
 
-/// A deterministic flight policy loaded from a `metafly-policy/1` file.
+/// A deterministic flight policy loaded from a policy file (version 1, or
+/// version 2 with a history that `act_one` keeps step by step).
 #[pyclass(module = "metafly._metafly")]
 struct CorePolicy {
     policy: MlpPolicy,
@@ -527,6 +528,17 @@ impl CorePolicy {
         self.path.clone()
     }
 
+    /// Past steps the policy reads (0 for a memoryless policy).
+    #[getter]
+    fn history(&self) -> usize {
+        self.policy.history_spec().len
+    }
+
+    /// Forgets the history (call at each episode start).
+    fn reset(&mut self) {
+        self.policy.reset();
+    }
+
     /// The action (2,) float32 for one observation (8,).
     fn act_one<'py>(
         &mut self,
@@ -556,6 +568,14 @@ impl CorePolicy {
             return Err(PyValueError::new_err(format!(
                 "observations must have shape (n, 8), got {:?}",
                 v.shape()
+            )));
+        }
+        let history = self.policy.history_spec().len;
+        if history > 0 {
+            // Rows of a batch are not one flight's consecutive steps.
+            return Err(PyValueError::new_err(format!(
+                "{}: the policy reads a history of {history} past steps; act on one observation per step (and reset() at each episode start), not on a batch",
+                self.path
             )));
         }
         let rows: Vec<Obs> = v

@@ -32,6 +32,17 @@ def test_act_single_and_batched_agree(root: Path) -> None:
         p.act(np.full((2, 8), np.nan))
 
 
+LABEL_KEYS = (
+    "excess_failure_rate",
+    "excess_failures",
+    "labelled_episodes",
+    "survivable_episodes",
+    "unsurvivable_seeds",
+    "label_bugs",
+    "labels_file",
+)
+
+
 def _cli(metafly_bin: Path, root: Path, *args: str) -> dict:
     out = subprocess.run(
         [str(metafly_bin), "eval", "--json", *args],
@@ -58,6 +69,11 @@ def test_evaluate_equals_the_cli(metafly_bin: Path, root: Path, policy: str, sce
     got = metafly.evaluate(path, scenario=scen, episodes=episodes, seed=seed)
     for key in ("policy", "scenario"):
         got.pop(key), want.pop(key)
+    # The recoverability labels are the CLI's own look-up of
+    # docs/results/recoverable_*.csv (docs/recoverability.md), not part of
+    # the evaluation itself.
+    for key in LABEL_KEYS:
+        want.pop(key, None)
     assert got == want
     if policy != "auto":
         loaded = metafly.evaluate(Policy.load(path), scenario=scen, episodes=episodes, seed=seed)
@@ -81,3 +97,27 @@ def test_bad_policy_files_raise_value_error(tmp_path: Path, root: Path) -> None:
         metafly.evaluate(str(corrupt), episodes=1)
     with pytest.raises(ValueError, match="episodes"):
         metafly.evaluate("auto", episodes=0)
+
+
+def test_a_history_policy_keeps_its_past_and_refuses_batches(root: Path) -> None:
+    path = root / "tests" / "fixtures" / "history-h8.json"
+    p = Policy.load(path)
+    assert p.history == 8
+    assert Policy.load(root / "policies" / "meta.json").history == 0
+    env = Drone2dEnv(scenario="laggy")
+    obs, _ = env.reset(seed=1003)
+    first = [p.act(obs)]
+    for _ in range(20):
+        obs, _, terminated, truncated, _ = env.step(first[-1])
+        assert not (terminated or truncated)
+        first.append(p.act(obs))
+    # After reset() the same flight replays exactly: the history is the policy's.
+    p.reset()
+    obs, _ = env.reset(seed=1003)
+    again = [p.act(obs)]
+    for _ in range(20):
+        obs, *_ = env.step(again[-1])
+        again.append(p.act(obs))
+    assert all(np.array_equal(a, b) for a, b in zip(first, again))
+    with pytest.raises(ValueError, match="history of 8 past steps"):
+        p.act(np.zeros((3, 8)))

@@ -37,9 +37,20 @@ class Policy:
         """The file the policy was loaded from."""
         return self._core.path
 
+    @property
+    def history(self) -> int:
+        """Past steps the policy reads (0: memoryless, ``metafly-policy/1``)."""
+        return self._core.history
+
+    def reset(self) -> None:
+        """Forgets the history; call it at each episode start."""
+        self._core.reset()
+
     def act(self, obs: np.ndarray) -> np.ndarray:
         """The action for one observation ``(8,)`` → ``(2,)`` float32, or for
-        a batch ``(n, 8)`` → ``(n, 2)``. Observations must be finite."""
+        a batch ``(n, 8)`` → ``(n, 2)``. Observations must be finite. A
+        policy with a history (``history > 0``) keeps what it saw and did,
+        one call per control step, and refuses batches."""
         a = np.asarray(obs, dtype=np.float64)
         if a.ndim == 1:
             return self._core.act_one(a)
