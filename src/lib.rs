@@ -12,7 +12,7 @@
 //! | [`frames`] | env units (px, y up) ↔ SI/NED (m, z down), motor order, action `a` ↔ normalised thrust `u` |
 //! | [`control`] | model-based controllers on the true dynamics: the SITL's AUTO mode, a second expert |
 //! | [`nn`] | MLPs with exact hand-written gradients, Gaussian policy head, Adam |
-//! | [`policy`] | the [`policy::Policy`] trait, the versioned policy file with its frozen normaliser |
+//! | [`policy`] | the [`policy::Policy`] trait, the policy's history of recent steps (the one builder of history inputs, [`policy::history`]), the versioned policy file (`metafly-policy/1`, and `/2` with a history) with its frozen normaliser |
 //! | [`learn`] | rollouts, PPO, GAIL, Reptile, distillation of the AUTO controller, on-site adaptation (sans-IO: callers fly the sampler), demonstrations, evaluation |
 //! | [`mav`] | the planar protocol types, MAVLink message mapping (the only code naming generated MAVLink types), tlog, link statistics, MAVLink 2 signing |
 //! | [`companion`] | the sans-IO companion state machine (`handle_message(now, ..)`, `handle_timeout(now)`, `poll_transmit()`): who flies (policy in OFFBOARD or the vehicle in AUTO), safety envelope, state/servo pairing for recording |
@@ -25,7 +25,7 @@
 //!
 //! ```text
 //! MAVLink bytes ─► io (udp/tcp/serial, tlog tap) ─► mav (messages ↔ planar telemetry / thrust)
-//!   ─► companion: estimate ─► sim::obs::observe ─► normaliser ─► policy ─► frames (a → u) ─► setpoint
+//!   ─► companion: estimate ─► sim::obs::observe ─► policy::history ─► normaliser ─► policy ─► frames (a → u) ─► setpoint
 //!   ─► mav ─► io ─► MAVLink bytes
 //! ```
 //!
