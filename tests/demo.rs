@@ -72,3 +72,69 @@ print(json.dumps(counts))
         .sum();
     assert_eq!(total, records, "{c}");
 }
+
+/// A lockstep episode starts without a pause: the vehicle re-sends the state
+/// the companion answered before the switch to OFFBOARD (its reading 7), and
+/// that copy is answered at once, not after the vehicle's 100 ms re-send,
+/// which also showed as a false "link lost" at every episode start.
+#[test]
+fn lockstep_episodes_start_without_a_pause_or_a_link_loss() {
+    use metafly::mav::codec::Decoder;
+    use metafly::mav::proto::{CompanionMsg, Mode, VehicleMsg, COMPANION_COMPID};
+    use metafly::mav::tlog::TlogReader;
+
+    let dir = tempdir();
+    let out = metafly()
+        .current_dir(root())
+        .args(["demo", "--fast", "--episodes", "3", "--out"])
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}");
+    assert!(!stdout.contains("link lost"), "{stdout}");
+
+    // From the companion's .tlog: the first LOCAL_POSITION_NED received after
+    // each HEARTBEAT that shows the vehicle newly armed in OFFBOARD, and the
+    // first setpoint sent after it.
+    let (mut dv, mut dc) = (Decoder::<VehicleMsg>::new(), Decoder::<CompanionMsg>::new());
+    let mut offboard = false;
+    let mut waiting = false;
+    let mut state_rx: Option<u64> = None;
+    let mut starts: Vec<u64> = Vec::new();
+    for r in TlogReader::open(&dir.path().join("demo.tlog")).unwrap() {
+        let r = r.unwrap();
+        if r.frame.get(6) == Some(&COMPANION_COMPID) {
+            dc.push_datagram(&r.frame);
+            while let Some(m) = dc.next() {
+                if let Ok(CompanionMsg::ActuatorControls { .. }) = m.map(|e| e.msg) {
+                    if let Some(at) = state_rx.take() {
+                        starts.push(r.unix_us - at);
+                    }
+                }
+            }
+            continue;
+        }
+        dv.push_datagram(&r.frame);
+        while let Some(m) = dv.next() {
+            match m.map(|e| e.msg) {
+                Ok(VehicleMsg::Heartbeat { armed, mode, .. }) => {
+                    let now = armed && mode == Some(Mode::Offboard);
+                    if now && !offboard {
+                        waiting = true;
+                    }
+                    offboard = now;
+                }
+                Ok(VehicleMsg::LocalPosition { .. }) if waiting => {
+                    waiting = false;
+                    state_rx = Some(r.unix_us);
+                }
+                _ => {}
+            }
+        }
+    }
+    println!("first setpoint after the first lockstep state, per episode [µs]: {starts:?}");
+    assert_eq!(starts.len(), 3, "{starts:?}");
+    // Generous for a shared machine, far below the 100 ms re-send.
+    assert!(starts.iter().all(|&us| us < 30_000), "{starts:?}");
+}

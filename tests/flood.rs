@@ -18,7 +18,7 @@ use std::time::{Duration, Instant, SystemTime};
 
 use fly_support::*;
 use metafly::mav::codec::{Decoder, Encoder, Version};
-use metafly::mav::proto::{CompanionMsg, Mode, VehicleMsg};
+use metafly::mav::proto::{CompanionMsg, Mode, VehicleMsg, COMPANION_COMPID};
 use metafly::mav::tlog::{unix_micros, TlogReader};
 
 const LONG: Duration = Duration::from_secs(60);
@@ -183,7 +183,7 @@ fn ten_thousand_messages_a_second_leave_latency_and_memory_flat() {
         let r = r.unwrap();
         let compid = r.frame.get(6).copied();
         let sysid = r.frame.get(5).copied();
-        if r.frame[0] == 0xFD && sysid == Some(1) && compid == Some(191) {
+        if r.frame[0] == 0xFD && sysid == Some(1) && compid == Some(COMPANION_COMPID) {
             dc.push_datagram(&r.frame);
             while let Some(m) = dc.next() {
                 if let Ok(e) = m {
@@ -224,6 +224,10 @@ fn ten_thousand_messages_a_second_leave_latency_and_memory_flat() {
         .filter(|t| (flood_start_us..flood_end_us).contains(t))
         .count();
     let answered_in_flood = window(flood_start_us, flood_end_us).0;
+    let states_before = states_by_time
+        .iter()
+        .filter(|t| (flood_start_us - 2 * sec..flood_start_us).contains(t))
+        .count();
     let (rss_first, rss_last) = {
         let w = |a: f64, b: f64| {
             rss.iter()
@@ -256,7 +260,8 @@ fn ten_thousand_messages_a_second_leave_latency_and_memory_flat() {
         "control latency (state received -> setpoint sent) n/p50/p99 [µs]: before {before:?}, first flood second {first:?}, last flood second {last:?}"
     );
     println!(
-        "states in the flood {states_in_flood}, answered {answered_in_flood}; rss first flood second {rss_first} KiB, last {rss_last} KiB"
+        "states in the 2 s before the flood {states_before}, answered {}; states in the flood {states_in_flood}, answered {answered_in_flood}; rss first flood second {rss_first} KiB, last {rss_last} KiB",
+        before.0
     );
 
     // The flood reached the companion and was refused, not applied.
@@ -264,6 +269,15 @@ fn ten_thousand_messages_a_second_leave_latency_and_memory_flat() {
     assert!(s["companion"]["foreign"].as_u64().unwrap() > 1_000, "{s}");
     assert!(link["bad_crc"].as_u64().unwrap() > 100, "{s}");
     assert!(link["truncated"].as_u64().unwrap() > 100, "{s}");
+    // Normal flight before the flood answered every state too (the 2 s
+    // after OFFBOARD ARMED once answered 66 of 120: the companion armed
+    // before it knew the target, so the episode's first second went
+    // unanswered; arming now waits for the target).
+    assert!(
+        before.0 * 100 >= states_before * 95,
+        "{} of {states_before} before the flood",
+        before.0
+    );
     // Every state of the vehicle in the flood was still answered.
     assert!(states_in_flood > 100, "{states_in_flood}");
     assert!(

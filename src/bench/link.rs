@@ -215,7 +215,7 @@ fn rust_latency(cfg: &LinkBenchConfig) -> Result<Latency, LinkBenchError> {
             Companion::new(ccfg, (cfg.policy)()).map_err(|e| LinkBenchError::Io(e.to_string()))?;
         let mut d = Driver::new(
             c,
-            Encoder::new(1, 191),
+            Encoder::new(1, crate::mav::proto::COMPANION_COMPID),
             vec![link],
             None,
             DriverOptions {

@@ -102,3 +102,34 @@ pub fn print_final_eval(scenario: &str, e: &EvalSummary) {
 pub fn default_curve_path(out: &Path) -> std::path::PathBuf {
     out.with_extension("curve.csv")
 }
+
+/// `--realtime [--rt-priority N]` of the commands that fly.
+#[derive(clap::Args, Debug, Clone, Copy, Default)]
+pub struct RealtimeArgs {
+    /// Real time: SCHED_FIFO for the control thread and all memory locked
+    /// (mlockall); where the system refuses, a warning and normal scheduling.
+    #[arg(long)]
+    pub realtime: bool,
+    /// SCHED_FIFO priority with --realtime (1..=99; moderate by default, below
+    /// the kernel's interrupt threads).
+    #[arg(long, default_value_t = metafly::io::realtime::DEFAULT_PRIORITY,
+          value_parser = clap::value_parser!(i32).range(1..=99), requires = "realtime")]
+    pub rt_priority: i32,
+}
+
+impl RealtimeArgs {
+    /// With `--realtime`: puts the calling thread (the one that will run the
+    /// control loop) under SCHED_FIFO and locks memory, printing what was
+    /// obtained on stderr and a warning for what was refused.
+    pub fn apply(&self) -> Option<metafly::io::realtime::Realtime> {
+        if !self.realtime {
+            return None;
+        }
+        let rt = metafly::io::realtime::enable(self.rt_priority);
+        for w in rt.warnings() {
+            eprintln!("warning: {w}");
+        }
+        eprintln!("{}", rt.describe());
+        Some(rt)
+    }
+}

@@ -14,14 +14,14 @@ use clap::Args;
 use plotters::prelude::*;
 
 use metafly::companion::{Companion, CompanionConfig, Event};
-use metafly::io::{Connection, Driver, DriverOptions, Link, Note};
+use metafly::io::Note;
+use metafly::mav::proto::ARRIVAL_RADIUS_M;
 use metafly::mav::tlog::TlogWriter;
-use metafly::mav::Encoder;
 use metafly::policy::PolicyFile;
-use metafly::vehicle::{EndReason, EpisodeReport, Vehicle, VehicleEvent};
+use metafly::vehicle::{EndReason, EpisodeReport, VehicleEvent};
 
 use super::bench::scenario_arg;
-use super::fly::{runtime, COMPANION_COMPID};
+use super::fly::runtime;
 use super::sitl::vehicle_config;
 use super::soak::{DurationArg, SoakPlan};
 
@@ -52,6 +52,13 @@ pub struct DemoArgs {
     /// Soak report window.
     #[arg(long, default_value = "60s")]
     pub soak_window: DurationArg,
+    /// Soak under load: start N busy-loop processes (`sh -c 'while :; do :; done'`)
+    /// for the soak's duration, stopped at its end.
+    #[arg(long, default_value_t = 0, requires = "soak")]
+    pub hog: u32,
+    /// Soak: SCHED_FIFO and locked memory for the vehicle and companion threads.
+    #[command(flatten)]
+    pub realtime: super::common::RealtimeArgs,
 }
 
 /// One episode's path as the companion saw it over MAVLink.
@@ -103,39 +110,14 @@ pub fn run(a: DemoArgs) -> Result<ExitCode> {
     };
     let companion = Companion::new(ccfg, Box::new(policy.policy()))?;
     let started = Instant::now();
+    // Both sides are tasks of this thread's current-thread runtime.
+    a.realtime.apply();
     let (reports, tracks, records) = runtime()?.block_on(async {
-        let clink = Link::open(&Connection::UdpIn {
-            host: "127.0.0.1".into(),
-            port: 0,
-        })
-        .await?;
-        let port = clink.local_addr().context("companion socket")?.port();
-        let vlink = Link::open(&Connection::UdpOut {
-            host: "127.0.0.1".into(),
-            port,
-        })
-        .await?;
+        let (mut cd, port) = super::loopback::companion_side(companion, Some(tlog)).await?;
+        let mut vd = super::loopback::vehicle_side(vcfg, port).await?;
         println!(
             "vehicle udpout:127.0.0.1:{port} -> companion udpin:127.0.0.1:{port}, tlog {}",
             tlog_path.display()
-        );
-        let mut cd = Driver::new(
-            companion,
-            Encoder::new(1, COMPANION_COMPID),
-            vec![clink],
-            Some(tlog),
-            DriverOptions {
-                peer_timeout: Some(std::time::Duration::from_secs(10)),
-                silence_timeout: Some(std::time::Duration::from_secs(10)),
-                latency_samples: 0,
-            },
-        );
-        let mut vd = Driver::new(
-            Vehicle::new(vcfg, Instant::now()),
-            Encoder::new(1, 1),
-            vec![vlink],
-            None,
-            DriverOptions::default(),
         );
         let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
         let mut reports: Vec<(EpisodeReport, f64)> = Vec::new();
@@ -214,10 +196,10 @@ pub fn run(a: DemoArgs) -> Result<ExitCode> {
     let n = reports.len().max(1) as f64;
     let arrived = reports
         .iter()
-        .filter(|(r, _)| r.end == EndReason::TimeLimit && r.final_distance_m <= 0.5)
+        .filter(|(r, _)| r.end == EndReason::TimeLimit && r.final_distance_m <= ARRIVAL_RADIUS_M)
         .count();
     println!(
-        "mean return {:.1}, arrived {arrived}/{} (time limit within 0.5 m), mean final distance {:.3} m, {:.1} s",
+        "mean return {:.1}, arrived {arrived}/{} (time limit within {ARRIVAL_RADIUS_M} m), mean final distance {:.3} m, {:.1} s",
         reports.iter().map(|(r, _)| r.ret).sum::<f64>() / n,
         reports.len(),
         reports.iter().map(|(r, _)| r.final_distance_m).sum::<f64>() / n,
@@ -254,6 +236,8 @@ fn soak(a: DemoArgs, duration: std::time::Duration) -> Result<ExitCode> {
         duration,
         window: a.soak_window.0.min(duration),
         out: a.out,
+        hog: a.hog,
+        realtime: a.realtime,
     })
 }
 

@@ -32,8 +32,7 @@ use metafly::policy::PolicyFile;
 
 use super::link_opts::{self, LinkSigning, SigningArgs};
 
-/// Component id of a companion computer (MAV_COMP_ID_ONBOARD_COMPUTER).
-pub const COMPANION_COMPID: u8 = 191;
+pub use metafly::mav::proto::COMPANION_COMPID;
 
 /// A target `X,Z` (m) (z down: `4,-5` is 5 m up).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -104,6 +103,8 @@ pub struct FlyArgs {
     pub verbose: bool,
     #[command(flatten)]
     pub signing: SigningArgs,
+    #[command(flatten)]
+    pub realtime: super::common::RealtimeArgs,
 }
 
 /// Everything `fly` needs, validated.
@@ -275,7 +276,10 @@ fn distance(s: &Step) -> f64 {
 }
 
 pub fn run(a: FlyArgs) -> Result<ExitCode> {
+    let realtime = a.realtime;
     let cfg = FlyConfig::from_args(a)?;
+    // The current-thread runtime runs the control loop on this thread.
+    realtime.apply();
     runtime()?.block_on(fly(cfg))
 }
 

@@ -14,6 +14,7 @@ mod eval;
 mod experiment;
 mod fly;
 mod link_opts;
+mod loopback;
 mod record;
 mod sim;
 mod sitl;

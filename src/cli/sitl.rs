@@ -67,6 +67,8 @@ pub struct SitlArgs {
     pub verbose: bool,
     #[command(flatten)]
     pub signing: SigningArgs,
+    #[command(flatten)]
+    pub realtime: super::common::RealtimeArgs,
 }
 
 /// `sitl`'s validated configuration.
@@ -175,7 +177,10 @@ pub fn episode_json(r: &EpisodeReport, wall_s: Option<f64>) -> serde_json::Value
 }
 
 pub fn run(a: SitlArgs) -> Result<ExitCode> {
+    let realtime = a.realtime;
     let cfg = SitlConfig::from_args(a)?;
+    // The current-thread runtime runs the control loop on this thread.
+    realtime.apply();
     runtime()?.block_on(sitl(cfg))
 }
 

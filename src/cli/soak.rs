@@ -4,8 +4,12 @@
 //!
 //! * **setpoint jitter**: |interval between two consecutive setpoints of an
 //!   episode − 1/60 s|, taken when the companion computes each setpoint (it
-//!   is sent right after). Both sides share one current-thread runtime, so
-//!   this is the whole loop's scheduling jitter as the vehicle sees it.
+//!   is sent right after). The vehicle and the companion run on threads
+//!   (and current-thread runtimes) of their own, so this is the companion
+//!   side's view: the vehicle's 60 Hz clock plus the companion's wake-up.
+//! * With `--hog N`, N busy-loop processes keep the cores busy for the
+//!   soak's duration; with `--realtime` both threads run under SCHED_FIFO
+//!   with memory locked ([`metafly::io::realtime`]).
 //! * **missed control ticks**: real-time OFFBOARD physics steps of the
 //!   vehicle that found no control received since the previous tick
 //!   ([`VehicleEvent::MissedControl`]), plus OFFBOARD failsafes and the
@@ -16,24 +20,25 @@
 //! histograms, episodes into running sums; no .tlog, no plot.
 //! Each window is a line on stdout and a row of `OUT/soak.csv`.
 
-use std::cell::{Cell, RefCell};
+use std::cell::Cell;
 use std::path::PathBuf;
-use std::process::ExitCode;
+use std::process::{Child, Command, ExitCode, Stdio};
 use std::rc::Rc;
 use std::str::FromStr;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 
 use metafly::companion::{Companion, CompanionConfig, Event};
 use metafly::io::usage::Usage;
-use metafly::io::{Connection, Driver, DriverOptions, Link, Note};
-use metafly::mav::Encoder;
+use metafly::io::Note;
+use metafly::mav::proto::ARRIVAL_RADIUS_M;
 use metafly::policy::PolicyFile;
-use metafly::vehicle::{EndReason, Vehicle, VehicleConfig, VehicleEvent};
+use metafly::vehicle::{EndReason, VehicleConfig, VehicleEvent};
 
-use super::common::Csv;
-use super::fly::{stop_signal, COMPANION_COMPID};
+use super::common::{Csv, RealtimeArgs};
+use super::fly::{runtime, stop_signal};
 
 /// The setpoint period at 60 Hz.
 const PERIOD: Duration = Duration::from_nanos(1_000_000_000 / 60);
@@ -147,6 +152,52 @@ pub struct SoakPlan {
     pub duration: Duration,
     pub window: Duration,
     pub out: PathBuf,
+    /// Busy-loop processes to run beside the soak.
+    pub hog: u32,
+    /// SCHED_FIFO and locked memory for both threads.
+    pub realtime: RealtimeArgs,
+}
+
+/// CPU hogs: busy-loop child processes, killed (by their own pids) and
+/// reaped when dropped.
+struct Hog(Vec<Child>);
+
+impl Hog {
+    fn start(n: u32) -> Result<Hog> {
+        let mut hog = Hog(Vec::new());
+        for _ in 0..n {
+            let child = Command::new("sh")
+                .args(["-c", "while :; do :; done"])
+                .stdin(Stdio::null())
+                .stdout(Stdio::null())
+                .spawn()
+                .context("starting a --hog process (sh)")?;
+            hog.0.push(child);
+        }
+        Ok(hog)
+    }
+}
+
+impl Drop for Hog {
+    fn drop(&mut self) {
+        for c in &mut self.0 {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+/// With `--realtime`, SCHED_FIFO for the calling thread, or a warning.
+fn realtime_thread(rt: RealtimeArgs, side: &str) {
+    if !rt.realtime {
+        return;
+    }
+    match metafly::io::realtime::set_fifo(rt.rt_priority) {
+        Ok(p) => eprintln!("real time: {side} thread SCHED_FIFO priority {p}"),
+        Err(e) => eprintln!(
+            "warning: real time: SCHED_FIFO refused for the {side} thread ({e}); normal scheduling"
+        ),
+    }
 }
 
 /// Counters of one window (or the whole run).
@@ -202,171 +253,189 @@ pub fn run(plan: SoakPlan) -> Result<ExitCode> {
         ..CompanionConfig::default()
     };
     let companion = Companion::new(ccfg, Box::new(plan.policy.policy()))?;
+    let _hog = Hog::start(plan.hog)?;
+    if plan.hog > 0 {
+        println!("cpu hog: {} busy-loop processes until the end", plan.hog);
+    }
+    if plan.realtime.realtime {
+        // Locked before the threads start; each thread sets its own policy.
+        if let Err(e) = metafly::io::realtime::lock_memory() {
+            eprintln!("warning: real time: mlockall refused ({e}); memory is not locked");
+        }
+    }
     let started = Instant::now();
     let start_usage = Usage::now();
 
-    let missed = Rc::new(Cell::new(0u64));
-    let failsafes = Rc::new(Cell::new(0u64));
-    let episodes = Rc::new(Cell::new(0u64));
-    let arrived = Rc::new(Cell::new(0u64));
+    let missed = AtomicU64::new(0);
+    let failsafes = AtomicU64::new(0);
+    let episodes = AtomicU64::new(0);
+    let arrived = AtomicU64::new(0);
     // Set when the soak's time is up: the episode the stop cuts short is not judged.
-    let stopping = Rc::new(Cell::new(false));
-    let total = Rc::new(RefCell::new(Window::default()));
-    let rss_rows: Rc<RefCell<Vec<u64>>> = Rc::new(RefCell::new(Vec::new()));
-    let csv_err: Rc<RefCell<Option<anyhow::Error>>> = Rc::new(RefCell::new(None));
+    let stopping = AtomicBool::new(false);
+    let mut total = Window::default();
+    let mut rss_rows: Vec<u64> = Vec::new();
+    let mut csv_err: Option<anyhow::Error> = None;
+    let (port_tx, port_rx) = std::sync::mpsc::channel::<u16>();
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let vehicle_cfg = plan.vehicle;
+    let rt = plan.realtime;
 
-    super::fly::runtime()?.block_on(async {
-        let clink = Link::open(&Connection::UdpIn {
-            host: "127.0.0.1".into(),
-            port: 0,
-        })
-        .await?;
-        let port = clink.local_addr().context("companion socket")?.port();
-        let vlink = Link::open(&Connection::UdpOut {
-            host: "127.0.0.1".into(),
-            port,
-        })
-        .await?;
-        let mut cd = Driver::new(
-            companion,
-            Encoder::new(1, COMPANION_COMPID),
-            vec![clink],
-            None,
-            DriverOptions {
-                peer_timeout: Some(Duration::from_secs(10)),
-                silence_timeout: Some(Duration::from_secs(10)),
-                latency_samples: 0,
-            },
-        );
-        let mut vd = Driver::new(
-            Vehicle::new(plan.vehicle, Instant::now()),
-            Encoder::new(1, 1),
-            vec![vlink],
-            None,
-            DriverOptions::default(),
-        );
-        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-        let vehicle = vd.run(
-            async {
-                let _ = stop_rx.await;
-            },
-            |n, _| match n {
-                Note::Event(VehicleEvent::MissedControl { .. }) => missed.set(missed.get() + 1),
-                Note::Event(VehicleEvent::OffboardFailsafe { .. }) => {
-                    failsafes.set(failsafes.get() + 1)
-                }
-                Note::Event(VehicleEvent::EpisodeEnded(r)) if !stopping.get() => {
-                    episodes.set(episodes.get() + 1);
-                    if r.end == EndReason::TimeLimit && r.final_distance_m <= 0.5 {
-                        arrived.set(arrived.get() + 1);
-                    }
-                }
-                _ => {}
-            },
-        );
-        let companion = async {
-            let mut win = Window::default();
-            let mut index = 0u64;
-            let mut window_end = started + plan.window;
-            let (mut seen_missed, mut seen_fs) = (0u64, 0u64);
-            let mut last_step: Option<Instant> = None;
-            let stop = async {
-                stop_signal(Some(plan.duration), Rc::new(Cell::new(None))).await;
-                stopping.set(true);
-            };
-            let r = cd
-                .run(stop, |n, _| {
-                    let now = Instant::now();
-                    match n {
-                        Note::Event(Event::Step(_)) => {
-                            win.setpoints += 1;
-                            if let Some(prev) = last_step {
-                                win.jitter.add((now - prev).abs_diff(PERIOD));
+    // The vehicle and the companion each on a thread and a current-thread
+    // runtime of their own, so a stall of one side shows as that side's
+    // miss (the vehicle's missed ticks, the companion's jitter).
+    std::thread::scope(|scope| -> Result<()> {
+        let vehicle = std::thread::Builder::new()
+            .name("vehicle".into())
+            .spawn_scoped(scope, || -> Result<()> {
+                realtime_thread(rt, "vehicle");
+                let port_rx = port_rx;
+                let Ok(port) = port_rx.recv() else {
+                    return Ok(()); // the companion failed to start
+                };
+                runtime()?.block_on(async {
+                    let mut vd = super::loopback::vehicle_side(vehicle_cfg, port).await?;
+                    vd.run(
+                        async {
+                            let _ = stop_rx.await;
+                        },
+                        |n, _| match n {
+                            Note::Event(VehicleEvent::MissedControl { .. }) => {
+                                missed.fetch_add(1, Ordering::Relaxed);
                             }
-                            last_step = Some(now);
-                        }
-                        Note::Event(Event::EpisodeStarted(_) | Event::EpisodeEnded(_)) => {
-                            last_step = None
-                        }
-                        Note::Event(Event::LinkLost) => {
-                            win.link_losses += 1;
-                            last_step = None;
-                        }
-                        _ => {}
-                    }
-                    if now < window_end {
-                        return;
-                    }
-                    index += 1;
-                    win.missed = missed.get() - seen_missed;
-                    win.failsafes = failsafes.get() - seen_fs;
-                    seen_missed = missed.get();
-                    seen_fs = failsafes.get();
-                    let u = Usage::now();
-                    let (rss, peak) = u.map_or((0, 0), |u| (u.rss_kib, u.peak_rss_kib));
-                    rss_rows.borrow_mut().push(rss);
-                    let t = now.duration_since(started).as_secs_f64();
-                    println!(
-                        "{:>6} {:>8.0} {:>9} {:>6.3} ms {:>6.3} ms {:>6.3} ms {:>6} {:>5} {:>5} {:>5} {:>8.2}",
-                        index,
-                        t,
-                        win.setpoints,
-                        ms(win.jitter.percentile(50.0)),
-                        ms(win.jitter.percentile(99.0)),
-                        ms(win.jitter.max()),
-                        win.missed,
-                        win.failsafes,
-                        win.link_losses,
-                        episodes.get(),
-                        rss as f64 / 1024.0
-                    );
-                    let row = csv.row(&[
-                        index.to_string(),
-                        format!("{t:.1}"),
-                        win.setpoints.to_string(),
-                        format!("{:.4}", ms(win.jitter.percentile(50.0))),
-                        format!("{:.4}", ms(win.jitter.percentile(99.0))),
-                        format!("{:.4}", ms(win.jitter.max())),
-                        win.missed.to_string(),
-                        win.failsafes.to_string(),
-                        win.link_losses.to_string(),
-                        episodes.get().to_string(),
-                        rss.to_string(),
-                        peak.to_string(),
-                    ]);
-                    if let Err(e) = row {
-                        csv_err.borrow_mut().get_or_insert(e);
-                    }
-                    {
-                        let mut t = total.borrow_mut();
-                        t.jitter.merge(&win.jitter);
-                        t.setpoints += win.setpoints;
-                        t.missed += win.missed;
-                        t.failsafes += win.failsafes;
-                        t.link_losses += win.link_losses;
-                    }
-                    win = Window::default();
-                    // Windows are counted from the start, so a late one
-                    // does not shift the ones after it.
-                    while window_end <= now {
-                        window_end += plan.window;
-                    }
+                            Note::Event(VehicleEvent::OffboardFailsafe { .. }) => {
+                                failsafes.fetch_add(1, Ordering::Relaxed);
+                            }
+                            Note::Event(VehicleEvent::EpisodeEnded(r))
+                                if !stopping.load(Ordering::Relaxed) =>
+                            {
+                                episodes.fetch_add(1, Ordering::Relaxed);
+                                if r.end == EndReason::TimeLimit
+                                    && r.final_distance_m <= ARRIVAL_RADIUS_M
+                                {
+                                    arrived.fetch_add(1, Ordering::Relaxed);
+                                }
+                            }
+                            _ => {}
+                        },
+                    )
+                    .await?;
+                    Ok(())
                 })
-                .await;
-            let _ = stop_tx.send(());
-            r
-        };
-        let (v, c) = tokio::join!(vehicle, companion);
-        v?;
-        c?;
-        Ok::<_, anyhow::Error>(())
+            })
+            .context("starting the vehicle thread")?;
+        realtime_thread(rt, "companion");
+        let companion_result = runtime().and_then(|r| {
+            r.block_on(async {
+                let (mut cd, port) = super::loopback::companion_side(companion, None).await?;
+                let _ = port_tx.send(port);
+                let mut win = Window::default();
+                let mut index = 0u64;
+                let mut window_end = started + plan.window;
+                let (mut seen_missed, mut seen_fs) = (0u64, 0u64);
+                let mut last_step: Option<Instant> = None;
+                let stop = async {
+                    stop_signal(Some(plan.duration), Rc::new(Cell::new(None))).await;
+                    stopping.store(true, Ordering::Relaxed);
+                };
+                let r = cd
+                    .run(stop, |n, _| {
+                        let now = Instant::now();
+                        match n {
+                            Note::Event(Event::Step(_)) => {
+                                win.setpoints += 1;
+                                if let Some(prev) = last_step {
+                                    win.jitter.add((now - prev).abs_diff(PERIOD));
+                                }
+                                last_step = Some(now);
+                            }
+                            Note::Event(Event::EpisodeStarted(_) | Event::EpisodeEnded(_)) => {
+                                last_step = None
+                            }
+                            Note::Event(Event::LinkLost) => {
+                                win.link_losses += 1;
+                                last_step = None;
+                            }
+                            _ => {}
+                        }
+                        if now < window_end {
+                            return;
+                        }
+                        index += 1;
+                        let (m, f) = (
+                            missed.load(Ordering::Relaxed),
+                            failsafes.load(Ordering::Relaxed),
+                        );
+                        win.missed = m - seen_missed;
+                        win.failsafes = f - seen_fs;
+                        (seen_missed, seen_fs) = (m, f);
+                        let u = Usage::now();
+                        let (rss, peak) = u.map_or((0, 0), |u| (u.rss_kib, u.peak_rss_kib));
+                        rss_rows.push(rss);
+                        let t = now.duration_since(started).as_secs_f64();
+                        let eps = episodes.load(Ordering::Relaxed);
+                        println!(
+                            "{:>6} {:>8.0} {:>9} {:>6.3} ms {:>6.3} ms {:>6.3} ms {:>6} {:>5} {:>5} {:>5} {:>8.2}",
+                            index,
+                            t,
+                            win.setpoints,
+                            ms(win.jitter.percentile(50.0)),
+                            ms(win.jitter.percentile(99.0)),
+                            ms(win.jitter.max()),
+                            win.missed,
+                            win.failsafes,
+                            win.link_losses,
+                            eps,
+                            rss as f64 / 1024.0
+                        );
+                        let row = csv.row(&[
+                            index.to_string(),
+                            format!("{t:.1}"),
+                            win.setpoints.to_string(),
+                            format!("{:.4}", ms(win.jitter.percentile(50.0))),
+                            format!("{:.4}", ms(win.jitter.percentile(99.0))),
+                            format!("{:.4}", ms(win.jitter.max())),
+                            win.missed.to_string(),
+                            win.failsafes.to_string(),
+                            win.link_losses.to_string(),
+                            eps.to_string(),
+                            rss.to_string(),
+                            peak.to_string(),
+                        ]);
+                        if let Err(e) = row {
+                            csv_err.get_or_insert(e);
+                        }
+                        total.jitter.merge(&win.jitter);
+                        total.setpoints += win.setpoints;
+                        total.missed += win.missed;
+                        total.failsafes += win.failsafes;
+                        total.link_losses += win.link_losses;
+                        win = Window::default();
+                        // Windows are counted from the start, so a late one
+                        // does not shift the ones after it.
+                        while window_end <= now {
+                            window_end += plan.window;
+                        }
+                    })
+                    .await;
+                r.map(|_| ()).map_err(anyhow::Error::from)
+            })
+        });
+        // Stops the vehicle whatever happened to the companion (a failed
+        // start drops `port_tx`, which also ends the vehicle thread).
+        let _ = stop_tx.send(());
+        drop(port_tx);
+        let vehicle_result = vehicle
+            .join()
+            .map_err(|_| anyhow::anyhow!("the vehicle thread panicked"))?;
+        companion_result?;
+        vehicle_result
     })?;
-    if let Some(e) = csv_err.borrow_mut().take() {
+    if let Some(e) = csv_err.take() {
         return Err(e.context(format!("writing {}", csv_path.display())));
     }
 
-    let t = total.borrow();
-    let rss = rss_rows.borrow();
+    let t = total;
+    let rss = rss_rows;
     let wall = started.elapsed().as_secs_f64();
     let usage = match (start_usage, Usage::now()) {
         (Some(a), Some(b)) => Some(b.since(&a)),
@@ -374,11 +443,11 @@ pub fn run(plan: SoakPlan) -> Result<ExitCode> {
     };
     println!();
     println!(
-        "soak: {:.0} s, {} windows, {} episodes ({} arrived within 0.5 m at the time limit), {} setpoints",
+        "soak: {:.0} s, {} windows, {} episodes ({} arrived within {ARRIVAL_RADIUS_M} m at the time limit), {} setpoints",
         wall,
         rss.len(),
-        episodes.get(),
-        arrived.get(),
+        episodes.load(Ordering::Relaxed),
+        arrived.load(Ordering::Relaxed),
         t.setpoints
     );
     println!(
@@ -405,12 +474,13 @@ pub fn run(plan: SoakPlan) -> Result<ExitCode> {
     }
     if let Some(u) = usage {
         println!(
-            "cpu {:.2}% of one core (vehicle and companion), peak rss {:.2} MB",
+            "cpu {:.2}% of one core (vehicle and companion threads), peak rss {:.2} MB",
             u.cpu_percent,
             u.peak_rss_kib.max(u.rss_kib) as f64 / 1024.0
         );
     }
-    let ok = t.failsafes == 0 && episodes.get() > 0 && arrived.get() == episodes.get();
+    let (eps, arr) = (episodes.into_inner(), arrived.into_inner());
+    let ok = t.failsafes == 0 && eps > 0 && arr == eps;
     Ok(if ok {
         ExitCode::SUCCESS
     } else {

@@ -23,7 +23,10 @@
 //!   counted and dropped, so answers never go back in time. The one exception: a state re-sent at least
 //!   [`CompanionConfig::reanswer_after`] after it was answered gets the same
 //!   answer again, because a lockstep vehicle re-sends its current state
-//!   exactly when our answer was lost.
+//!   exactly when our answer was lost; in lockstep, so does the first copy
+//!   after a heartbeat shows the vehicle newly armed in OFFBOARD, because a
+//!   lockstep vehicle re-sends its current state on entering lockstep pacing
+//!   (an answer given before the switch did not clock it).
 //! * Staleness by reception time: a state whose two parts arrive more than
 //!   [`CompanionConfig::stale_after`] apart is not answered, and while the
 //!   newest state is older than that, no command is sent either (the
@@ -611,6 +614,10 @@ struct Newest {
     at: Instant,
     /// Its answer, if it got one.
     setpoint: Option<CompanionMsg>,
+    /// The vehicle's arming or mode changed since: in lockstep that is
+    /// when it re-sends its current state (its reading 7), so the next
+    /// copy is answered again at once instead of after `reanswer_after`.
+    pacing_changed: bool,
 }
 
 #[derive(Clone, Copy, Debug)]
@@ -1074,6 +1081,11 @@ impl Companion {
             });
             // React to the new situation now rather than at the next retry.
             self.next_retry = None;
+            if self.cfg.lockstep && armed && mode == Some(Mode::Offboard) {
+                if let Some(n) = &mut self.newest {
+                    n.pacing_changed = true;
+                }
+            }
         }
         if self.have_state {
             self.track_episode(armed);
@@ -1154,11 +1166,13 @@ impl Companion {
                 return;
             }
             if t == n.time_boot_ms && !reassembling {
-                let resent = now.saturating_duration_since(n.at) >= self.cfg.reanswer_after;
+                let resent = n.pacing_changed
+                    || now.saturating_duration_since(n.at) >= self.cfg.reanswer_after;
                 if !resent || !active {
                     self.stats.duplicates += 1;
                     return;
                 }
+                n.pacing_changed = false;
                 if let Some(again) = n.setpoint.clone() {
                     n.at = now;
                     self.stats.reanswered += 1;
@@ -1293,6 +1307,7 @@ impl Companion {
             time_boot_ms: t,
             at: now,
             setpoint: None,
+            pacing_changed: false,
         });
         let state = NedState {
             x: f64::from(pos.0),

@@ -440,6 +440,85 @@ fn a_state_resent_after_a_lost_answer_is_answered_again_identically() {
 }
 
 #[test]
+fn a_lockstep_state_resent_on_entering_offboard_is_answered_again_at_once() {
+    // The episode start of a lockstep vehicle: it answers states while
+    // armed in AUTO (the throw), then switches to OFFBOARD, sends the
+    // HEARTBEAT and re-sends the state we already answered, because only an
+    // answer that arrives in lockstep pacing clocks it.
+    let mut r = Rig::new(CompanionConfig {
+        lockstep: true,
+        ..CompanionConfig::default()
+    });
+    r.heartbeat(false, Mode::Idle);
+    r.target(4.0, -4.0);
+    r.at(100);
+    r.state(100);
+    r.heartbeat(true, Mode::Auto);
+    r.take();
+    r.at(116);
+    r.state(116);
+    let first = r.take();
+    assert_eq!(setpoint_times(&first), vec![116_000]);
+    r.at(118);
+    r.heartbeat(true, Mode::Offboard);
+    r.state(116);
+    let again = r.take();
+    assert_eq!(setpoint_times(&again), vec![116_000], "answered at once");
+    assert_eq!(
+        first
+            .iter()
+            .rev()
+            .find(|m| matches!(m, CompanionMsg::ActuatorControls { .. })),
+        again
+            .iter()
+            .rev()
+            .find(|m| matches!(m, CompanionMsg::ActuatorControls { .. })),
+    );
+    assert_eq!(r.c.stats().reanswered, 1);
+    // Once only: a network duplicate right after is still dropped.
+    r.at(119);
+    r.state(116);
+    assert!(setpoint_times(&r.take()).is_empty());
+}
+
+#[test]
+fn a_real_time_companion_still_drops_duplicates_after_a_mode_change() {
+    let mut r = flying(CompanionConfig::default());
+    r.at(116);
+    r.state(116);
+    r.take();
+    r.at(118);
+    r.heartbeat(true, Mode::Auto);
+    r.heartbeat(true, Mode::Offboard);
+    r.state(116);
+    assert!(setpoint_times(&r.take()).is_empty());
+}
+
+#[test]
+fn arming_waits_for_a_target() {
+    // The vehicle announces its target at boot and then once a second: a
+    // companion started after the boot announcement sees states first.
+    // Arming then would fly an episode whose first states cannot be
+    // answered (no target, no observation) for up to a second, and the
+    // vehicle's 0.5 s OFFBOARD failsafe would take over.
+    let mut r = Rig::new(CompanionConfig::default());
+    r.heartbeat(false, Mode::Idle);
+    r.at(100);
+    r.state(100);
+    let t = r.fly(116, 40);
+    let arm = CompanionMsg::arm(1, true);
+    assert!(!r.take().contains(&arm), "armed before a target was known");
+    assert!(r.c.stats().no_target > 0);
+    r.target(4.0, -4.0);
+    // At the next retry of the OFFBOARD request at the latest.
+    r.fly(t, 40);
+    assert!(
+        r.take().contains(&arm),
+        "no arm request once the target is known"
+    );
+}
+
+#[test]
 fn staleness_stops_commands_and_recovery_rerequests_offboard() {
     let mut r = flying(CompanionConfig::default());
     let t = r.fly(116, 30);
@@ -1057,7 +1136,7 @@ fn through_real_mavlink_bytes_with_faults_on_the_link() {
     use crate::mav::{Decoder, Encoder, Version};
     let mut vehicle = Encoder::new(1, 1);
     let mut link_in = Decoder::<VehicleMsg>::new();
-    let mut companion_out = Encoder::new(1, 191);
+    let mut companion_out = Encoder::new(1, crate::mav::proto::COMPANION_COMPID);
     let mut vehicle_in = Decoder::<crate::mav::proto::CompanionMsg>::new();
     let mut c = Companion::new(CompanionConfig::default(), Box::new(Hover)).unwrap();
     let t0 = Instant::now();
@@ -1127,7 +1206,9 @@ fn through_real_mavlink_bytes_with_faults_on_the_link() {
             heard.push(item.expect("the companion sends only valid profile messages"));
         }
     }
-    assert!(heard.iter().all(|e| (e.sysid, e.compid) == (1, 191)));
+    assert!(heard
+        .iter()
+        .all(|e| (e.sysid, e.compid) == (1, crate::mav::proto::COMPANION_COMPID)));
     let msgs: Vec<CompanionMsg> = heard.into_iter().map(|e| e.msg).collect();
     assert_eq!(msgs[0], CompanionMsg::Heartbeat);
     let times = setpoint_times(&msgs);

@@ -13,11 +13,13 @@
 //!   `poll_transmit()` → [`crate::mav::Encoder`] → every link; every frame
 //!   both ways into the .tlog; a shutdown future; flush at the end.
 //! * [`usage`]: the process's CPU time and resident memory (Linux `/proc`).
+//! * [`realtime`]: SCHED_FIFO and locked memory for `--realtime`.
 //!
 //! `docs/runtime.md` describes the runtime built on these.
 
 pub mod driver;
 pub mod link;
+pub mod realtime;
 pub mod url;
 pub mod usage;
 

@@ -63,7 +63,7 @@ impl Pair {
             vehicle,
             companion,
             v_enc: Encoder::new(1, 1),
-            c_enc: Encoder::new(1, 191),
+            c_enc: Encoder::new(1, crate::mav::proto::COMPANION_COMPID),
             v_dec: Decoder::new(),
             c_dec: Decoder::new(),
             to_companion: VecDeque::new(),

@@ -47,6 +47,17 @@ pub enum AckResult {
     Other(u8),
 }
 
+/// Component id a companion computer sends from
+/// (MAV_COMP_ID_ONBOARD_COMPUTER).
+pub const COMPANION_COMPID: u8 = 191;
+
+/// Component id of the vehicle's autopilot (MAV_COMP_ID_AUTOPILOT1).
+pub const AUTOPILOT_COMPID: u8 = 1;
+
+/// An episode that ends at its time limit at most this far from its target
+/// has arrived \[m\] (the demo's and the soak's pass rule).
+pub const ARRIVAL_RADIUS_M: f64 = 0.5;
+
 /// MAV_CMD_COMPONENT_ARM_DISARM.
 pub const CMD_ARM_DISARM: u16 = 400;
 /// MAV_CMD_DO_SET_MODE.

@@ -302,7 +302,7 @@ mod tests {
         );
         let header = MavHeader {
             system_id: u32::from(sysid),
-            component_id: 191,
+            component_id: crate::mav::proto::COMPANION_COMPID,
             sequence: 0,
         };
         let mut raw = MAVLinkV2MessageRaw::new();

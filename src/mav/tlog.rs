@@ -269,7 +269,7 @@ mod tests {
 
     fn frames() -> Vec<Vec<u8>> {
         let mut v2 = Encoder::new(1, 1);
-        let mut v1 = Encoder::with_version(1, 191, Version::V1);
+        let mut v1 = Encoder::with_version(1, crate::mav::proto::COMPANION_COMPID, Version::V1);
         let mut out = Vec::new();
         for i in 0..5u32 {
             let mut f = Vec::new();

@@ -84,7 +84,7 @@ impl Sim {
             self.now,
             Envelope {
                 sysid: 1,
-                compid: 191,
+                compid: crate::mav::proto::COMPANION_COMPID,
                 msg,
             },
         );

@@ -68,7 +68,7 @@ async fn fly_pair(
     let tlog = tlog.map(|p| TlogWriter::create(p).unwrap());
     let mut cd = Driver::new(
         companion,
-        Encoder::new(1, 191),
+        Encoder::new(1, crate::mav::proto::COMPANION_COMPID),
         vec![clink],
         tlog,
         DriverOptions {
@@ -171,7 +171,7 @@ fn a_companion_that_hears_nothing_fails_with_a_clear_error() {
         .unwrap();
         let mut d = Driver::new(
             c,
-            Encoder::new(1, 191),
+            Encoder::new(1, crate::mav::proto::COMPANION_COMPID),
             vec![link],
             None,
             DriverOptions {
