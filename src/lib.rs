@@ -17,7 +17,7 @@
 //! | [`mav`] | the planar protocol types, MAVLink message mapping (the only code naming generated MAVLink types), tlog, link statistics, MAVLink 2 signing |
 //! | [`companion`] | the sans-IO companion state machine (`handle_message(now, ..)`, `handle_timeout(now)`, `poll_transmit()`): who flies (policy in OFFBOARD or the vehicle in AUTO), safety envelope, state/servo pairing for recording |
 //! | [`vehicle`] | the SITL vehicle state machine: modes, arming, AUTO controller, lockstep, episodes |
-//! | [`io`] | tokio drivers: UDP/TCP/serial links, timers, shutdown |
+//! | [`io`] | tokio drivers: UDP/TCP/serial links, timers, shutdown; SCHED_FIFO and locked memory for `--realtime` |
 //! | [`bench`](mod@bench) | `metafly bench` measurements |
 //! | [`experiments`] | the paper's experiments (Fig. 9–14, Table 3) as functions writing CSV and PNG, and the run driver of the four learners |
 //!

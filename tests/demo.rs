@@ -138,3 +138,33 @@ fn lockstep_episodes_start_without_a_pause_or_a_link_loss() {
     // Generous for a shared machine, far below the 100 ms re-send.
     assert!(starts.iter().all(|&us| us < 30_000), "{starts:?}");
 }
+
+/// The shipped policy and scenarios are compiled in: the demo flies from a
+/// directory without `policies/` (as after `cargo install --path .`).
+#[test]
+fn demo_flies_from_any_directory_with_the_built_in_policy() {
+    let dir = tempdir();
+    let out = metafly()
+        .current_dir(dir.path())
+        .args([
+            "demo",
+            "--fast",
+            "--episodes",
+            "1",
+            "--scenario",
+            "heavy",
+            "--out",
+            "out",
+        ])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(stdout.contains("policies/meta.json (built in)"), "{stdout}");
+    assert!(stdout.contains("scenario heavy"), "{stdout}");
+    assert!(dir.path().join("out/demo.tlog").exists());
+}

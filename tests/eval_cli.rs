@@ -127,3 +127,73 @@ fn bad_policy_files_and_flags_are_refused_clearly() {
         assert!(!err.contains("panicked"), "{args:?}: {err}");
     }
 }
+
+/// Each cause of an error chain is printed once (a thiserror `source` that
+/// the message also repeated showed twice under anyhow's `{:#}`), and so is
+/// the file it is about.
+#[test]
+fn error_chains_print_each_cause_once() {
+    let dir = common::tempdir();
+    let bad = dir.path().join("bad.json");
+    std::fs::write(&bad, b"{bad").unwrap();
+    let policy = root().join("policies/expert.json");
+    let policy = policy.to_str().unwrap();
+    let missing = dir.path().join("missing.json");
+    let missing = missing.to_str().unwrap();
+    let tlog = dir.path().join("no/such/dir/x.tlog");
+    // A label longer than DNS allows (63): the resolver refuses it without
+    // sending a query, so the test stays off the network.
+    let host = format!("{}.test", "a".repeat(70));
+    let connect = format!("udpout:{host}:14540");
+    let cases: Vec<(Vec<&str>, &str, &str)> = vec![
+        (
+            vec!["fly", "--policy", missing],
+            missing,
+            "No such file or directory",
+        ),
+        (
+            vec!["eval", "--policy", missing],
+            missing,
+            "No such file or directory",
+        ),
+        (
+            vec!["fly", "--policy", bad.to_str().unwrap()],
+            "bad.json",
+            "not valid JSON",
+        ),
+        (
+            vec![
+                "fly",
+                "--policy",
+                policy,
+                "--connect",
+                &connect,
+                "--timeout",
+                "1",
+            ],
+            &host,
+            "cannot resolve",
+        ),
+        (
+            vec![
+                "fly",
+                "--policy",
+                policy,
+                "--tlog",
+                tlog.to_str().unwrap(),
+                "--timeout",
+                "1",
+            ],
+            "x.tlog",
+            "No such file or directory",
+        ),
+    ];
+    for (args, subject, cause) in cases {
+        let out = metafly().current_dir(root()).args(&args).output().unwrap();
+        assert!(!out.status.success(), "{args:?} should fail");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(err.matches(subject).count(), 1, "{args:?}: {err}");
+        assert_eq!(err.matches(cause).count(), 1, "{args:?}: {err}");
+        assert!(!err.contains("panicked"), "{args:?}: {err}");
+    }
+}

@@ -71,3 +71,89 @@ fn a_short_soak_reports_windows_and_keeps_memory_flat() {
         "rss grew: {rss:?} KiB"
     );
 }
+
+/// The soak's vehicle and companion each run on a thread of their own (a
+/// stall of one no longer starves the other), and `--realtime` puts both
+/// under SCHED_FIFO, or says on stderr that the system refused.
+#[test]
+fn the_soak_runs_each_side_on_its_own_thread_and_realtime_sets_fifo() {
+    use std::process::Stdio;
+    use std::time::{Duration, Instant};
+    let dir = tempdir();
+    let child = metafly()
+        .current_dir(root())
+        .args([
+            "demo",
+            "--soak",
+            "4s",
+            "--soak-window",
+            "2s",
+            "--realtime",
+            "--out",
+        ])
+        .arg(dir.path())
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let pid = child.id();
+    // (thread name, scheduling policy: 0 normal, 1 FIFO) of every thread.
+    let threads = || -> Vec<(String, u32)> {
+        let Ok(dir) = std::fs::read_dir(format!("/proc/{pid}/task")) else {
+            return Vec::new();
+        };
+        dir.flatten()
+            .filter_map(|t| {
+                let comm = std::fs::read_to_string(t.path().join("comm")).ok()?;
+                let sched = std::fs::read_to_string(t.path().join("sched")).ok()?;
+                let policy = sched
+                    .lines()
+                    .find(|l| l.starts_with("policy"))?
+                    .rsplit(' ')
+                    .next()?
+                    .trim()
+                    .parse()
+                    .ok()?;
+                Some((comm.trim().to_string(), policy))
+            })
+            .collect()
+    };
+    let end = Instant::now() + Duration::from_secs(20);
+    let mut seen = Vec::new();
+    while Instant::now() < end {
+        seen = threads();
+        if seen.iter().any(|(n, _)| n == "vehicle") {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    // Give the companion's thread time to set its policy too.
+    std::thread::sleep(Duration::from_millis(500));
+    let later = threads();
+    if !later.is_empty() {
+        seen = later;
+    }
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        seen.iter().any(|(n, _)| n == "vehicle"),
+        "no vehicle thread: {seen:?}\n{stderr}"
+    );
+    let vehicle = seen.iter().find(|(n, _)| n == "vehicle").unwrap().1;
+    let companion = seen.iter().find(|(n, _)| n == "metafly").map(|t| t.1);
+    if stderr.contains("SCHED_FIFO refused") {
+        assert_eq!(vehicle, 0, "{seen:?}");
+    } else {
+        assert!(
+            stderr.contains("vehicle thread SCHED_FIFO priority 20"),
+            "{stderr}"
+        );
+        assert!(
+            stderr.contains("companion thread SCHED_FIFO priority 20"),
+            "{stderr}"
+        );
+        assert_eq!(vehicle, 1, "{seen:?}");
+        assert_eq!(companion, Some(1), "{seen:?}");
+    }
+}

@@ -179,8 +179,7 @@ fn setup(a: &AdaptArgs) -> Result<Setup> {
     anyhow::ensure!(a.eval_flights >= 1, "--eval-flights must be at least 1");
     let fs = seconds("--flight-seconds-per-step", a.flight_seconds_per_step)?;
     let steps_per_inner = (fs.as_secs_f64() * RATE_HZ).round().max(1.0) as usize;
-    let policy =
-        PolicyFile::load(&a.policy).with_context(|| format!("--policy {}", a.policy.display()))?;
+    let policy = PolicyFile::load(&a.policy).context("--policy")?;
     let demos = metafly::learn::demos::read(&a.demos).context("--demos")?;
     let cfg = AdaptConfig {
         steps: a.steps,
@@ -790,7 +789,7 @@ async fn online(a: &AdaptArgs, s: Setup) -> Result<ExitCode> {
     let tlog = a
         .tlog
         .as_ref()
-        .map(|p| TlogWriter::create(p).with_context(|| format!("--tlog {}", p.display())))
+        .map(|p| TlogWriter::create(p).context("--tlog"))
         .transpose()?;
     let t_setup = Instant::now();
     let mut adapter = Adapter::new(&policy, &demos, cfg.clone(), a.seed)?;

@@ -118,12 +118,13 @@ pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
                 fly_seconds.is_finite() && (0.0..=3600.0).contains(&fly_seconds),
                 "--fly-seconds must be in [0, 3600]"
             );
+            // The `fly` cost run needs the file itself (and the repository's
+            // sitl/ for Python), so no built-in fallback here.
             let policy = match policy {
                 Some(p) => p,
-                None => super::sim::default_policy()?,
+                None => super::sim::shipped_policy_file()?,
             };
-            let file = metafly::policy::PolicyFile::load(&policy)
-                .with_context(|| format!("--policy {}", policy.display()))?;
+            let file = metafly::policy::PolicyFile::load(&policy).context("--policy")?;
             let python = if no_python {
                 None
             } else {

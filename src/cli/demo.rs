@@ -11,13 +11,13 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use clap::Args;
+#[cfg(feature = "plots")]
 use plotters::prelude::*;
 
 use metafly::companion::{Companion, CompanionConfig, Event};
 use metafly::io::Note;
 use metafly::mav::proto::ARRIVAL_RADIUS_M;
 use metafly::mav::tlog::TlogWriter;
-use metafly::policy::PolicyFile;
 use metafly::vehicle::{EndReason, EpisodeReport, VehicleEvent};
 
 use super::bench::scenario_arg;
@@ -78,12 +78,7 @@ pub fn run(a: DemoArgs) -> Result<ExitCode> {
         (1..=1000).contains(&a.episodes),
         "--episodes must be in 1..=1000"
     );
-    let policy_path = match &a.policy {
-        Some(p) => p.clone(),
-        None => super::sim::default_policy()?,
-    };
-    let policy = PolicyFile::load(&policy_path)
-        .with_context(|| format!("policy {}", policy_path.display()))?;
+    let (policy_path, policy) = super::sim::policy_or_default(a.policy.as_deref())?;
     let scenario = scenario_arg(&a.scenario).context("--scenario")?;
     let scenario_name = scenario.name.clone();
     let vcfg = vehicle_config(scenario, 1, a.fast, a.seed, None)?;
@@ -93,7 +88,7 @@ pub fn run(a: DemoArgs) -> Result<ExitCode> {
     let tlog = TlogWriter::create(&tlog_path)?;
     println!(
         "metafly demo: policy {}, scenario {scenario_name}, {} episodes, {}",
-        policy_path.display(),
+        policy_path,
         a.episodes,
         if a.fast {
             "lockstep (--fast)"
@@ -205,12 +200,15 @@ pub fn run(a: DemoArgs) -> Result<ExitCode> {
         reports.iter().map(|(r, _)| r.final_distance_m).sum::<f64>() / n,
         started.elapsed().as_secs_f64()
     );
-    plot(&png_path, &tracks, [8.0, 8.0])?;
     println!("tlog {} ({records} records)", tlog_path.display());
-    println!(
-        "plot {} (box 8 x 8 m, 1 m grid; line = path, dot = start, cross = target, ring = end)",
-        png_path.display()
-    );
+    match plot(&png_path, &tracks, [8.0, 8.0]) {
+        Ok(()) => println!(
+            "plot {} (box 8 x 8 m, 1 m grid; line = path, dot = start, cross = target, ring = end)",
+            png_path.display()
+        ),
+        Err(e) if cfg!(not(feature = "plots")) => println!("plot: {e:#}"),
+        Err(e) => return Err(e),
+    }
     Ok(if reports.len() == a.episodes as usize {
         ExitCode::SUCCESS
     } else {
@@ -220,12 +218,7 @@ pub fn run(a: DemoArgs) -> Result<ExitCode> {
 
 fn soak(a: DemoArgs, duration: std::time::Duration) -> Result<ExitCode> {
     anyhow::ensure!(!a.fast, "--soak flies in real time: leave out --fast");
-    let policy_path = match &a.policy {
-        Some(p) => p.clone(),
-        None => super::sim::default_policy()?,
-    };
-    let policy = PolicyFile::load(&policy_path)
-        .with_context(|| format!("policy {}", policy_path.display()))?;
+    let (policy_path, policy) = super::sim::policy_or_default(a.policy.as_deref())?;
     let scenario = scenario_arg(&a.scenario).context("--scenario")?;
     let name = scenario.name.clone();
     super::soak::run(SoakPlan {
@@ -243,6 +236,7 @@ fn soak(a: DemoArgs, duration: std::time::Duration) -> Result<ExitCode> {
 
 /// Draws the flight box, a 1 m grid, and each track with its target. No
 /// text: the bitmap backend is built without a font renderer.
+#[cfg(feature = "plots")]
 pub fn plot(path: &Path, tracks: &[Track], box_m: [f64; 2]) -> Result<()> {
     let draw = || -> Result<(), Box<dyn std::error::Error>> {
         let root = BitMapBackend::new(path, (800, 800)).into_drawing_area();
@@ -289,4 +283,13 @@ pub fn plot(path: &Path, tracks: &[Track], box_m: [f64; 2]) -> Result<()> {
         Ok(())
     };
     draw().map_err(|e| anyhow::anyhow!("writing the plot {}: {e}", path.display()))
+}
+
+/// A build without the `plots` feature draws no plot.
+#[cfg(not(feature = "plots"))]
+pub fn plot(path: &Path, _tracks: &[Track], _box_m: [f64; 2]) -> Result<()> {
+    anyhow::bail!(
+        "{} not drawn: this metafly was built without plotting (cargo feature `plots`)",
+        path.display()
+    )
 }

@@ -134,8 +134,7 @@ pub fn seconds(name: &str, s: f64) -> Result<Duration> {
 impl FlyConfig {
     /// Validates the arguments; loads the policy and creates the .tlog.
     pub fn from_args(a: FlyArgs) -> Result<FlyConfig> {
-        let policy = PolicyFile::load(&a.policy)
-            .with_context(|| format!("--policy {}", a.policy.display()))?;
+        let policy = PolicyFile::load(&a.policy).context("--policy")?;
         anyhow::ensure!(a.episodes >= 1, "--episodes must be at least 1");
         anyhow::ensure!(
             (1..=10_000).contains(&a.stale_ms),
@@ -156,8 +155,7 @@ impl FlyConfig {
         let signing = a.signing.to_config()?;
         let tlog = match a.tlog {
             Some(p) => {
-                let w =
-                    TlogWriter::create(&p).with_context(|| format!("--tlog {}", p.display()))?;
+                let w = TlogWriter::create(&p).context("--tlog")?;
                 Some((p, w))
             }
             None => None,

@@ -242,7 +242,7 @@ pub fn run(a: RecordArgs) -> Result<ExitCode> {
     let tlog = a
         .tlog
         .as_ref()
-        .map(|p| TlogWriter::create(p).with_context(|| format!("--tlog {}", p.display())))
+        .map(|p| TlogWriter::create(p).context("--tlog"))
         .transpose()?;
     super::common::ensure_parent(&a.out)?;
     let header = DemoHeader::new(

@@ -1,11 +1,12 @@
 //! `metafly sim ...`: headless episodes and reference verification.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::{Context, Result};
 use clap::Subcommand;
 
+use metafly::policy::PolicyFile;
 use metafly::sim::reference;
 
 #[derive(Subcommand, Debug)]
@@ -45,13 +46,54 @@ pub fn run(cmd: SimCommand) -> Result<ExitCode> {
     }
 }
 
-/// The best shipped policy: the meta-policy once it exists, else the expert.
-pub fn default_policy() -> Result<PathBuf> {
-    ["policies/meta.json", "policies/expert.json"]
+/// The shipped policies compiled in, as (path, JSON), best first: the
+/// fallback when the working directory has no `policies/` (another
+/// directory, or a binary installed with `cargo install --path .`).
+const SHIPPED_POLICIES: [(&str, &str); 2] = [
+    (
+        "policies/meta.json",
+        include_str!("../../policies/meta.json"),
+    ),
+    (
+        "policies/expert.json",
+        include_str!("../../policies/expert.json"),
+    ),
+];
+
+/// The best shipped policy, the meta-policy, else the expert, with the
+/// name it is reported by: from `policies/` of the working directory where
+/// that exists (so a remade policy is picked up), else the copy compiled
+/// into this binary.
+pub fn default_policy() -> Result<(String, PolicyFile)> {
+    for (path, _) in SHIPPED_POLICIES {
+        if Path::new(path).exists() {
+            return Ok((path.to_string(), PolicyFile::load(path)?));
+        }
+    }
+    let (path, json) = SHIPPED_POLICIES[0];
+    let file = PolicyFile::from_json(json.as_bytes())
+        .with_context(|| format!("the built-in copy of {path}"))?;
+    Ok((format!("{path} (built in)"), file))
+}
+
+/// The best shipped policy file in `policies/` of the working directory.
+pub fn shipped_policy_file() -> Result<PathBuf> {
+    SHIPPED_POLICIES
         .iter()
-        .map(PathBuf::from)
+        .map(|(p, _)| PathBuf::from(p))
         .find(|p| p.exists())
         .context("no shipped policy found (policies/meta.json or policies/expert.json); pass --policy FILE")
+}
+
+/// `--policy FILE` if given, else [`default_policy`].
+pub fn policy_or_default(policy: Option<&Path>) -> Result<(String, PolicyFile)> {
+    match policy {
+        Some(p) => Ok((
+            p.display().to_string(),
+            PolicyFile::load(p).context("--policy")?,
+        )),
+        None => default_policy(),
+    }
 }
 
 fn sim_run(
@@ -61,14 +103,10 @@ fn sim_run(
     episodes: usize,
 ) -> Result<ExitCode> {
     anyhow::ensure!(episodes > 0, "--episodes must be positive");
-    let path = match policy {
-        Some(p) => p,
-        None => default_policy()?,
-    };
-    let file = metafly::policy::PolicyFile::load(&path)?;
+    let (name, file) = policy_or_default(policy.as_deref())?;
     let scenario = super::bench::scenario_arg(scenario).context("loading the scenario")?;
     let mut policy = file.policy();
-    println!("policy {} on scenario {}", path.display(), scenario.name);
+    println!("policy {name} on scenario {}", scenario.name);
     println!(
         "{:>6} {:>9} {:>7} {:>11} {:>10}",
         "seed", "return", "steps", "end", "final m"

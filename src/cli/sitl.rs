@@ -142,8 +142,7 @@ impl SitlConfig {
         let signing = a.signing.to_config()?;
         let tlog = match a.tlog {
             Some(p) => {
-                let w =
-                    TlogWriter::create(&p).with_context(|| format!("--tlog {}", p.display()))?;
+                let w = TlogWriter::create(&p).context("--tlog")?;
                 Some((p, w))
             }
             None => None,

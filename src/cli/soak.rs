@@ -145,7 +145,7 @@ impl Histogram {
 
 /// What `--soak` needs from `demo`'s arguments.
 pub struct SoakPlan {
-    pub policy_path: PathBuf,
+    pub policy_path: String,
     pub policy: PolicyFile,
     pub scenario: String,
     pub vehicle: VehicleConfig,
@@ -226,7 +226,7 @@ pub fn run(plan: SoakPlan) -> Result<ExitCode> {
     )?;
     println!(
         "metafly demo --soak: policy {}, scenario {}, real time 60 Hz for {:.0} s, windows of {:.0} s, csv {}",
-        plan.policy_path.display(),
+        plan.policy_path,
         plan.scenario,
         plan.duration.as_secs_f64(),
         plan.window.as_secs_f64(),

@@ -7,11 +7,18 @@
 //! drawn without any text (axes, bands, lines and arrows only) and the
 //! labels live in the CSV files and `docs/results.md`; [`font_loaded`] says
 //! which happened.
+//!
+//! Plotting is the default-on cargo feature `plots`; a build without it
+//! (`--no-default-features`, the flight binary alone) keeps [`Series`] and
+//! [`PlotError`] and refuses every figure with an error saying so.
 
 use std::path::Path;
+#[cfg(feature = "plots")]
 use std::sync::OnceLock;
 
+#[cfg(feature = "plots")]
 use plotters::prelude::*;
+#[cfg(feature = "plots")]
 use plotters::style::register_font;
 
 /// Where the font is looked for, in order (after `$METAFLY_FONT`).
@@ -30,6 +37,7 @@ pub struct PlotError {
     pub message: String,
 }
 
+#[cfg(feature = "plots")]
 fn err(path: &Path, e: impl std::fmt::Display) -> PlotError {
     PlotError {
         path: path.display().to_string(),
@@ -37,6 +45,7 @@ fn err(path: &Path, e: impl std::fmt::Display) -> PlotError {
     }
 }
 
+#[cfg(feature = "plots")]
 /// Registers the font once; true when text can be drawn.
 pub fn font_loaded() -> bool {
     static LOADED: OnceLock<bool> = OnceLock::new();
@@ -65,6 +74,7 @@ pub struct Series {
     pub points: Vec<(f64, f64, f64, f64)>,
 }
 
+#[cfg(feature = "plots")]
 /// The palette of the series, in order.
 pub const COLORS: [RGBColor; 6] = [
     RGBColor(31, 119, 180),
@@ -75,6 +85,7 @@ pub const COLORS: [RGBColor; 6] = [
     RGBColor(140, 86, 75),
 ];
 
+#[cfg(feature = "plots")]
 fn finite_bounds(it: impl Iterator<Item = f64>) -> Option<(f64, f64)> {
     let mut lo = f64::INFINITY;
     let mut hi = f64::NEG_INFINITY;
@@ -85,6 +96,7 @@ fn finite_bounds(it: impl Iterator<Item = f64>) -> Option<(f64, f64)> {
     (lo <= hi).then_some((lo, hi))
 }
 
+#[cfg(feature = "plots")]
 /// Mean curves with shaded bands (e.g. 95 % confidence intervals).
 pub fn line_plot(
     path: &Path,
@@ -165,6 +177,7 @@ pub fn line_plot(
     root.present().map_err(|e| err(path, e))
 }
 
+#[cfg(feature = "plots")]
 /// Points in a plane with an arrow from each (Fig. 9/10).
 pub fn quiver_plot(
     path: &Path,
@@ -237,6 +250,7 @@ pub fn quiver_plot(
     root.present().map_err(|e| err(path, e))
 }
 
+#[cfg(feature = "plots")]
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -287,3 +301,48 @@ mod tests {
         assert_eq!(&std::fs::read(&q).unwrap()[..4], b"\x89PNG");
     }
 }
+
+/// The figure functions of a build without the `plots` feature: each
+/// refuses with an error that says so (no file is written).
+#[cfg(not(feature = "plots"))]
+mod without_plots {
+    use super::{PlotError, Series};
+    use std::path::Path;
+
+    fn refused(path: &Path) -> PlotError {
+        PlotError {
+            path: path.display().to_string(),
+            message: "this metafly was built without plotting (cargo feature `plots`)".into(),
+        }
+    }
+
+    /// No font is ever loaded without plotting.
+    pub fn font_loaded() -> bool {
+        false
+    }
+
+    /// Refused: this build has no plotting.
+    pub fn line_plot(
+        path: &Path,
+        _title: &str,
+        _x_label: &str,
+        _y_label: &str,
+        _series: &[Series],
+    ) -> Result<(), PlotError> {
+        Err(refused(path))
+    }
+
+    /// Refused: this build has no plotting.
+    pub fn quiver_plot(
+        path: &Path,
+        _title: &str,
+        _x_label: &str,
+        _y_label: &str,
+        _points: &[(f64, f64)],
+        _arrows: &[(f64, f64)],
+    ) -> Result<(), PlotError> {
+        Err(refused(path))
+    }
+}
+#[cfg(not(feature = "plots"))]
+pub use without_plots::{font_loaded, line_plot, quiver_plot};

@@ -37,7 +37,7 @@ pub use url::{Connection, ConnectionError};
 #[derive(Debug, thiserror::Error)]
 pub enum IoError {
     /// A host name did not resolve.
-    #[error("cannot resolve {host}: {source}")]
+    #[error("cannot resolve {host}")]
     Resolve {
         /// The name.
         host: String,
@@ -45,7 +45,7 @@ pub enum IoError {
         source: io::Error,
     },
     /// A socket could not be bound or a device opened.
-    #[error("cannot open {conn}: {source}")]
+    #[error("cannot open {conn}")]
     Open {
         /// The connection string.
         conn: String,

@@ -20,7 +20,7 @@ pub const TIMESTAMP_LEN: usize = 8;
 #[derive(Debug, thiserror::Error)]
 pub enum TlogError {
     /// The file could not be created or opened.
-    #[error("cannot open tlog {path}: {source}")]
+    #[error("cannot open tlog {path}")]
     Open {
         /// The file.
         path: PathBuf,
@@ -28,7 +28,7 @@ pub enum TlogError {
         source: io::Error,
     },
     /// Reading or writing failed.
-    #[error("tlog I/O error: {0}")]
+    #[error("tlog I/O error")]
     Io(#[from] io::Error),
     /// `write` was given bytes that are not exactly whole MAVLink frames.
     #[error("not a whole MAVLink frame: {reason}")]

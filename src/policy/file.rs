@@ -67,7 +67,7 @@ pub struct Provenance {
 #[derive(Debug, thiserror::Error)]
 pub enum PolicyFileError {
     /// The file could not be read.
-    #[error("cannot read policy file {path}: {source}")]
+    #[error("cannot read policy file {path}")]
     Read {
         /// The file.
         path: PathBuf,
@@ -75,7 +75,7 @@ pub enum PolicyFileError {
         source: io::Error,
     },
     /// A file's content was refused; `source` says why.
-    #[error("{path}: {source}")]
+    #[error("{path}")]
     InFile {
         /// The file.
         path: PathBuf,
@@ -83,7 +83,7 @@ pub enum PolicyFileError {
         source: Box<PolicyFileError>,
     },
     /// The file could not be written (the target is left as it was).
-    #[error("cannot write policy file {path}: {source}")]
+    #[error("cannot write policy file {path}")]
     Write {
         /// The file.
         path: PathBuf,

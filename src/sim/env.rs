@@ -417,6 +417,20 @@ impl<const L: usize> EnvLanes<L> {
     pub fn true_obs(&self, lane: usize) -> Obs {
         self.lanes[lane].true_obs(&self.drone, lane)
     }
+
+    /// A scalar [`Env`] in exactly `lane`'s current state: its world (warm
+    /// start included), episode and noise stream are copied, so stepping the
+    /// copy is stepping the lane, bit for bit.
+    pub fn lane_env(&self, lane: usize) -> Env {
+        let mut drone = DroneLanes::splat(1.0, 1.0);
+        drone.copy_lane_from(0, &self.drone, lane);
+        Env {
+            inner: EnvLanes {
+                drone,
+                lanes: [self.lanes[lane].clone()],
+            },
+        }
+    }
 }
 
 /// One drone2d environment: the one-lane case of [`EnvLanes`].

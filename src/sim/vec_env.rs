@@ -87,9 +87,6 @@ struct Slot {
     seed: u64,
     ret: f64,
     len: u32,
-    /// The episode's actions so far: [`VecEnv::env`] rebuilds a scalar
-    /// [`Env`] by replaying them (a lane equals its scalar env bit for bit).
-    log: Vec<Action>,
     /// The MT19937 prefix of the next episode's seed, computed ahead in a
     /// batch with other envs' (`None` until the chunk's next batch).
     next: Option<SeedPrefix>,
@@ -200,10 +197,6 @@ fn reset_lane<const L: usize>(
     lanes.reset_lane(lane, p, draws, seed)
 }
 
-/// Room for a whole default episode's actions, reserved up front so that
-/// stepping never allocates; longer episodes grow the log once.
-const LOG_RESERVE: usize = 1024;
-
 /// A chunk's per-env state and per-step buffers (indexed from the chunk's
 /// first env).
 struct Bufs {
@@ -282,12 +275,10 @@ fn step_group<const L: usize>(
             slot.seed = episode_seed(base, n, b.start + i, slot.episode);
             slot.ret = 0.0;
             slot.len = 0;
-            slot.log.clear();
             let prefix = slot.next.take();
             b.missing += usize::from(prefix.is_some());
             b.obs[i] = reset_lane(lanes, k, scenario, slot.seed, prefix);
         } else {
-            slot.log.push(actions[k]);
             b.obs[i] = r.obs;
         }
     }
@@ -296,14 +287,12 @@ fn step_group<const L: usize>(
 impl Chunk {
     fn new(scenario: &Scenario, start: usize, widths: &[(usize, usize)]) -> Self {
         let len: usize = widths.iter().map(|w| w.1).sum();
-        let reserve = (scenario.params.mdp.max_steps as usize).min(LOG_RESERVE);
         let slots = (0..len)
             .map(|_| Slot {
                 episode: 0,
                 seed: 0,
                 ret: 0.0,
                 len: 0,
-                log: Vec::with_capacity(reserve),
                 next: None,
             })
             .collect();
@@ -345,7 +334,6 @@ impl Chunk {
             slot.seed = episode_seed(base, n, b.start + i, 0);
             slot.ret = 0.0;
             slot.len = 0;
-            slot.log.clear();
             slot.next = None;
         }
         b.missing = b.slots.len();
@@ -802,20 +790,14 @@ impl VecEnv {
     }
 
     /// A copy of env `j` as a scalar [`Env`] (for inspection, rendering or
-    /// replay): it is rebuilt by replaying the running episode's actions,
-    /// so it costs one `Env::step` per step taken so far.
+    /// replay): its lane copied out of the group ([`EnvLanes::lane_env`]),
+    /// at a cost independent of the episode's length; stepping the copy
+    /// gives what stepping env `j` would, bit for bit.
     pub fn env(&self, j: usize) -> Env {
         let (c, i) = self.locate(j);
         let ch = self.shared.lock(c);
         let (g, lane) = ch.lane_of(i);
-        let (params, draws) = on_lanes!(&g.lanes, l => (*l.params(lane), *l.draws(lane)));
-        let slot = &ch.b.slots[i];
-        let mut env = Env::new(params);
-        env.reset_with(params, draws, slot.seed);
-        for &a in &slot.log {
-            env.step(a);
-        }
-        env
+        on_lanes!(&g.lanes, l => l.lane_env(lane))
     }
 
     fn locate(&self, j: usize) -> (usize, usize) {
@@ -987,6 +969,42 @@ mod tests {
         }
         assert!(finished > 3 * n, "{finished} episodes");
         assert!(params_seen.len() > n, "parameters are drawn per episode");
+    }
+
+    /// `env(j)` is the lane itself: stepped beside the `VecEnv`, the copy
+    /// gives the same observations (sensing noise included) and rewards, bit
+    /// for bit, for lanes anywhere in their groups.
+    #[test]
+    fn an_env_copy_steps_exactly_like_its_lane() {
+        let s = Scenario::shipped("randomized").unwrap();
+        let n = 11; // groups of 8, 2 and 1
+        let mut v = VecEnv::new(s, n, 77, 2);
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        for _ in 0..130 {
+            v.step(&actions(&mut rng, n));
+        }
+        let mut copies: Vec<(usize, Env)> =
+            [0, 5, 8, 9, 10].iter().map(|&j| (j, v.env(j))).collect();
+        for step in 0..60 {
+            let a = actions(&mut rng, n);
+            v.step(&a);
+            for (j, e) in &mut copies {
+                let r = e.step(a[*j]);
+                let what = format!("env {j} step {step}");
+                assert_eq!(v.rewards()[*j].to_bits(), r.reward.to_bits(), "{what}");
+                let obs = if r.done {
+                    v.terminal_obs(*j).copied()
+                } else {
+                    Some(v.obs()[*j])
+                };
+                let bits = |o: &Obs| o.map(f64::to_bits);
+                assert_eq!(obs.as_ref().map(bits), Some(bits(&r.obs)), "{what}");
+                if r.done {
+                    // The VecEnv reset the lane for its next seed: copy again.
+                    *e = v.env(*j);
+                }
+            }
+        }
     }
 
     #[test]
