@@ -12,6 +12,7 @@
 //! (`--no-default-features`, the flight binary alone) keeps [`Series`] and
 //! [`PlotError`] and refuses every figure with an error saying so.
 
+#[cfg(feature = "plots")]
 use std::path::Path;
 #[cfg(feature = "plots")]
 use std::sync::OnceLock;
