@@ -387,8 +387,11 @@ fn a_corrupt_or_wrong_policy_is_a_clear_error_and_nothing_is_sent() {
             .unwrap();
         let err = String::from_utf8_lossy(&out.stderr);
         assert_eq!(out.status.code(), Some(2), "{err}");
-        assert!(
-            err.contains(&format!("--policy {}", path.display())),
+        // The option and the file, each named once.
+        assert!(err.contains("--policy"), "{err}");
+        assert_eq!(
+            err.matches(&*path.display().to_string()).count(),
+            1,
             "{err}"
         );
         assert!(err.contains(want), "{err}");
