@@ -11,17 +11,17 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use clap::Args;
+#[cfg(feature = "plots")]
 use plotters::prelude::*;
 
 use metafly::companion::{Companion, CompanionConfig, Event};
-use metafly::io::{Connection, Driver, DriverOptions, Link, Note};
+use metafly::io::Note;
+use metafly::mav::proto::ARRIVAL_RADIUS_M;
 use metafly::mav::tlog::TlogWriter;
-use metafly::mav::Encoder;
-use metafly::policy::PolicyFile;
-use metafly::vehicle::{EndReason, EpisodeReport, Vehicle, VehicleEvent};
+use metafly::vehicle::{EndReason, EpisodeReport, VehicleEvent};
 
 use super::bench::scenario_arg;
-use super::fly::{runtime, COMPANION_COMPID};
+use super::fly::runtime;
 use super::sitl::vehicle_config;
 use super::soak::{DurationArg, SoakPlan};
 
@@ -52,6 +52,13 @@ pub struct DemoArgs {
     /// Soak report window.
     #[arg(long, default_value = "60s")]
     pub soak_window: DurationArg,
+    /// Soak under load: start N busy-loop processes (`sh -c 'while :; do :; done'`)
+    /// for the soak's duration, stopped at its end.
+    #[arg(long, default_value_t = 0, requires = "soak")]
+    pub hog: u32,
+    /// Soak: SCHED_FIFO and locked memory for the vehicle and companion threads.
+    #[command(flatten)]
+    pub realtime: super::common::RealtimeArgs,
 }
 
 /// One episode's path as the companion saw it over MAVLink.
@@ -71,12 +78,7 @@ pub fn run(a: DemoArgs) -> Result<ExitCode> {
         (1..=1000).contains(&a.episodes),
         "--episodes must be in 1..=1000"
     );
-    let policy_path = match &a.policy {
-        Some(p) => p.clone(),
-        None => super::sim::default_policy()?,
-    };
-    let policy = PolicyFile::load(&policy_path)
-        .with_context(|| format!("policy {}", policy_path.display()))?;
+    let (policy_path, policy) = super::sim::policy_or_default(a.policy.as_deref())?;
     let scenario = scenario_arg(&a.scenario).context("--scenario")?;
     let scenario_name = scenario.name.clone();
     let vcfg = vehicle_config(scenario, 1, a.fast, a.seed, None)?;
@@ -86,7 +88,7 @@ pub fn run(a: DemoArgs) -> Result<ExitCode> {
     let tlog = TlogWriter::create(&tlog_path)?;
     println!(
         "metafly demo: policy {}, scenario {scenario_name}, {} episodes, {}",
-        policy_path.display(),
+        policy_path,
         a.episodes,
         if a.fast {
             "lockstep (--fast)"
@@ -103,39 +105,14 @@ pub fn run(a: DemoArgs) -> Result<ExitCode> {
     };
     let companion = Companion::new(ccfg, Box::new(policy.policy()))?;
     let started = Instant::now();
+    // Both sides are tasks of this thread's current-thread runtime.
+    a.realtime.apply();
     let (reports, tracks, records) = runtime()?.block_on(async {
-        let clink = Link::open(&Connection::UdpIn {
-            host: "127.0.0.1".into(),
-            port: 0,
-        })
-        .await?;
-        let port = clink.local_addr().context("companion socket")?.port();
-        let vlink = Link::open(&Connection::UdpOut {
-            host: "127.0.0.1".into(),
-            port,
-        })
-        .await?;
+        let (mut cd, port) = super::loopback::companion_side(companion, Some(tlog)).await?;
+        let mut vd = super::loopback::vehicle_side(vcfg, port).await?;
         println!(
             "vehicle udpout:127.0.0.1:{port} -> companion udpin:127.0.0.1:{port}, tlog {}",
             tlog_path.display()
-        );
-        let mut cd = Driver::new(
-            companion,
-            Encoder::new(1, COMPANION_COMPID),
-            vec![clink],
-            Some(tlog),
-            DriverOptions {
-                peer_timeout: Some(std::time::Duration::from_secs(10)),
-                silence_timeout: Some(std::time::Duration::from_secs(10)),
-                latency_samples: 0,
-            },
-        );
-        let mut vd = Driver::new(
-            Vehicle::new(vcfg, Instant::now()),
-            Encoder::new(1, 1),
-            vec![vlink],
-            None,
-            DriverOptions::default(),
         );
         let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
         let mut reports: Vec<(EpisodeReport, f64)> = Vec::new();
@@ -214,21 +191,24 @@ pub fn run(a: DemoArgs) -> Result<ExitCode> {
     let n = reports.len().max(1) as f64;
     let arrived = reports
         .iter()
-        .filter(|(r, _)| r.end == EndReason::TimeLimit && r.final_distance_m <= 0.5)
+        .filter(|(r, _)| r.end == EndReason::TimeLimit && r.final_distance_m <= ARRIVAL_RADIUS_M)
         .count();
     println!(
-        "mean return {:.1}, arrived {arrived}/{} (time limit within 0.5 m), mean final distance {:.3} m, {:.1} s",
+        "mean return {:.1}, arrived {arrived}/{} (time limit within {ARRIVAL_RADIUS_M} m), mean final distance {:.3} m, {:.1} s",
         reports.iter().map(|(r, _)| r.ret).sum::<f64>() / n,
         reports.len(),
         reports.iter().map(|(r, _)| r.final_distance_m).sum::<f64>() / n,
         started.elapsed().as_secs_f64()
     );
-    plot(&png_path, &tracks, [8.0, 8.0])?;
     println!("tlog {} ({records} records)", tlog_path.display());
-    println!(
-        "plot {} (box 8 x 8 m, 1 m grid; line = path, dot = start, cross = target, ring = end)",
-        png_path.display()
-    );
+    match plot(&png_path, &tracks, [8.0, 8.0]) {
+        Ok(()) => println!(
+            "plot {} (box 8 x 8 m, 1 m grid; line = path, dot = start, cross = target, ring = end)",
+            png_path.display()
+        ),
+        Err(e) if cfg!(not(feature = "plots")) => println!("plot: {e:#}"),
+        Err(e) => return Err(e),
+    }
     Ok(if reports.len() == a.episodes as usize {
         ExitCode::SUCCESS
     } else {
@@ -238,12 +218,7 @@ pub fn run(a: DemoArgs) -> Result<ExitCode> {
 
 fn soak(a: DemoArgs, duration: std::time::Duration) -> Result<ExitCode> {
     anyhow::ensure!(!a.fast, "--soak flies in real time: leave out --fast");
-    let policy_path = match &a.policy {
-        Some(p) => p.clone(),
-        None => super::sim::default_policy()?,
-    };
-    let policy = PolicyFile::load(&policy_path)
-        .with_context(|| format!("policy {}", policy_path.display()))?;
+    let (policy_path, policy) = super::sim::policy_or_default(a.policy.as_deref())?;
     let scenario = scenario_arg(&a.scenario).context("--scenario")?;
     let name = scenario.name.clone();
     super::soak::run(SoakPlan {
@@ -254,11 +229,14 @@ fn soak(a: DemoArgs, duration: std::time::Duration) -> Result<ExitCode> {
         duration,
         window: a.soak_window.0.min(duration),
         out: a.out,
+        hog: a.hog,
+        realtime: a.realtime,
     })
 }
 
 /// Draws the flight box, a 1 m grid, and each track with its target. No
 /// text: the bitmap backend is built without a font renderer.
+#[cfg(feature = "plots")]
 pub fn plot(path: &Path, tracks: &[Track], box_m: [f64; 2]) -> Result<()> {
     let draw = || -> Result<(), Box<dyn std::error::Error>> {
         let root = BitMapBackend::new(path, (800, 800)).into_drawing_area();
@@ -305,4 +283,13 @@ pub fn plot(path: &Path, tracks: &[Track], box_m: [f64; 2]) -> Result<()> {
         Ok(())
     };
     draw().map_err(|e| anyhow::anyhow!("writing the plot {}: {e}", path.display()))
+}
+
+/// A build without the `plots` feature draws no plot.
+#[cfg(not(feature = "plots"))]
+pub fn plot(path: &Path, _tracks: &[Track], _box_m: [f64; 2]) -> Result<()> {
+    anyhow::bail!(
+        "{} not drawn: this metafly was built without plotting (cargo feature `plots`)",
+        path.display()
+    )
 }

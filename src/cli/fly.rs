@@ -32,8 +32,7 @@ use metafly::policy::PolicyFile;
 
 use super::link_opts::{self, LinkSigning, SigningArgs};
 
-/// Component id of a companion computer (MAV_COMP_ID_ONBOARD_COMPUTER).
-pub const COMPANION_COMPID: u8 = 191;
+pub use metafly::mav::proto::COMPANION_COMPID;
 
 /// A target `X,Z` (m) (z down: `4,-5` is 5 m up).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -104,6 +103,8 @@ pub struct FlyArgs {
     pub verbose: bool,
     #[command(flatten)]
     pub signing: SigningArgs,
+    #[command(flatten)]
+    pub realtime: super::common::RealtimeArgs,
 }
 
 /// Everything `fly` needs, validated.
@@ -133,8 +134,7 @@ pub fn seconds(name: &str, s: f64) -> Result<Duration> {
 impl FlyConfig {
     /// Validates the arguments; loads the policy and creates the .tlog.
     pub fn from_args(a: FlyArgs) -> Result<FlyConfig> {
-        let policy = PolicyFile::load(&a.policy)
-            .with_context(|| format!("--policy {}", a.policy.display()))?;
+        let policy = PolicyFile::load(&a.policy).context("--policy")?;
         anyhow::ensure!(a.episodes >= 1, "--episodes must be at least 1");
         anyhow::ensure!(
             (1..=10_000).contains(&a.stale_ms),
@@ -155,8 +155,7 @@ impl FlyConfig {
         let signing = a.signing.to_config()?;
         let tlog = match a.tlog {
             Some(p) => {
-                let w =
-                    TlogWriter::create(&p).with_context(|| format!("--tlog {}", p.display()))?;
+                let w = TlogWriter::create(&p).context("--tlog")?;
                 Some((p, w))
             }
             None => None,
@@ -275,7 +274,10 @@ fn distance(s: &Step) -> f64 {
 }
 
 pub fn run(a: FlyArgs) -> Result<ExitCode> {
+    let realtime = a.realtime;
     let cfg = FlyConfig::from_args(a)?;
+    // The current-thread runtime runs the control loop on this thread.
+    realtime.apply();
     runtime()?.block_on(fly(cfg))
 }
 

@@ -67,6 +67,8 @@ pub struct SitlArgs {
     pub verbose: bool,
     #[command(flatten)]
     pub signing: SigningArgs,
+    #[command(flatten)]
+    pub realtime: super::common::RealtimeArgs,
 }
 
 /// `sitl`'s validated configuration.
@@ -140,8 +142,7 @@ impl SitlConfig {
         let signing = a.signing.to_config()?;
         let tlog = match a.tlog {
             Some(p) => {
-                let w =
-                    TlogWriter::create(&p).with_context(|| format!("--tlog {}", p.display()))?;
+                let w = TlogWriter::create(&p).context("--tlog")?;
                 Some((p, w))
             }
             None => None,
@@ -175,7 +176,10 @@ pub fn episode_json(r: &EpisodeReport, wall_s: Option<f64>) -> serde_json::Value
 }
 
 pub fn run(a: SitlArgs) -> Result<ExitCode> {
+    let realtime = a.realtime;
     let cfg = SitlConfig::from_args(a)?;
+    // The current-thread runtime runs the control loop on this thread.
+    realtime.apply();
     runtime()?.block_on(sitl(cfg))
 }
 

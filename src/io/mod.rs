@@ -13,11 +13,13 @@
 //!   `poll_transmit()` → [`crate::mav::Encoder`] → every link; every frame
 //!   both ways into the .tlog; a shutdown future; flush at the end.
 //! * [`usage`]: the process's CPU time and resident memory (Linux `/proc`).
+//! * [`realtime`]: SCHED_FIFO and locked memory for `--realtime`.
 //!
 //! `docs/runtime.md` describes the runtime built on these.
 
 pub mod driver;
 pub mod link;
+pub mod realtime;
 pub mod url;
 pub mod usage;
 
@@ -35,7 +37,7 @@ pub use url::{Connection, ConnectionError};
 #[derive(Debug, thiserror::Error)]
 pub enum IoError {
     /// A host name did not resolve.
-    #[error("cannot resolve {host}: {source}")]
+    #[error("cannot resolve {host}")]
     Resolve {
         /// The name.
         host: String,
@@ -43,7 +45,7 @@ pub enum IoError {
         source: io::Error,
     },
     /// A socket could not be bound or a device opened.
-    #[error("cannot open {conn}: {source}")]
+    #[error("cannot open {conn}")]
     Open {
         /// The connection string.
         conn: String,

@@ -20,7 +20,7 @@ pub const TIMESTAMP_LEN: usize = 8;
 #[derive(Debug, thiserror::Error)]
 pub enum TlogError {
     /// The file could not be created or opened.
-    #[error("cannot open tlog {path}: {source}")]
+    #[error("cannot open tlog {path}")]
     Open {
         /// The file.
         path: PathBuf,
@@ -28,7 +28,7 @@ pub enum TlogError {
         source: io::Error,
     },
     /// Reading or writing failed.
-    #[error("tlog I/O error: {0}")]
+    #[error("tlog I/O error")]
     Io(#[from] io::Error),
     /// `write` was given bytes that are not exactly whole MAVLink frames.
     #[error("not a whole MAVLink frame: {reason}")]
@@ -269,7 +269,7 @@ mod tests {
 
     fn frames() -> Vec<Vec<u8>> {
         let mut v2 = Encoder::new(1, 1);
-        let mut v1 = Encoder::with_version(1, 191, Version::V1);
+        let mut v1 = Encoder::with_version(1, crate::mav::proto::COMPANION_COMPID, Version::V1);
         let mut out = Vec::new();
         for i in 0..5u32 {
             let mut f = Vec::new();
