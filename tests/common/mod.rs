@@ -62,13 +62,16 @@ pub fn python() -> PathBuf {
     py
 }
 
-fn run(cmd: &mut Command) -> Result<(), String> {
+/// Runs `cmd` to its end; a failure carries its status and output.
+pub fn run(cmd: &mut Command) -> Result<(), String> {
     let out = cmd.output().map_err(|e| format!("{cmd:?}: {e}"))?;
     if out.status.success() {
         Ok(())
     } else {
         Err(format!(
-            "{cmd:?} failed: {}",
+            "{cmd:?} failed ({}):\n{}{}",
+            out.status,
+            String::from_utf8_lossy(&out.stdout),
             String::from_utf8_lossy(&out.stderr)
         ))
     }
