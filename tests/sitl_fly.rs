@@ -150,16 +150,17 @@ fn bad_sitl_arguments_are_refused_before_anything_runs() {
 fn a_history_policy_flies_the_sitl_in_lockstep() {
     let policy = fixture("history-h8.json");
     let port = free_udp_port();
-    let mut cmd = metafly();
-    cmd.arg("fly").arg("--policy").arg(&policy).args([
-        "--connect",
-        &format!("udpin:127.0.0.1:{port}"),
-        "--lockstep",
-        "--episodes",
-        "2",
-        "--json",
-    ]);
-    let mut fly = Proc::spawn("metafly fly", &mut cmd);
+    let mut fly = fly_policy(
+        &policy,
+        &[
+            "--connect",
+            &format!("udpin:127.0.0.1:{port}"),
+            "--lockstep",
+            "--episodes",
+            "2",
+            "--json",
+        ],
+    );
     let mut sitl = sitl(&[
         "--connect",
         &format!("udpout:127.0.0.1:{port}"),

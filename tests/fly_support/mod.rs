@@ -164,8 +164,13 @@ pub fn python_sim(args: &[&str]) -> Proc {
 
 /// `metafly fly --policy <shipped> ` + `args`.
 pub fn fly(args: &[&str]) -> Proc {
+    fly_policy(&policy(), args)
+}
+
+/// `metafly fly --policy POLICY` with `args`.
+pub fn fly_policy(policy: &std::path::Path, args: &[&str]) -> Proc {
     let mut cmd = metafly();
-    cmd.arg("fly").arg("--policy").arg(policy()).args(args);
+    cmd.arg("fly").arg("--policy").arg(policy).args(args);
     Proc::spawn("metafly fly", &mut cmd)
 }
 
