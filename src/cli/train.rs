@@ -273,12 +273,16 @@ fn ppo(a: PpoArgs) -> Result<ExitCode> {
                 "{}: has no critic to continue PPO with",
                 p.display()
             );
+            // The file's layout wins over the schedule's default of 0; a
+            // configuration that asks for another length is a mistake.
             anyhow::ensure!(
-                f.history().is_none(),
-                "{}: reads a history of {} steps; PPO trains memoryless policies only",
+                cfg.history == 0 || cfg.history == f.history().len,
+                "{}: reads a history of {} steps but the configuration asks for {}",
                 p.display(),
-                f.history().len
+                f.history().len,
+                cfg.history
             );
+            cfg.history = f.history().len;
             Ppo::from_parts(
                 cfg.clone(),
                 f.model().clone(),
@@ -315,10 +319,11 @@ fn ppo(a: PpoArgs) -> Result<ExitCode> {
     let bar = steps_bar(a.steps);
     let t0 = Instant::now();
     let snapshot = |ppo: &Ppo, wall: f64| {
-        PolicyFile::new(
+        PolicyFile::with_history(
             ppo.model.clone(),
             ppo.params.clone(),
             ppo.normaliser.clone(),
+            ppo.cfg.history_spec(),
             provenance(a.seed, ppo.env_steps, wall, None),
         )
     };
@@ -331,6 +336,7 @@ fn ppo(a: PpoArgs) -> Result<ExitCode> {
     let mut next_select = a.select_every.max(a.select_after);
     while ppo.env_steps < a.steps {
         let k = ppo.iteration % venvs.len();
+        ppo.use_stream(k);
         let s = ppo.iterate(&mut venvs[k]);
         let last = ppo.env_steps >= a.steps;
         let mut val = (String::new(), String::new());
@@ -788,17 +794,26 @@ fn load_init(path: &Option<PathBuf>) -> Result<Option<metafly::experiments::runs
         "{}: has no critic to continue training with",
         p.display()
     );
-    anyhow::ensure!(
-        f.history().is_none(),
-        "{}: reads a history of {} steps; GAIL and Reptile train memoryless policies only",
-        p.display(),
-        f.history().len
-    );
     Ok(Some(metafly::experiments::runs::Start {
         model: f.model().clone(),
         params: f.params().to_vec(),
         normaliser: f.normaliser().clone(),
     }))
+}
+
+/// The history length a learner trains with: the `--init` file's, which a
+/// configuration may repeat but not contradict; else the configuration's.
+fn history_of_init(init: &Option<PathBuf>, configured: usize) -> Result<usize> {
+    let Some(p) = init else {
+        return Ok(configured);
+    };
+    let h = PolicyFile::load(p)?.history().len;
+    anyhow::ensure!(
+        configured == 0 || configured == h,
+        "{}: reads a history of {h} steps but the configuration asks for {configured}",
+        p.display()
+    );
+    Ok(h)
 }
 
 fn load_demos(path: &std::path::Path, keep: Option<usize>) -> Result<metafly::learn::demos::Demos> {
@@ -833,7 +848,7 @@ fn gail(a: GailArgs) -> Result<ExitCode> {
     use metafly::learn::gail::{ExpertData, GailConfig};
     use metafly::learn::meta::{demo_seed_base, fly_demos_by};
     let scenario = scenario_arg(&a.run.scenario).context("loading the scenario")?;
-    let cfg = read_overlay(
+    let mut cfg = read_overlay(
         GailRunConfig {
             ppo: PpoConfig::fast(),
             gail: GailConfig::default(),
@@ -841,11 +856,13 @@ fn gail(a: GailArgs) -> Result<ExitCode> {
         &a.run.config,
     )?;
     cfg.gail.validate()?;
+    cfg.ppo.history = history_of_init(&a.run.init, cfg.ppo.history)?;
+    let history = cfg.ppo.history_spec();
     let max_steps = scenario.params.mdp.max_steps;
     let expert = match (&a.demo.demos, &a.demo.expert) {
         (Some(p), _) => {
             let d = load_demos(p, a.demo.demo_pairs)?;
-            ExpertData::from_pairs(&d.pairs, max_steps)
+            ExpertData::with_history(&d.pairs, max_steps, history)
                 .with_context(|| format!("{}: unusable demonstrations", p.display()))?
         }
         (None, Some(p)) => {
@@ -869,7 +886,7 @@ fn gail(a: GailArgs) -> Result<ExitCode> {
                 pairs.len(),
                 out.iter().map(|o| o.ret).sum::<f64>() / out.len().max(1) as f64
             );
-            ExpertData::from_pairs(&pairs, max_steps)?
+            ExpertData::with_history(&pairs, max_steps, history)?
         }
         (None, None) => anyhow::bail!("give --demos FILE or --expert POLICY"),
     };
@@ -889,6 +906,7 @@ fn reptile(a: ReptileArgs) -> Result<ExitCode> {
     let scenario = scenario_arg(&a.run.scenario).context("loading the scenario")?;
     let mut cfg = read_overlay(ReptileConfig::reptile(), &a.run.config)?;
     apply_meta_args(&mut cfg, &a.meta);
+    cfg.ppo.history = history_of_init(&a.run.init, cfg.ppo.history)?;
     cfg.validate()?;
     let dist = TaskDistribution::new(scenario.clone(), cfg.zone_fraction);
     run_learner(&a.run, Learner::Reptile { cfg, dist }, scenario)
@@ -901,11 +919,13 @@ fn reptile_gail(a: ReptileGailArgs) -> Result<ExitCode> {
     let scenario = scenario_arg(&a.run.scenario).context("loading the scenario")?;
     let mut cfg = read_overlay(ReptileConfig::reptile_gail(), &a.run.config)?;
     apply_meta_args(&mut cfg, &a.meta);
+    cfg.ppo.history = history_of_init(&a.run.init, cfg.ppo.history)?;
     cfg.validate()?;
+    let history = cfg.ppo.history_spec();
     let pool = match (&a.demo.demos, &a.demo.expert) {
         (Some(p), _) => {
             let d = load_demos(p, a.demo.demo_pairs)?;
-            ExpertPool::from_demos(&scenario, &d)
+            ExpertPool::from_demos(&scenario, &d, history)
                 .with_context(|| format!("{}: unusable demonstrations", p.display()))?
         }
         (None, Some(p)) => {
@@ -919,11 +939,13 @@ fn reptile_gail(a: ReptileGailArgs) -> Result<ExitCode> {
                 a.demo.demo_episodes,
                 a.demo.demo_noise,
                 a.run.seed,
+                history,
             )?;
             if let Some(n) = a.demo.demo_pairs {
                 for t in &mut pool.tasks {
                     t.data.obs.truncate(n);
                     t.data.actions.truncate(n);
+                    t.data.inputs.truncate(n * history.input_dim());
                 }
             }
             eprintln!(
@@ -1031,10 +1053,11 @@ fn run_learner(
         }
         None => (&trained.params, &trained.normaliser, trained.env_steps),
     };
-    let file = PolicyFile::new(
+    let file = PolicyFile::with_history(
         trained.model.clone(),
         params.clone(),
         normaliser.clone(),
+        metafly::experiments::runs::model_history(&trained.model),
         provenance(a.seed, steps_at, wall, None),
     )?;
     let eval = finish_file(

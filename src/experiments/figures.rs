@@ -22,6 +22,7 @@ use crate::learn::gail::{ExpertData, GailConfig, GailError};
 use crate::learn::meta::{fly_demos, ExpertPool, TaskDistribution};
 use crate::learn::ppo::PpoConfig;
 use crate::learn::reptile::ReptileConfig;
+use crate::policy::history::HistorySpec;
 use crate::policy::{MlpPolicy, PolicyFile, PolicyFileError, Provenance};
 use crate::sim::scenario::Scenario;
 
@@ -232,20 +233,28 @@ fn pool(
         per_task,
         noise,
         seed,
+        HistorySpec::NONE,
     )?)
 }
 
 /// All of a pool's pairs as one demonstration set (GAIL alone sees the
 /// same demonstrations as Reptile + GAIL).
 fn union(pool: &ExpertPool) -> ExpertData {
+    let history = pool
+        .tasks
+        .first()
+        .map_or(HistorySpec::NONE, |t| t.data.history);
     let mut d = ExpertData {
         obs: Vec::new(),
         actions: Vec::new(),
         failure_ends: 0,
+        history,
+        inputs: Vec::new(),
     };
     for t in &pool.tasks {
         d.obs.extend_from_slice(&t.data.obs);
         d.actions.extend_from_slice(&t.data.actions);
+        d.inputs.extend_from_slice(&t.data.inputs);
         d.failure_ends += t.data.failure_ends;
     }
     d

@@ -22,6 +22,7 @@ use crate::learn::meta::{ExpertPool, TaskDistribution};
 use crate::learn::ppo::{Ppo, PpoConfig};
 use crate::learn::reptile::{Inner, MetaLearner, ReptileConfig, ReptileError};
 use crate::nn::ActorCritic;
+use crate::policy::history::HistorySpec;
 use crate::policy::normaliser::Normaliser;
 use crate::policy::MlpPolicy;
 use crate::sim::scenario::Scenario;
@@ -92,6 +93,12 @@ impl Learner {
             Learner::Reptile { cfg, .. } | Learner::ReptileGail { cfg, .. } => cfg.ppo.model(),
         }
     }
+}
+
+/// The history layout a model's inputs follow (the actor's input count
+/// fixes it, [`HistorySpec::of_input_dim`]).
+pub fn model_history(model: &ActorCritic) -> HistorySpec {
+    HistorySpec::of_input_dim(model.actor.inputs()).expect("a model over a history layout")
 }
 
 /// A starting policy (`--init`).
@@ -245,7 +252,12 @@ fn eval_policy(
     norm: &Normaliser,
     e: &EvalSpec,
 ) -> EvalSummary {
-    let mut p = MlpPolicy::new(&model.actor, &params[model.actor_range()], norm.clone());
+    let mut p = MlpPolicy::with_history(
+        &model.actor,
+        &params[model.actor_range()],
+        norm.clone(),
+        model_history(model),
+    );
     evaluate(
         &mut p,
         |s| e.scenario.episode_params(s),

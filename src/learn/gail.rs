@@ -103,6 +103,7 @@ use serde::{Deserialize, Serialize};
 use super::demos::DemoPair;
 use super::ppo::{IterStats, Ppo};
 use crate::nn::{Activation, Adam, AdamConfig, InitGains, Mlp, MlpWorkspace};
+use crate::policy::history::{replay_inputs, HistorySpec, RecordedStep};
 use crate::policy::normaliser::{Normaliser, RunningStats};
 use crate::sim::vec_env::{EpisodeEnd, VecEnv};
 use crate::sim::{Obs, ACT_DIM, OBS_DIM};
@@ -461,12 +462,29 @@ pub struct ExpertData {
     pub actions: Vec<[f32; ACT_DIM]>,
     /// Episodes that ended in failure (before `max_steps`).
     pub failure_ends: usize,
+    /// The history layout of `inputs`.
+    pub history: HistorySpec,
+    /// With a history: the policy's network input at every pair, rebuilt
+    /// from the recorded sequence ([`replay_inputs`]), `history.input_dim()`
+    /// each (behaviour cloning fits on these). Empty when memoryless.
+    pub inputs: Vec<f64>,
 }
 
 impl ExpertData {
     /// From demonstration pairs; a pair marked `done` with `t + 1 <
     /// max_steps` ends its episode in failure.
     pub fn from_pairs(pairs: &[DemoPair], max_steps: u32) -> Result<Self, GailError> {
+        Self::with_history(pairs, max_steps, HistorySpec::NONE)
+    }
+
+    /// [`ExpertData::from_pairs`] for a policy that reads a history of
+    /// `history`: the inputs it would have seen at every pair are rebuilt
+    /// from the pairs' episode and step indices.
+    pub fn with_history(
+        pairs: &[DemoPair],
+        max_steps: u32,
+        history: HistorySpec,
+    ) -> Result<Self, GailError> {
         if pairs.is_empty() {
             return Err(GailError::NoExpertPairs);
         }
@@ -474,6 +492,8 @@ impl ExpertData {
             obs: Vec::with_capacity(pairs.len()),
             actions: Vec::with_capacity(pairs.len()),
             failure_ends: 0,
+            history,
+            inputs: Vec::new(),
         };
         for (index, p) in pairs.iter().enumerate() {
             if p.obs.iter().any(|v| !v.is_finite()) || p.a.iter().any(|v| !v.is_finite()) {
@@ -485,7 +505,28 @@ impl ExpertData {
                 d.failure_ends += 1;
             }
         }
+        if !history.is_none() {
+            d.inputs = replay_inputs(
+                history,
+                pairs.iter().map(|p| RecordedStep {
+                    episode: p.episode,
+                    t: p.t,
+                    obs: &p.obs,
+                    action: p.a,
+                }),
+            );
+        }
         Ok(d)
+    }
+
+    /// The policy's (unnormalised) network input at pair `k`.
+    pub fn input(&self, k: usize) -> &[f64] {
+        if self.history.is_none() {
+            &self.obs[k]
+        } else {
+            let d = self.history.input_dim();
+            &self.inputs[k * d..(k + 1) * d]
+        }
     }
 
     /// Number of pairs.
@@ -655,13 +696,19 @@ impl Gail {
         let a_len = self.ppo.model.actor.n_params();
         let mut total = 0.0f64;
         let mut acts = Vec::with_capacity(m * ACT_DIM);
+        let d = self.ppo.input_dim();
+        assert_eq!(
+            self.expert.history.input_dim(),
+            d,
+            "expert inputs follow the policy's history layout"
+        );
         for _ in 0..self.cfg.bc_steps {
             self.bc_obs.clear();
+            self.bc_obs.resize(m * d, 0.0);
             acts.clear();
-            for _ in 0..m {
+            for row in self.bc_obs.chunks_exact_mut(d) {
                 let k = self.rng.random_range(0..self.expert.len());
-                self.bc_obs
-                    .extend_from_slice(&self.ppo.normaliser.apply(&self.expert.obs[k]));
+                self.ppo.normaliser.apply_into(self.expert.input(k), row);
                 acts.extend_from_slice(&self.expert.actions[k]);
             }
             let actor = &self.ppo.model.actor;
@@ -702,8 +749,10 @@ impl Gail {
         let n = self.ppo.rollout_dones().len();
         self.policy_rows.clear();
         self.policy_rows.reserve(n * DISC_IN);
+        let d = self.ppo.input_dim();
         for i in 0..n {
-            let x = &obs[i * OBS_DIM..(i + 1) * OBS_DIM];
+            // The observation leads every input layout.
+            let x = &obs[i * d..i * d + OBS_DIM];
             // Exact up to f32 rounding except where the normaliser clipped
             // at ±10σ, far outside the data the statistics came from.
             let raw: Obs = std::array::from_fn(|d| x[d] as f64 * std[d] + mean[d]);

@@ -32,6 +32,7 @@ use rand_distr::{Distribution, Normal};
 use super::demos::{DemoPair, Demonstrator, Demos};
 use super::eval::EpisodeOutcome;
 use super::gail::{ExpertData, GailError};
+use crate::policy::history::HistorySpec;
 use crate::policy::normaliser::{Normaliser, RunningStats};
 use crate::policy::Policy;
 use crate::sim::env::Env;
@@ -218,7 +219,8 @@ pub fn demo_seed_base(seed: u64) -> u64 {
 impl ExpertPool {
     /// `n_tasks` tasks drawn from `dist` (task seeds from `seed`), each
     /// demonstrated by `expert` over `episodes_per_task` episodes with
-    /// `action_noise` (0 = the expert as is).
+    /// `action_noise` (0 = the expert as is); the pairs carry the inputs of
+    /// a learner that reads a history of `history`.
     pub fn collect(
         expert: &mut Demonstrator<'_>,
         dist: &TaskDistribution,
@@ -226,6 +228,7 @@ impl ExpertPool {
         episodes_per_task: usize,
         action_noise: f64,
         seed: u64,
+        history: HistorySpec,
     ) -> Result<Self, GailError> {
         let mut tasks = Vec::with_capacity(n_tasks);
         for i in 0..n_tasks as u64 {
@@ -234,7 +237,7 @@ impl ExpertPool {
             let first = demo_seed_base(seed).wrapping_add(i * episodes_per_task as u64);
             let (pairs, out) =
                 fly_demos_by(expert, &sc, first, episodes_per_task, action_noise, first);
-            let data = ExpertData::from_pairs(&pairs, task.params.mdp.max_steps)?;
+            let data = ExpertData::with_history(&pairs, task.params.mdp.max_steps, history)?;
             tasks.push(ExpertTask {
                 mean_return: out.iter().map(|o| o.ret).sum::<f64>() / out.len().max(1) as f64,
                 episodes: out.len(),
@@ -245,9 +248,14 @@ impl ExpertPool {
         Self::from_tasks(tasks)
     }
 
-    /// A one-task pool: `scenario` as the task, described by a demo file.
-    pub fn from_demos(scenario: &Scenario, demos: &Demos) -> Result<Self, GailError> {
-        let data = ExpertData::from_pairs(&demos.pairs, scenario.params.mdp.max_steps)?;
+    /// A one-task pool: `scenario` as the task, described by a demo file
+    /// (inputs rebuilt for a learner with a history of `history`).
+    pub fn from_demos(
+        scenario: &Scenario,
+        demos: &Demos,
+        history: HistorySpec,
+    ) -> Result<Self, GailError> {
+        let data = ExpertData::with_history(&demos.pairs, scenario.params.mdp.max_steps, history)?;
         Self::from_tasks(vec![ExpertTask {
             task: Task {
                 seed: 0,
@@ -373,8 +381,16 @@ mod tests {
     #[test]
     fn pool_collects_tasks_and_counts_failures() {
         let dist = TaskDistribution::new(Scenario::shipped("randomized").unwrap(), 0.5);
-        let pool = ExpertPool::collect(&mut Demonstrator::Policy(&mut Hover), &dist, 3, 2, 0.0, 9)
-            .unwrap();
+        let pool = ExpertPool::collect(
+            &mut Demonstrator::Policy(&mut Hover),
+            &dist,
+            3,
+            2,
+            0.0,
+            9,
+            HistorySpec::NONE,
+        )
+        .unwrap();
         assert_eq!(pool.tasks.len(), 3);
         assert_eq!(pool.trajectories(), 6);
         // Hovering always falls: every episode is a failure end.

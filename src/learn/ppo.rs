@@ -30,6 +30,7 @@ use serde::{Deserialize, Serialize};
 use crate::nn::{
     clip_grad_norm, Activation, ActorCritic, Adam, AdamConfig, DiagGaussian, Mlp, MlpWorkspace,
 };
+use crate::policy::history::{HistoryLanes, HistorySpec, HISTORY_MAX};
 use crate::policy::normaliser::{Normaliser, RunningStats};
 use crate::sim::vec_env::{EpisodeEnd, EpisodeStats, VecEnv};
 use crate::sim::{Obs, ACT_DIM, OBS_DIM};
@@ -109,6 +110,10 @@ pub struct PpoConfig {
     pub bound_coef: f64,
     /// The soft bound `b` of the action-bound loss.
     pub bound: f64,
+    /// Past steps the policy sees (`H` of [`crate::policy::history`]; 0 =
+    /// memoryless). Every lane keeps its own [`History`], broken after an
+    /// episode's first step as evaluation and flight break it.
+    pub history: usize,
 }
 
 impl Default for PpoConfig {
@@ -151,6 +156,7 @@ impl PpoConfig {
             lr_final_frac: 0.0,
             bound_coef: 0.0,
             bound: 1.0,
+            history: 0,
         }
     }
 
@@ -235,12 +241,29 @@ impl PpoConfig {
         if self.hidden.is_empty() || self.hidden.contains(&0) {
             return Err("hidden widths must be positive".into());
         }
+        if self.history > HISTORY_MAX {
+            return Err(format!(
+                "history must be at most {HISTORY_MAX} steps, got {}",
+                self.history
+            ));
+        }
         Ok(())
+    }
+
+    /// The history layout of the policy's inputs.
+    pub fn history_spec(&self) -> HistorySpec {
+        HistorySpec::new(self.history)
     }
 
     /// The actor-critic architecture of this configuration.
     pub fn model(&self) -> ActorCritic {
-        ActorCritic::mlp(OBS_DIM, &self.hidden, ACT_DIM, self.activation).expect("validated widths")
+        ActorCritic::mlp(
+            self.history_spec().input_dim(),
+            &self.hidden,
+            ACT_DIM,
+            self.activation,
+        )
+        .expect("validated widths")
     }
 }
 
@@ -294,7 +317,18 @@ pub struct Ppo {
     rng: ChaCha8Rng,
     head: DiagGaussian,
     stats: RunningStats,
-    // Rollout buffer, time-major [t][env].
+    /// Network inputs per step (`8 + 10·H`).
+    in_dim: usize,
+    /// Each lane's recent past.
+    history: HistoryLanes,
+    /// Steps into each lane's running episode.
+    ep_step: Vec<u32>,
+    /// Which `VecEnv` the lanes above follow, and the parked lanes of the
+    /// others (a curriculum collects from several, [`Ppo::use_stream`]).
+    stream: usize,
+    parked: Vec<Option<(HistoryLanes, Vec<u32>)>>,
+    // Rollout buffer, time-major [t][env]; `obs` holds normalised network
+    // inputs, `in_dim` per step.
     obs: Vec<f32>,
     actions: Vec<f32>,
     logp: Vec<f32>,
@@ -322,6 +356,10 @@ struct Work {
     ws_actor: MlpWorkspace<f32>,
     ws_critic: MlpWorkspace<f32>,
     obs_batch: Vec<f32>,
+    feat: Vec<f64>,
+    prev_obs: Vec<Obs>,
+    term_feat: Vec<f64>,
+    term_x: Vec<f32>,
     act_flat: Vec<f32>,
     grads: Vec<f32>,
     mb_obs: Vec<f32>,
@@ -343,6 +381,10 @@ impl Work {
             ws_actor: MlpWorkspace::new(),
             ws_critic: MlpWorkspace::new(),
             obs_batch: Vec::new(),
+            feat: Vec::new(),
+            prev_obs: Vec::new(),
+            term_feat: Vec::new(),
+            term_x: Vec::new(),
             act_flat: Vec::new(),
             grads: Vec::new(),
             mb_obs: Vec::new(),
@@ -386,14 +428,8 @@ impl Ppo {
         let model = cfg.model();
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let params = model.init::<f32, _>(cfg.log_std_init, &mut rng);
-        Self::from_parts(
-            cfg,
-            model,
-            params,
-            Normaliser::identity(),
-            seed,
-            total_steps,
-        )
+        let identity = Normaliser::identity_dim(cfg.history_spec().input_dim());
+        Self::from_parts(cfg, model, params, identity, seed, total_steps)
     }
 
     /// A learner continuing from given networks and normaliser (fine-tuning,
@@ -408,6 +444,18 @@ impl Ppo {
     ) -> Self {
         assert_eq!(params.len(), model.n_params(), "parameter vector length");
         assert!(model.critic.is_some(), "PPO needs a critic");
+        let spec = cfg.history_spec();
+        let in_dim = spec.input_dim();
+        assert_eq!(
+            model.actor.inputs(),
+            in_dim,
+            "actor inputs = history layout"
+        );
+        assert_eq!(
+            normaliser.dim(),
+            in_dim,
+            "normaliser dimension = history layout"
+        );
         let adam = Adam::new(
             params.len(),
             AdamConfig {
@@ -420,8 +468,13 @@ impl Ppo {
         let n = cfg.rollout_len();
         Ppo {
             head: DiagGaussian::new(ACT_DIM),
-            stats: RunningStats::new(OBS_DIM),
-            obs: vec![0.0; n * OBS_DIM],
+            stats: RunningStats::new(in_dim),
+            in_dim,
+            history: HistoryLanes::new(spec, cfg.n_envs),
+            ep_step: vec![0; cfg.n_envs],
+            stream: 0,
+            parked: Vec::new(),
+            obs: vec![0.0; n * in_dim],
             actions: vec![0.0; n * ACT_DIM],
             logp: vec![0.0; n],
             values: vec![0.0; n],
@@ -451,9 +504,50 @@ impl Ppo {
         &self.actions
     }
 
-    /// The stored normalised observations of the last rollout, time-major.
+    /// The stored normalised network inputs of the last rollout,
+    /// time-major, [`Ppo::input_dim`] per step (the observation first).
     pub fn rollout_obs(&self) -> &[f32] {
         &self.obs
+    }
+
+    /// Network inputs per step: the observation and, with a history, its
+    /// past ([`crate::policy::history`]).
+    pub fn input_dim(&self) -> usize {
+        self.in_dim
+    }
+
+    /// Makes the next collections follow `VecEnv` number `k` of a
+    /// curriculum: every `VecEnv` a learner alternates between needs its
+    /// own lane histories. A learner with one `VecEnv` never calls this.
+    pub fn use_stream(&mut self, k: usize) {
+        if k == self.stream {
+            return;
+        }
+        if self.parked.len() <= k.max(self.stream) {
+            self.parked.resize(k.max(self.stream) + 1, None);
+        }
+        let fresh = || {
+            (
+                HistoryLanes::new(self.cfg.history_spec(), self.cfg.n_envs),
+                vec![0; self.cfg.n_envs],
+            )
+        };
+        let next = self.parked[k].take().unwrap_or_else(fresh);
+        let prev = (
+            std::mem::replace(&mut self.history, next.0),
+            std::mem::replace(&mut self.ep_step, next.1),
+        );
+        self.parked[self.stream] = Some(prev);
+        self.stream = k;
+    }
+
+    /// Forgets every lane's past and episode position: call it after
+    /// resetting the `VecEnv` this learner collects from.
+    pub fn reset_history(&mut self) {
+        for j in 0..self.history.len() {
+            self.history.reset(j);
+        }
+        self.ep_step.fill(0);
     }
 
     /// Episode-end flags of the last rollout, time-major.
@@ -471,9 +565,12 @@ impl Ppo {
         &self.finished
     }
 
-    fn normalise_batch(&self, raw: &[Obs], out: &mut Vec<f32>) {
-        out.resize(raw.len() * OBS_DIM, 0.0);
-        self.normaliser.apply_rows(raw, out);
+    /// Every lane's network input for `raw` (its current observations),
+    /// unnormalised into `feat` and normalised into `out`.
+    fn inputs(&self, raw: &[Obs], feat: &mut Vec<f64>, out: &mut Vec<f32>) {
+        self.history.features(raw, feat);
+        out.resize(feat.len(), 0.0);
+        self.normaliser.apply_flat(feat, out);
     }
 
     /// Runs `n_steps` steps in every env with sampled actions and fills the
@@ -485,11 +582,10 @@ impl Ppo {
         let gamma = self.cfg.gamma as f32;
         self.finished.clear();
         let mut w = std::mem::replace(&mut self.work, Work::new());
+        let d = self.in_dim;
         for t in 0..n_steps {
-            for o in venv.obs() {
-                self.stats.push(o);
-            }
-            self.normalise_batch(venv.obs(), &mut w.obs_batch);
+            self.inputs(venv.obs(), &mut w.feat, &mut w.obs_batch);
+            self.stats.push_rows(&w.feat);
             let parts = self.model.split(&self.params);
             let means = self
                 .model
@@ -512,8 +608,11 @@ impl Ppo {
                 self.values[i] = values[j];
                 w.act_flat.extend(a.iter().map(|v| v.clamp(-1.0, 1.0)));
             }
-            self.obs[base * OBS_DIM..(base + n_envs) * OBS_DIM].copy_from_slice(&w.obs_batch);
+            self.obs[base * d..(base + n_envs) * d].copy_from_slice(&w.obs_batch);
+            w.prev_obs.clear();
+            w.prev_obs.extend_from_slice(venv.obs());
             venv.step_flat(&w.act_flat);
+            self.advance_history(&w.prev_obs, &w.act_flat);
             for j in 0..n_envs {
                 let i = base + j;
                 self.env_rewards[i] = venv.rewards()[j] as f32;
@@ -525,23 +624,32 @@ impl Ppo {
             for j in 0..n_envs {
                 if venv.truncated()[j] {
                     if let Some(term) = venv.terminal_obs(j) {
-                        let x = self.normaliser.apply(term);
+                        w.term_feat.resize(d, 0.0);
+                        w.term_x.resize(d, 0.0);
+                        self.history.lane(j).features(term, &mut w.term_feat);
+                        self.normaliser.apply_flat(&w.term_feat, &mut w.term_x);
                         let critic = self.model.critic.as_ref().expect("critic");
                         let parts = self.model.split(&self.params);
                         let v = critic.forward_batch(
                             parts.critic.expect("critic"),
-                            &x[..],
+                            &w.term_x,
                             &mut w.ws_critic,
                         )[0];
                         self.bootstrap[base + j] = gamma * v;
                     }
                 }
             }
+            for j in 0..n_envs {
+                if venv.done(j) {
+                    self.history.reset(j);
+                    self.ep_step[j] = 0;
+                }
+            }
             for s in venv.finished() {
                 self.finished.push(*s);
             }
         }
-        self.normalise_batch(venv.obs(), &mut w.obs_batch);
+        self.inputs(venv.obs(), &mut w.feat, &mut w.obs_batch);
         let parts = self.model.split(&self.params);
         let critic = self.model.critic.as_ref().expect("critic");
         let v = critic.forward_batch(
@@ -553,6 +661,29 @@ impl Ppo {
         self.work = w;
         self.env_steps += (n_envs * n_steps) as u64;
         self.episodes += self.finished.len() as u64;
+    }
+
+    /// Records the step just taken in every lane's history (`obs` observed,
+    /// `actions` applied, flat); the first step of an episode spans the
+    /// throw and fall and is not a control period, so it breaks the
+    /// history (as [`crate::policy::Policy::history_break`] does in
+    /// evaluation). Episode ends are handled after the bootstrap, which
+    /// still needs the finished episode's past.
+    fn advance_history(&mut self, obs: &[Obs], actions: &[f32]) {
+        if self.in_dim == OBS_DIM {
+            return;
+        }
+        let acts: Vec<[f32; ACT_DIM]> = actions
+            .chunks_exact(ACT_DIM)
+            .map(|a| [a[0], a[1]])
+            .collect();
+        self.history.push(obs, &acts);
+        for (j, s) in self.ep_step.iter_mut().enumerate() {
+            if *s == 0 {
+                self.history.reset(j);
+            }
+            *s += 1;
+        }
     }
 
     /// GAE(γ, λ) over `rewards` (time-major, one per stored step; `None` =
@@ -643,7 +774,7 @@ impl Ppo {
                 for k in start..start + m {
                     let i = w.perm[k];
                     w.mb_obs
-                        .extend_from_slice(&self.obs[i * OBS_DIM..(i + 1) * OBS_DIM]);
+                        .extend_from_slice(&self.obs[i * self.in_dim..(i + 1) * self.in_dim]);
                     w.mb_act
                         .extend_from_slice(&self.actions[i * ACT_DIM..(i + 1) * ACT_DIM]);
                     w.mb_logp_old.push(self.logp[i]);
@@ -850,7 +981,7 @@ impl Ppo {
         }
         // The first layers' moments refer to the old parameterisation.
         self.adam.reset();
-        self.stats = RunningStats::new(OBS_DIM);
+        self.stats = RunningStats::new(self.in_dim);
     }
 
     /// One full iteration on the env reward: collect, GAE, update.
@@ -865,7 +996,7 @@ impl Ppo {
     /// normaliser (Reptile, with `normalise_every = 0` in its inner loops)
     /// merges them over tasks and refits between meta-iterations.
     pub fn take_obs_stats(&mut self) -> RunningStats {
-        std::mem::replace(&mut self.stats, RunningStats::new(OBS_DIM))
+        std::mem::replace(&mut self.stats, RunningStats::new(self.in_dim))
     }
 }
 
@@ -1036,6 +1167,84 @@ mod tests {
     fn venv(cfg: &PpoConfig) -> VecEnv {
         let scenario = crate::sim::scenario::Scenario::shipped("default").unwrap();
         VecEnv::new(scenario, cfg.n_envs, 1 << 40, cfg.threads)
+    }
+
+    #[test]
+    fn rollout_inputs_are_the_history_of_what_was_flown() {
+        use crate::policy::history::{replay_inputs, RecordedStep};
+        // Random early policies crash within the rollout, so lanes cross
+        // episode ends and the first-step break; two streams alternate.
+        let cfg = PpoConfig {
+            history: 3,
+            n_envs: 3,
+            n_steps: 200,
+            ..small(PpoConfig::fast())
+        };
+        let d = cfg.history_spec().input_dim();
+        let mut venvs = [venv(&cfg), {
+            let sc = crate::sim::scenario::Scenario::shipped("laggy").unwrap();
+            VecEnv::new(sc, cfg.n_envs, 1 << 41, 1)
+        }];
+        let mut ppo = Ppo::new(cfg.clone(), 5, 0);
+        let mut t_of = [vec![0u32; 3], vec![0u32; 3]];
+        let mut episode = [vec![0u32; 3], vec![0u32; 3]];
+        let mut ends = 0;
+        for round in 0..4 {
+            let k = round % 2;
+            ppo.use_stream(k);
+            ppo.collect(&mut venvs[k]);
+            let (x, acts, dones) = (
+                ppo.rollout_obs(),
+                ppo.rollout_actions(),
+                ppo.rollout_dones(),
+            );
+            for j in 0..3 {
+                // The identity normaliser: stored inputs are the raw ones
+                // (up to f32), observations first.
+                let mut obs = Vec::new();
+                let mut steps = Vec::new();
+                for t in 0..cfg.n_steps {
+                    let i = t * 3 + j;
+                    let o: Obs = std::array::from_fn(|q| x[i * d + q] as f64);
+                    obs.push(o);
+                    steps.push((episode[k][j], t_of[k][j], [acts[2 * i], acts[2 * i + 1]]));
+                    t_of[k][j] += 1;
+                    if dones[i] {
+                        t_of[k][j] = 0;
+                        episode[k][j] += 1;
+                        ends += 1;
+                    }
+                }
+                // Replay this rollout's steps, preceded by nothing: the
+                // first steps of a lane continuing an episode from the last
+                // rollout are checked only after its next episode start.
+                let first_start = steps.iter().position(|s| s.1 == 0).unwrap_or(steps.len());
+                let replayed = replay_inputs(
+                    cfg.history_spec(),
+                    steps[first_start..].iter().zip(&obs[first_start..]).map(
+                        |(&(episode, t, action), obs)| RecordedStep {
+                            episode,
+                            t,
+                            obs,
+                            action,
+                        },
+                    ),
+                );
+                let stored: Vec<f32> = (first_start..cfg.n_steps)
+                    .flat_map(|t| &x[(t * 3 + j) * d..(t * 3 + j + 1) * d])
+                    .copied()
+                    .collect();
+                assert_eq!(stored.len(), replayed.len());
+                for (n, (&a, &r)) in stored.iter().zip(&replayed).enumerate() {
+                    let r = r as f32;
+                    assert!(
+                        (a - r).abs() <= 1e-6 * r.abs().max(1.0),
+                        "round {round} lane {j} input {n}: {a} vs {r}"
+                    );
+                }
+            }
+        }
+        assert!(ends > 3, "the rollouts must cross episode ends ({ends})");
     }
 
     #[test]

@@ -68,7 +68,6 @@ use super::ppo::{fold_normaliser, Ppo, PpoConfig};
 use crate::nn::ActorCritic;
 use crate::policy::normaliser::{Normaliser, RunningStats};
 use crate::sim::vec_env::{EpisodeEnd, EpisodeStats, VecEnv};
-use crate::sim::OBS_DIM;
 
 /// `θ ← θ + β (Φ − θ)`, element by element.
 pub fn reptile_update(theta: &mut [f32], phi: &[f32], beta: f64) {
@@ -350,15 +349,8 @@ impl MetaLearner {
         let model = cfg.ppo.model();
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let theta = model.init::<f32, _>(cfg.ppo.log_std_init, &mut rng);
-        Self::from_parts(
-            cfg,
-            model,
-            theta,
-            Normaliser::identity(),
-            seed,
-            total_steps,
-            threads,
-        )
+        let identity = Normaliser::identity_dim(cfg.ppo.history_spec().input_dim());
+        Self::from_parts(cfg, model, theta, identity, seed, total_steps, threads)
     }
 
     /// Meta-parameters from given networks (restarting from a policy file).
@@ -376,6 +368,16 @@ impl MetaLearner {
             return Err(ReptileError::Model(
                 "needs a critic for the inner PPO".into(),
             ));
+        }
+        let in_dim = cfg.ppo.history_spec().input_dim();
+        if model.actor.inputs() != in_dim || normaliser.dim() != in_dim {
+            return Err(ReptileError::Model(format!(
+                "a history of {} steps needs {in_dim} inputs; the actor takes {} and the \
+                 normaliser {}",
+                cfg.ppo.history,
+                model.actor.inputs(),
+                normaliser.dim()
+            )));
         }
         if theta.len() != model.n_params() {
             return Err(ReptileError::Model(format!(
@@ -397,7 +399,7 @@ impl MetaLearner {
             total_steps,
             seed,
             threads: threads.max(1),
-            stats: RunningStats::new(OBS_DIM),
+            stats: RunningStats::new(in_dim),
             rng: ChaCha8Rng::seed_from_u64(seed ^ 0x7265_7074),
         })
     }
@@ -623,7 +625,7 @@ impl MetaLearner {
         if let Some(c) = &self.model.critic {
             fold_normaliser(c, &mut rest[self.model.act_dim()..], &old, &self.normaliser);
         }
-        self.stats = RunningStats::new(OBS_DIM);
+        self.stats = RunningStats::new(self.normaliser.dim());
     }
 }
 
@@ -769,7 +771,8 @@ mod tests {
         );
         let demos = crate::learn::demos::read(std::path::Path::new(path)).unwrap();
         let sc = Scenario::shipped("default").unwrap();
-        let pool = ExpertPool::from_demos(&sc, &demos).unwrap();
+        let pool =
+            ExpertPool::from_demos(&sc, &demos, crate::policy::history::HistorySpec::NONE).unwrap();
         let cfg = ReptileConfig {
             tasks: 2,
             inner_iters: 2,

@@ -76,6 +76,12 @@ impl HistorySpec {
     pub fn is_none(&self) -> bool {
         self.len == 0
     }
+
+    /// The layout whose inputs number `dim` (`8 + 10·H`), if any.
+    pub fn of_input_dim(dim: usize) -> Option<HistorySpec> {
+        let rest = dim.checked_sub(OBS_DIM)?;
+        (rest % (OBS_DIM + ACT_DIM) == 0).then_some(HistorySpec::new(rest / (OBS_DIM + ACT_DIM)))
+    }
 }
 
 /// A ring of the last `H` (observation, applied action) pairs.
@@ -216,6 +222,49 @@ impl HistoryLanes {
     }
 }
 
+/// One recorded step of a flown sequence: the observation acted on, the
+/// action applied and where the step sits in its episode.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RecordedStep<'a> {
+    /// Episode the step belongs to.
+    pub episode: u32,
+    /// Steps since the episode started (0 = the step that spans the throw).
+    pub t: u32,
+    /// The observation acted on.
+    pub obs: &'a Obs,
+    /// The action applied (clipped to [−1, 1] before it enters the history).
+    pub action: Action,
+}
+
+/// The network inputs a policy with `spec` saw at every step of a recorded
+/// sequence (demonstrations, a flight log), rebuilt by replaying it through
+/// a [`History`] with the rules training and evaluation use: a new episode
+/// or a gap in `t` forgets the past, and the episode's first step (`t = 0`)
+/// breaks it. Returns `spec.input_dim()` values per step.
+pub fn replay_inputs<'a>(
+    spec: HistorySpec,
+    steps: impl IntoIterator<Item = RecordedStep<'a>>,
+) -> Vec<f64> {
+    let d = spec.input_dim();
+    let mut h = History::new(spec);
+    let mut out = Vec::new();
+    let mut last: Option<(u32, u32)> = None;
+    for s in steps {
+        if last != Some((s.episode, s.t.wrapping_sub(1))) {
+            h.reset();
+        }
+        let start = out.len();
+        out.resize(start + d, 0.0);
+        h.features(s.obs, &mut out[start..]);
+        h.push(s.obs, s.action.map(|v| v.clamp(-1.0, 1.0)));
+        if s.t == 0 {
+            h.reset();
+        }
+        last = Some((s.episode, s.t));
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -231,6 +280,10 @@ mod tests {
         h.features(&o(0.3), &mut out);
         assert_eq!(out, o(0.3).to_vec());
         assert_eq!(HistorySpec::NONE.input_dim(), OBS_DIM);
+        assert_eq!(HistorySpec::of_input_dim(8), Some(HistorySpec::NONE));
+        assert_eq!(HistorySpec::of_input_dim(88), Some(HistorySpec::new(8)));
+        assert_eq!(HistorySpec::of_input_dim(7), None);
+        assert_eq!(HistorySpec::of_input_dim(20), None);
     }
 
     #[test]
@@ -279,6 +332,63 @@ mod tests {
         History::new(HistorySpec::new(2)).features(&o(5.0), &mut fresh);
         h.features(&o(5.0), &mut out);
         assert_eq!(out, fresh);
+    }
+
+    #[test]
+    fn a_replayed_sequence_gives_the_inputs_flown() {
+        // Fly two short episodes through a History as evaluation does
+        // (break after the first step), with a gap in the second.
+        let spec = HistorySpec::new(3);
+        let obs: Vec<Obs> = (0..9).map(|k| o(k as f64 / 10.0)).collect();
+        let acts: Vec<Action> = (0..9).map(|k| [k as f32 / 9.0, 2.0]).collect();
+        let idx = [
+            (0u32, 0u32),
+            (0, 1),
+            (0, 2),
+            (0, 3),
+            (1, 0),
+            (1, 1),
+            (1, 2),
+            (1, 4),
+            (1, 5),
+        ];
+        let mut flown = Vec::new();
+        let mut h = History::new(spec);
+        for (k, &(_, t)) in idx.iter().enumerate() {
+            if t == 0 || (k > 0 && idx[k - 1].1 + 1 != t) {
+                h.reset();
+            }
+            let mut f = vec![0.0; spec.input_dim()];
+            h.features(&obs[k], &mut f);
+            flown.extend(f);
+            h.push(&obs[k], [acts[k][0], 1.0]);
+            if t == 0 {
+                h.reset();
+            }
+        }
+        let replayed = replay_inputs(
+            spec,
+            idx.iter()
+                .enumerate()
+                .map(|(k, &(episode, t))| RecordedStep {
+                    episode,
+                    t,
+                    obs: &obs[k],
+                    action: acts[k],
+                }),
+        );
+        assert_eq!(replayed, flown);
+        // Memoryless: the observations themselves.
+        let plain = replay_inputs(
+            HistorySpec::NONE,
+            obs.iter().map(|o| RecordedStep {
+                episode: 0,
+                t: 1,
+                obs: o,
+                action: [0.0; 2],
+            }),
+        );
+        assert_eq!(plain, obs.concat());
     }
 
     #[test]

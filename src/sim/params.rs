@@ -291,6 +291,25 @@ pub struct TaskParams {
 }
 
 impl TaskParams {
+    /// The command fraction `u ∈ [0, ∞)` (0 = off, 1 = full thrust) each
+    /// motor needs to hold the drone's weight against the vertical wind,
+    /// shared equally: `(m·g − wind_y) / 2 / (gain · 1000)`. Above 1 the
+    /// drone cannot hover; the nominal drone needs 0.5.
+    pub fn hover_command(&self) -> [f64; 2] {
+        let d = &self.dynamics;
+        let weight: f64 = crate::sim::dynamics::MASSES.iter().sum::<f64>()
+            * d.mass_scale
+            * -crate::sim::dynamics::GRAVITY;
+        let half = ((weight - d.wind[1]) / 2.0).max(0.0);
+        d.motor_gain.map(|g| {
+            if g > 0.0 {
+                half / (g * 1000.0)
+            } else {
+                f64::INFINITY
+            }
+        })
+    }
+
     /// Checks every group; the first refused value is reported.
     pub fn validate(&self) -> Result<(), InvalidParam> {
         self.dynamics.validate()?;

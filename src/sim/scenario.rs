@@ -91,7 +91,22 @@ pub struct Randomize {
     /// Range of `sensing.obs_noise_std`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub obs_noise_std: Option<[f64; 2]>,
+    /// Keep only draws that can hover with margin: a draw in which either
+    /// motor needs more than this fraction of its full thrust to hold the
+    /// drone's weight against the vertical wind
+    /// ([`TaskParams::hover_command`]) is drawn again. Independent ranges
+    /// wide enough for every scenario also combine into drones that can
+    /// barely lift themselves (mass × 1.45 on a 0.65 motor), which no
+    /// controller recovers from a throw; this removes those corners without
+    /// narrowing any range.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_hover_command: Option<f64>,
 }
+
+/// Draws tried for [`Randomize::max_hover_command`] before the last one is
+/// kept (validation makes the centre of the ranges feasible, so this is
+/// never reached in practice).
+const HOVER_REDRAWS: usize = 1000;
 
 /// ChaCha stream number of the parameter draws ("scen"); the env's sensing
 /// noise uses stream 0 of a differently keyed generator.
@@ -140,6 +155,25 @@ impl Randomize {
     /// Every range is ordered and both its ends are valid values of the key
     /// it randomises (checked on top of `base`).
     fn validate(&self, base: &TaskParams) -> Result<(), InvalidParam> {
+        if let Some(c) = self.max_hover_command {
+            let mut centre = *base;
+            for (_, range, set) in self.entries() {
+                if let Some([lo, hi]) = range {
+                    set(&mut centre, 0.5 * (lo + hi));
+                }
+            }
+            let need = centre.hover_command();
+            if !(c > 0.0 && c <= 1.0) || need[0].max(need[1]) > c {
+                return Err(InvalidParam {
+                    key: "randomize.max_hover_command".into(),
+                    value: format!("{c}"),
+                    reason: format!(
+                        "must lie in (0, 1] and admit the centre of the ranges, which needs {:.3}",
+                        need[0].max(need[1])
+                    ),
+                });
+            }
+        }
         for (key, range, set) in self.entries() {
             let Some(r) = range else { continue };
             if !(r[0].is_finite() && r[1].is_finite()) || r[0] > r[1] {
@@ -168,10 +202,21 @@ impl Randomize {
     fn apply(&self, seed: u64, p: &mut TaskParams) {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         rng.set_stream(PARAM_STREAM);
-        for (_, range, set) in self.entries() {
-            let u: f64 = rng.random();
-            if let Some([lo, hi]) = range {
-                set(p, lo + (hi - lo) * u);
+        let base = *p;
+        for _ in 0..HOVER_REDRAWS {
+            *p = base;
+            for (_, range, set) in self.entries() {
+                let u: f64 = rng.random();
+                if let Some([lo, hi]) = range {
+                    set(p, lo + (hi - lo) * u);
+                }
+            }
+            let need = p.hover_command();
+            if self
+                .max_hover_command
+                .is_none_or(|c| need[0].max(need[1]) <= c)
+            {
+                return;
             }
         }
     }
@@ -463,6 +508,31 @@ mod tests {
     }
 
     #[test]
+    fn a_hover_margin_redraws_only_the_draws_that_break_it() {
+        let ranges = "name = \"w\"\ndescription = \"y\"\n[randomize]\n\
+                      mass_scale = [0.7, 1.45]\nrear_motor_gain = [0.65, 1.15]\n";
+        let free = Scenario::from_toml_str(ranges, "w.toml").unwrap();
+        let kept =
+            Scenario::from_toml_str(&format!("{ranges}max_hover_command = 0.75\n"), "w.toml")
+                .unwrap();
+        assert_eq!(TaskParams::default().hover_command(), [0.5, 0.5]);
+        let (mut same, mut broke) = (0, 0);
+        for seed in 0..400 {
+            let (f, k) = (free.episode_params(seed), kept.episode_params(seed));
+            let need = |p: &TaskParams| p.hover_command()[0].max(p.hover_command()[1]);
+            assert!(need(&k) <= 0.75, "seed {seed}: {}", need(&k));
+            if need(&f) <= 0.75 {
+                // A feasible first draw is kept as it is.
+                assert_eq!(f, k);
+                same += 1;
+            } else {
+                broke += 1;
+            }
+        }
+        assert!(same > 200 && broke > 10, "{same} kept, {broke} redrawn");
+    }
+
+    #[test]
     fn missing_name_and_bad_types_are_refused() {
         let m = Scenario::from_toml_str("description = \"y\"\n", "n.toml")
             .unwrap_err()
@@ -515,6 +585,14 @@ mod tests {
             (
                 "[randomize]\nmotor_lag_s = [-0.1, 0.1]",
                 "randomize.motor_lag_s",
+            ),
+            (
+                "[randomize]\nmax_hover_command = 1.5",
+                "randomize.max_hover_command",
+            ),
+            (
+                "[randomize]\nmass_scale = [1.6, 1.8]\nmax_hover_command = 0.75",
+                "randomize.max_hover_command",
             ),
             (
                 "[randomize]\nobs_noise_std = [0.0, nan]",
