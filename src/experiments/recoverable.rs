@@ -297,8 +297,14 @@ pub fn fly_policy(policy: &mut dyn Policy, ep: &EpisodeSpec) -> Flight {
     let mut obs = env.reset_with(ep.params, ep.draws, ep.seed);
     let box_size = ep.params.mdp.box_size;
     let mut track = Track::START;
+    policy.reset();
+    let mut first = true;
     loop {
         let r = env.step(policy.act(&obs));
+        if std::mem::take(&mut first) {
+            // As `metafly eval` flies it: the throw step breaks the history.
+            policy.history_break();
+        }
         track.push(&env.frame_state(), r.failure.is_some(), box_size);
         obs = r.obs;
         if r.done {

@@ -472,6 +472,13 @@ fn run_ppo(
     };
     let mut learner = match gail {
         None => Flat::Ppo(Box::new(ppo)),
+        Some((g, _)) if g.dagger => {
+            return Err(RunError::Gail(GailError::Config(
+                "dagger relabelling needs one task's fixed dynamics and a frozen normaliser: \
+                 it runs in Reptile + GAIL's inner loops, not in GAIL alone"
+                    .into(),
+            )));
+        }
         Some((g, e)) => {
             let disc = Discriminator::new(g, e.normaliser(), seed)?;
             Flat::Gail(Box::new(Gail::new(ppo, disc, e.clone(), g.clone(), seed)?))

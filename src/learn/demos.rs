@@ -514,6 +514,10 @@ pub fn generate<E>(
                 }
             }
             let r = env.step(a);
+            if t == 0 {
+                // The throw step is not a control period (as in evaluation).
+                policy.history_break();
+            }
             ret += r.reward;
             sink(&DemoPair {
                 episode,

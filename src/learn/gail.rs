@@ -98,14 +98,19 @@
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::demos::DemoPair;
+use super::distill::bc_loss;
 use super::ppo::{IterStats, Ppo};
+use crate::control::ObsPilot;
 use crate::nn::{Activation, Adam, AdamConfig, InitGains, Mlp, MlpWorkspace};
 use crate::policy::history::{replay_inputs, HistorySpec, RecordedStep};
 use crate::policy::normaliser::{Normaliser, RunningStats};
+use crate::sim::params::TaskParams;
 use crate::sim::vec_env::{EpisodeEnd, VecEnv};
+use crate::sim::Action;
 use crate::sim::{Obs, ACT_DIM, OBS_DIM};
 
 /// Width of a discriminator input row: normalised observation, clipped
@@ -144,6 +149,19 @@ pub struct GailConfig {
     pub bc_batch: usize,
     /// Behaviour-cloning Adam learning rate.
     pub bc_lr: f64,
+    /// DAgger-style relabelling (needs a teacher, [`Gail::set_teacher`]):
+    /// line 10's behaviour cloning fits the teacher's labels of the states
+    /// the policy itself visited in this task's rollouts so far, instead of
+    /// the demonstrations' states, after each PPO update.
+    pub dagger: bool,
+    /// Loss weight of relabelled states in which the teacher's recovery
+    /// planner flies (the throw recoveries).
+    pub dagger_recovery_weight: f64,
+    /// Loss weight of relabelled states within `dagger_early_steps` of an
+    /// episode start (multiplies the recovery weight).
+    pub dagger_early_weight: f64,
+    /// See `dagger_early_weight`.
+    pub dagger_early_steps: u32,
 }
 
 impl Default for GailConfig {
@@ -162,6 +180,10 @@ impl Default for GailConfig {
             bc_steps: 0,
             bc_batch: 64,
             bc_lr: 3e-4,
+            dagger: false,
+            dagger_recovery_weight: 10.0,
+            dagger_early_weight: 3.0,
+            dagger_early_steps: 100,
         }
     }
 }
@@ -177,6 +199,8 @@ impl GailConfig {
             ("disc_lr", self.disc_lr),
             ("reward_scale", self.reward_scale),
             ("bc_lr", self.bc_lr),
+            ("dagger_recovery_weight", self.dagger_recovery_weight),
+            ("dagger_early_weight", self.dagger_early_weight),
         ] {
             if !(v > 0.0 && v.is_finite()) {
                 return bad(format!("{k} must be positive, got {v}"));
@@ -610,7 +634,76 @@ pub struct Gail {
     bc_obs: Vec<f32>,
     bc_d: Vec<f32>,
     bc_grads: Vec<f32>,
+    teacher: Option<Relabeller>,
     rng: ChaCha8Rng,
+}
+
+/// The teacher of DAgger-style relabelling: one AUTO pilot per env lane on
+/// the task's true dynamics, kept in step with the rollouts (it shadows the
+/// flown actions, [`ObsPilot::label`]), and the aggregated labelled states.
+struct Relabeller {
+    params: TaskParams,
+    pilots: Vec<ObsPilot>,
+    ep_step: Vec<u32>,
+    /// Normalised network inputs, `dim` each.
+    x: Vec<f32>,
+    labels: Vec<f32>,
+    weights: Vec<f32>,
+    dim: usize,
+}
+
+impl Relabeller {
+    /// Labels every state of `ppo`'s last rollout (lanes in parallel, each
+    /// pilot stepping through its lane in time order) and adds them.
+    fn label_rollout(&mut self, ppo: &Ppo, cfg: &GailConfig) {
+        let n_envs = ppo.cfg.n_envs;
+        let (raw, acts, dones) = (
+            ppo.rollout_raw_obs(),
+            ppo.rollout_actions(),
+            ppo.rollout_dones(),
+        );
+        let n_steps = dones.len() / n_envs;
+        let params = self.params;
+        let per_lane: Vec<Vec<(usize, Action, f32)>> = self
+            .pilots
+            .par_iter_mut()
+            .zip(self.ep_step.par_iter_mut())
+            .enumerate()
+            .map(|(j, (pilot, t))| {
+                let mut out = Vec::with_capacity(n_steps);
+                for s in 0..n_steps {
+                    let i = s * n_envs + j;
+                    if *t == 0 {
+                        *pilot = ObsPilot::new(&params);
+                    }
+                    let label = pilot.label(&raw[i]);
+                    let mut w = 1.0;
+                    if pilot.recovering() {
+                        w *= cfg.dagger_recovery_weight;
+                    }
+                    if *t < cfg.dagger_early_steps {
+                        w *= cfg.dagger_early_weight;
+                    }
+                    pilot.applied([
+                        acts[2 * i].clamp(-1.0, 1.0),
+                        acts[2 * i + 1].clamp(-1.0, 1.0),
+                    ]);
+                    out.push((i, label, w as f32));
+                    *t = if dones[i] { 0 } else { *t + 1 };
+                }
+                out
+            })
+            .collect();
+        let x = ppo.rollout_obs();
+        let d = self.dim;
+        for lane in per_lane {
+            for (i, label, w) in lane {
+                self.x.extend_from_slice(&x[i * d..(i + 1) * d]);
+                self.labels.extend_from_slice(&label);
+                self.weights.push(w);
+            }
+        }
+    }
 }
 
 impl Gail {
@@ -652,8 +745,28 @@ impl Gail {
             bc_ws: MlpWorkspace::new(),
             bc_obs: Vec::new(),
             bc_d: Vec::new(),
+            teacher: None,
             rng: ChaCha8Rng::seed_from_u64(seed ^ 0x6761_696c),
         })
+    }
+
+    /// Gives the learner its DAgger teacher: AUTO on the true dynamics
+    /// `params` of the task every episode of the rollouts flies (a
+    /// Reptile task; the dynamics must not change between episodes). With
+    /// [`GailConfig::dagger`] the behaviour cloning then fits its labels of
+    /// the visited states. The generator's normaliser must stay frozen
+    /// while the labelled set grows (inner loops never refit).
+    pub fn set_teacher(&mut self, params: TaskParams) {
+        let n = self.ppo.cfg.n_envs;
+        self.teacher = Some(Relabeller {
+            params,
+            pilots: (0..n).map(|_| ObsPilot::new(&params)).collect(),
+            ep_step: vec![0; n],
+            x: Vec::new(),
+            labels: Vec::new(),
+            weights: Vec::new(),
+            dim: self.ppo.input_dim(),
+        });
     }
 
     /// The expert data.
@@ -665,14 +778,27 @@ impl Gail {
     /// discriminator's steps on it, rewards `−log D` from the updated
     /// discriminator, GAE and the PPO update.
     pub fn iterate(&mut self, venv: &mut VecEnv) -> GailIterStats {
-        let bc_loss = self.behaviour_cloning();
+        let dagger = self.cfg.dagger && self.teacher.is_some();
+        let mut bc_loss = if dagger {
+            f64::NAN
+        } else {
+            self.behaviour_cloning()
+        };
         self.ppo.collect(venv);
+        if dagger {
+            let mut t = self.teacher.take().expect("teacher");
+            t.label_rollout(&self.ppo, &self.cfg);
+            self.teacher = Some(t);
+        }
         self.build_policy_rows();
         let (disc_loss, acc_e, acc_p) = self.train_discriminator();
         let (mean_reward, d_policy, r_abs) = self.compute_rewards();
         let d_expert = self.expert_d();
         self.ppo.compute_advantages(Some(&self.rewards));
         let ppo = self.ppo.update();
+        if dagger {
+            bc_loss = self.dagger_cloning();
+        }
         GailIterStats {
             ppo,
             disc_loss,
@@ -723,6 +849,49 @@ impl Gail {
                 *d = e * inv;
             }
             total += loss / m as f64;
+            self.bc_grads.fill(0.0);
+            actor.backward_batch(
+                params,
+                &mut self.bc_ws,
+                &self.bc_d,
+                &mut self.bc_grads,
+                None,
+            );
+            self.bc_adam
+                .step(&mut self.ppo.params[..a_len], &self.bc_grads);
+        }
+        total / self.cfg.bc_steps as f64
+    }
+
+    /// Line 10 with DAgger relabelling: `bc_steps` Adam steps of the
+    /// weighted, saturation-aware behaviour-cloning loss
+    /// ([`super::distill::bc_loss`]) on minibatches of the teacher-labelled
+    /// states aggregated so far.
+    fn dagger_cloning(&mut self) -> f64 {
+        let t = self.teacher.as_ref().expect("teacher");
+        let n = t.weights.len();
+        if self.cfg.bc_steps == 0 || n == 0 {
+            return f64::NAN;
+        }
+        let (m, d) = (self.cfg.bc_batch, t.dim);
+        let a_len = self.ppo.model.actor.n_params();
+        let (mut labels, mut weights) = (Vec::with_capacity(m * ACT_DIM), Vec::with_capacity(m));
+        let mut total = 0.0f64;
+        for _ in 0..self.cfg.bc_steps {
+            self.bc_obs.clear();
+            labels.clear();
+            weights.clear();
+            for _ in 0..m {
+                let k = self.rng.random_range(0..n);
+                self.bc_obs.extend_from_slice(&t.x[k * d..(k + 1) * d]);
+                labels.extend_from_slice(&t.labels[k * ACT_DIM..(k + 1) * ACT_DIM]);
+                weights.push(t.weights[k]);
+            }
+            let actor = &self.ppo.model.actor;
+            let params = &self.ppo.params[..a_len];
+            let mu = actor.forward_batch(params, &self.bc_obs, &mut self.bc_ws);
+            self.bc_d.resize(mu.len(), 0.0);
+            total += bc_loss(mu, &labels, &weights, true, &mut self.bc_d) as f64;
             self.bc_grads.fill(0.0);
             actor.backward_batch(
                 params,
@@ -1044,6 +1213,109 @@ mod tests {
             ExpertData::from_pairs(&bad, 500),
             Err(GailError::NonFinite { index: 2 })
         );
+    }
+
+    #[test]
+    fn rebuilt_expert_inputs_are_what_a_history_policy_saw() {
+        use crate::learn::meta::fly_demos;
+        use crate::nn::{ActorCritic, MlpWorkspace};
+        use crate::policy::history::HistorySpec;
+        use crate::policy::MlpPolicy;
+        // A deterministic history policy flies demos (episodes crash and
+        // end early, so episode ends and the throw step are crossed); its
+        // actor on the rebuilt inputs must give back every recorded action.
+        let spec = HistorySpec::new(4);
+        let model =
+            ActorCritic::mlp(spec.input_dim(), &[16], 2, crate::nn::Activation::Tanh).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let params = model.init::<f32, _>(0.0, &mut rng);
+        let actor = &params[model.actor_range()];
+        let norm = Normaliser::identity_dim(spec.input_dim());
+        let mut pol = MlpPolicy::with_history(&model.actor, actor, norm.clone(), spec);
+        let sc = crate::sim::scenario::Scenario::shipped("laggy").unwrap();
+        let (pairs, out) = fly_demos(&mut pol, &sc, 77, 3, 0.0, 0);
+        assert_eq!(out.len(), 3);
+        let e = ExpertData::with_history(&pairs, 500, spec).unwrap();
+        assert_eq!(e.inputs.len(), pairs.len() * spec.input_dim());
+        let mut ws = MlpWorkspace::new();
+        for (k, p) in pairs.iter().enumerate() {
+            let mut x = vec![0.0f32; spec.input_dim()];
+            norm.apply_into(e.input(k), &mut x);
+            let mu = model.actor.forward_batch(actor, &x, &mut ws);
+            for d in 0..2 {
+                // The flight's inference kernel rounds differently in f32.
+                let (got, flown) = (mu[d].clamp(-1.0, 1.0), p.a[d]);
+                assert!(
+                    (got - flown).abs() < 1e-5,
+                    "pair {k} (t = {}): {got} vs {flown}",
+                    p.t
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn dagger_labels_every_visited_state_as_a_shadowing_auto_would() {
+        use crate::learn::ppo::PpoConfig;
+        let sc = crate::sim::scenario::Scenario::shipped("heavy").unwrap();
+        let cfg = PpoConfig {
+            n_envs: 2,
+            n_steps: 300,
+            batch_size: 100,
+            history: 2,
+            threads: 1,
+            ..PpoConfig::fast()
+        };
+        let mut venv = VecEnv::new(sc.clone(), 2, 1 << 40, 1);
+        let ppo = Ppo::new(cfg, 3, 0);
+        let (pairs, _) = crate::learn::meta::fly_demos_by(
+            &mut crate::learn::demos::Demonstrator::Auto,
+            &sc,
+            9,
+            1,
+            0.0,
+            0,
+        );
+        let e = ExpertData::with_history(&pairs, 500, ppo.cfg.history_spec()).unwrap();
+        let gcfg = GailConfig {
+            dagger: true,
+            bc_steps: 4,
+            ..GailConfig::default()
+        };
+        let disc = Discriminator::new(&gcfg, e.normaliser(), 1).unwrap();
+        let mut g = Gail::new(ppo, disc, e, gcfg, 1).unwrap();
+        g.set_teacher(sc.params);
+        let s = g.iterate(&mut venv);
+        assert!(s.bc_loss.is_finite(), "the DAgger step ran");
+        let t = g.teacher.as_ref().unwrap();
+        assert_eq!(t.weights.len(), 600);
+        // Lane 1 replayed by hand (the rollout starts at an episode start;
+        // a new pilot at every episode end). Labels are stored lane by lane.
+        let (raw, acts, dones) = (
+            g.ppo.rollout_raw_obs(),
+            g.ppo.rollout_actions(),
+            g.ppo.rollout_dones(),
+        );
+        let mut pilot = ObsPilot::new(&sc.params);
+        let mut early = 0;
+        for s in 0..300 {
+            let i = s * 2 + 1;
+            let label = pilot.label(&raw[i]);
+            pilot.applied([
+                acts[2 * i].clamp(-1.0, 1.0),
+                acts[2 * i + 1].clamp(-1.0, 1.0),
+            ]);
+            assert_eq!(
+                &t.labels[(300 + s) * 2..(300 + s) * 2 + 2],
+                &label,
+                "step {s}"
+            );
+            early += usize::from(t.weights[300 + s] > 1.0);
+            if dones[i] {
+                pilot = ObsPilot::new(&sc.params);
+            }
+        }
+        assert!(early >= 100, "early steps weigh more ({early})");
     }
 
     #[test]

@@ -160,6 +160,11 @@ pub fn fly_demos_by(
                 }
             }
             let r = env.step(a);
+            if t == 0 {
+                // The first step spans the throw and fall (as in
+                // evaluation, crate::learn::eval::run_episode).
+                flier.history_break();
+            }
             ret += r.reward;
             pairs.push(DemoPair {
                 episode: e as u32,

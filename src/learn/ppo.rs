@@ -331,6 +331,8 @@ pub struct Ppo {
     // inputs, `in_dim` per step.
     obs: Vec<f32>,
     actions: Vec<f32>,
+    /// The raw observations acted on (what an observing teacher labels).
+    raw_obs: Vec<Obs>,
     logp: Vec<f32>,
     values: Vec<f32>,
     env_rewards: Vec<f32>,
@@ -476,6 +478,7 @@ impl Ppo {
             parked: Vec::new(),
             obs: vec![0.0; n * in_dim],
             actions: vec![0.0; n * ACT_DIM],
+            raw_obs: vec![[0.0; OBS_DIM]; n],
             logp: vec![0.0; n],
             values: vec![0.0; n],
             env_rewards: vec![0.0; n],
@@ -497,6 +500,11 @@ impl Ppo {
             total_steps,
             work: Work::new(),
         }
+    }
+
+    /// The raw observations of the last rollout, time-major.
+    pub fn rollout_raw_obs(&self) -> &[Obs] {
+        &self.raw_obs
     }
 
     /// The stored (unclipped) actions of the last rollout, time-major.
@@ -611,6 +619,7 @@ impl Ppo {
             self.obs[base * d..(base + n_envs) * d].copy_from_slice(&w.obs_batch);
             w.prev_obs.clear();
             w.prev_obs.extend_from_slice(venv.obs());
+            self.raw_obs[base..base + n_envs].copy_from_slice(&w.prev_obs);
             venv.step_flat(&w.act_flat);
             self.advance_history(&w.prev_obs, &w.act_flat);
             for j in 0..n_envs {

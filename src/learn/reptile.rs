@@ -454,6 +454,9 @@ impl MetaLearner {
                     None => Discriminator::new(&gcfg, norm.clone(), seed)?,
                 };
                 let mut g = Gail::new(ppo, disc, data.clone(), gcfg, seed)?;
+                if self.cfg.gail.dagger {
+                    g.set_teacher(task.params);
+                }
                 for _ in 0..self.cfg.inner_iters {
                     let s = g.iterate(&mut venv);
                     finished.extend_from_slice(g.ppo.finished());
