@@ -1242,9 +1242,9 @@ mod tests {
             let mut x = vec![0.0f32; spec.input_dim()];
             norm.apply_into(e.input(k), &mut x);
             let mu = model.actor.forward_batch(actor, &x, &mut ws);
-            for d in 0..2 {
+            for (&m, &flown) in mu.iter().zip(&p.a) {
                 // The flight's inference kernel rounds differently in f32.
-                let (got, flown) = (mu[d].clamp(-1.0, 1.0), p.a[d]);
+                let got = m.clamp(-1.0, 1.0);
                 assert!(
                     (got - flown).abs() < 1e-5,
                     "pair {k} (t = {}): {got} vs {flown}",
