@@ -13,7 +13,7 @@ use metafly::experiments::figures::{self, Options, NAMES};
 
 #[derive(Args, Debug)]
 pub struct ExperimentArgs {
-    /// fig9 (with fig10), fig11, fig12, table3, fig13, fig14, adapt, recoverable, or all (the paper's).
+    /// fig9 (with fig10), fig11, fig12, table3, fig13, fig14, adapt, generalise, recoverable, or all (the paper's).
     pub name: String,
     /// Tiny budgets (all experiments together in under two minutes); assert learning.
     #[arg(long)]
@@ -50,6 +50,9 @@ pub struct ExperimentArgs {
     pub search_only: bool,
     #[command(flatten)]
     pub budget: super::recoverable::BudgetArgs,
+    /// generalise: the meta-policy's recipe, trained for each seed.
+    #[arg(long, default_value = "policies/recipes/meta.toml")]
+    pub recipe: PathBuf,
 }
 
 pub fn run(a: ExperimentArgs) -> Result<ExitCode> {
@@ -91,6 +94,8 @@ pub fn run(a: ExperimentArgs) -> Result<ExitCode> {
         let mut log = |l: &str| eprintln!("[{:7.1} s] {l}", t0.elapsed().as_secs_f64());
         let report = if name == "adapt" {
             metafly::experiments::adapt::run(&o, &mut log)?
+        } else if name == "generalise" {
+            metafly::experiments::generalise::run(&o, &a.recipe, &mut log)?
         } else {
             figures::run(name, &o, &mut log)?
         };

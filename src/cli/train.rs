@@ -31,6 +31,30 @@ pub enum TrainCommand {
     ReptileGail(Box<ReptileGailArgs>),
     /// Distil a model-based teacher into an MLP: behaviour cloning, then DAgger.
     Distill(Box<DistillArgs>),
+    /// The shipped meta-policy from its recipe: DAgger distillation of AUTO into a history-aware student, then Reptile + GAIL over the task distribution.
+    Meta(Box<MetaRecipeArgs>),
+}
+
+#[derive(Args, Debug)]
+pub struct MetaRecipeArgs {
+    /// The recipe file (TOML; src/experiments/meta_recipe.rs).
+    #[arg(long, default_value = "policies/recipes/meta.toml")]
+    pub recipe: PathBuf,
+    /// Training seed.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Output policy file (the meta-policy).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Also write the distilled student of stage 1 here.
+    #[arg(long)]
+    pub student_out: Option<PathBuf>,
+    /// Final deterministic evaluation episodes (seeds 1000..) on the default scenario, into the provenance.
+    #[arg(long, default_value_t = 200)]
+    pub eval_episodes: usize,
+    /// Threads (env stepping, labelling and evaluation).
+    #[arg(long, default_value_t = 2)]
+    pub threads: usize,
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -111,12 +135,7 @@ pub fn training_seed_base(seed: u64) -> u64 {
 /// are refused (by `PpoConfig`'s `deny_unknown_fields`: optional keys that
 /// are unset in the base are absent from its table, yet valid).
 pub fn overlay_config(base: &PpoConfig, text: &str) -> Result<PpoConfig> {
-    let mut table = toml::Table::try_from(base).context("serialising the base schedule")?;
-    let over: toml::Table = toml::from_str(text)?;
-    for (k, v) in over {
-        table.insert(k, v);
-    }
-    Ok(toml::Value::Table(table).try_into()?)
+    overlay(base, text)
 }
 
 /// Checkpoint selection shared by the trainers: each scored checkpoint is
@@ -241,7 +260,71 @@ pub fn run(cmd: TrainCommand) -> Result<ExitCode> {
         TrainCommand::Reptile(a) => reptile(*a),
         TrainCommand::ReptileGail(a) => reptile_gail(*a),
         TrainCommand::Distill(a) => distill(*a),
+        TrainCommand::Meta(a) => meta(*a),
     }
+}
+
+fn meta(a: MetaRecipeArgs) -> Result<ExitCode> {
+    use metafly::experiments::meta_recipe::{train_meta, MetaRecipe};
+    anyhow::ensure!(a.threads > 0, "--threads must be positive");
+    let recipe = MetaRecipe::load(&a.recipe)?;
+    // Labelling runs on the rayon pool; size it to --threads (the first
+    // call wins, which is this one in a `train meta` process).
+    let _ = rayon::ThreadPoolBuilder::new()
+        .num_threads(a.threads)
+        .build_global();
+    let t0 = Instant::now();
+    let t = train_meta(&recipe, a.seed, a.threads, &mut |l| {
+        eprintln!("[{:7.1} s] {l}", t0.elapsed().as_secs_f64())
+    })?;
+    let wall = t0.elapsed().as_secs_f64();
+    let default = Scenario::shipped("default")?;
+    let file = |n: &metafly::experiments::meta_recipe::Net| {
+        PolicyFile::with_history(
+            n.model.clone(),
+            n.params.clone(),
+            n.normaliser.clone(),
+            n.history,
+            provenance(a.seed, n.env_steps, wall, None),
+        )
+    };
+    if let Some(p) = &a.student_out {
+        let steps = t.student.env_steps;
+        finish_file(
+            file(&t.student)?,
+            a.seed,
+            steps,
+            wall,
+            &default,
+            0,
+            a.threads,
+            p,
+        )?;
+        eprintln!("wrote the stage-1 student {}", p.display());
+    }
+    let steps = t.student.env_steps + t.meta.env_steps;
+    let eval = finish_file(
+        file(&t.meta)?,
+        a.seed,
+        steps,
+        wall,
+        &default,
+        a.eval_episodes,
+        a.threads,
+        &a.out,
+    )?;
+    eprintln!(
+        "meta: {} distillation + {} Reptile + GAIL env steps ({} demonstrated pairs, AUTO mean {:.0}) in {wall:.1} s; wrote {}",
+        t.student.env_steps,
+        t.meta.env_steps,
+        t.pool.0,
+        t.pool.1,
+        a.out.display()
+    );
+    if let Some(e) = &eval {
+        print_final_eval("default", e);
+    }
+    Ok(ExitCode::SUCCESS)
 }
 
 fn ppo(a: PpoArgs) -> Result<ExitCode> {
@@ -743,25 +826,7 @@ pub fn overlay<T: serde::Serialize + serde::de::DeserializeOwned>(
     base: &T,
     text: &str,
 ) -> Result<T> {
-    fn merge(dst: &mut toml::Table, src: toml::Table, path: &str) -> Result<()> {
-        for (k, v) in src {
-            let key = if path.is_empty() {
-                k.clone()
-            } else {
-                format!("{path}.{k}")
-            };
-            match (dst.get_mut(&k), v) {
-                (None, _) => anyhow::bail!("unknown key `{key}`"),
-                (Some(toml::Value::Table(d)), toml::Value::Table(s)) => merge(d, s, &key)?,
-                (Some(slot), v) => *slot = v,
-            }
-        }
-        Ok(())
-    }
-    let mut table = toml::Table::try_from(base).context("serialising the defaults")?;
-    let over: toml::Table = toml::from_str(text)?;
-    merge(&mut table, over, "")?;
-    Ok(toml::Value::Table(table).try_into()?)
+    metafly::learn::overlay::overlay(base, text).map_err(anyhow::Error::msg)
 }
 
 fn read_overlay<T: serde::Serialize + serde::de::DeserializeOwned>(

@@ -69,7 +69,7 @@ pub struct Report {
 }
 
 impl Report {
-    fn check(&mut self, what: String, passed: bool) {
+    pub(crate) fn check(&mut self, what: String, passed: bool) {
         self.checks.push(Check { what, passed });
     }
 

@@ -12,6 +12,12 @@
 //!   policy certificates, then an open-loop CEM search on the exact
 //!   simulator), cached as CSV labels that `metafly eval` reads to report
 //!   the excess failure rate (issue 11).
+//! * [`generalise`]: the shipped meta-policy on the default, changed and
+//!   out-of-range scenarios, unadapted and after K = 1, 3, 5 inner steps,
+//!   over training seeds of its recipe (issue 11).
+//! * [`meta_recipe`]: the shipped meta-policy's recipe file and its two
+//!   stages (DAgger distillation of AUTO into a history-aware student, then
+//!   Reptile + GAIL over the wide task distribution).
 //! * [`plot`]: PNG line plots with confidence bands and quiver plots.
 //! * [`stats`]: confidence intervals, resampling, moving averages, PCA.
 //! * [`runs`]: one training run of PPO, GAIL, Reptile or Reptile + GAIL with
@@ -20,6 +26,8 @@
 
 pub mod adapt;
 pub mod figures;
+pub mod generalise;
+pub mod meta_recipe;
 pub mod plot;
 pub mod recoverable;
 pub mod runs;

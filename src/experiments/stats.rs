@@ -11,6 +11,19 @@ const T975: [f64; 30] = [
     2.052, 2.048, 2.045, 2.042,
 ];
 
+/// The 95 % Wilson score interval `(lo, hi)` of a proportion with `k`
+/// successes in `n` trials (`(NaN, NaN)` for `n = 0`).
+pub fn wilson(k: usize, n: usize) -> (f64, f64) {
+    if n == 0 {
+        return (f64::NAN, f64::NAN);
+    }
+    let (z, n, p) = (1.959_963_984_540_054, n as f64, k as f64 / n as f64);
+    let d = 1.0 + z * z / n;
+    let c = (p + z * z / (2.0 * n)) / d;
+    let h = z * (p * (1.0 - p) / n + z * z / (4.0 * n * n)).sqrt() / d;
+    ((c - h).max(0.0), (c + h).min(1.0))
+}
+
 /// Mean and 95 % confidence interval `(mean, lo, hi)` of the finite values
 /// (`lo = hi = mean` for one value; NaN for none).
 pub fn mean_ci(v: &[f64]) -> (f64, f64, f64) {

@@ -8,6 +8,7 @@
 //! * [`eval`]: deterministic evaluation over episode seeds.
 //! * [`ppo`]: PPO after SB3/CleanRL, over [`crate::sim::vec_env::VecEnv`].
 //! * [`gail`]: GAIL's discriminator, reward and learner over PPO.
+//! * [`overlay`]: configuration overlays (a recipe's keys over defaults).
 //! * [`meta`]: tasks of a scenario's distribution (dynamics + target
 //!   sub-zone), flying a policy to record demonstrations, the expert pool.
 //! * [`reptile`]: Reptile (Algorithm 1) and Reptile + GAIL (Algorithm 2).
@@ -18,5 +19,6 @@ pub mod distill;
 pub mod eval;
 pub mod gail;
 pub mod meta;
+pub mod overlay;
 pub mod ppo;
 pub mod reptile;

@@ -1,0 +1,365 @@
+//! The shipped meta-policy's recipe: one TOML file
+//! (`policies/recipes/meta.toml`) and one function from it to the policy,
+//! used by `metafly train meta` and by `metafly experiment generalise`
+//! (which trains it for several seeds).
+//!
+//! Two stages, both on the meta-training task distribution (`tasks`: every
+//! episode or task draws mass, inertia, per-motor gains, motor lag, wind
+//! and sensor noise from ranges wider than every shipped scenario):
+//!
+//! 1. **pre-training by DAgger distillation** of the AUTO controller
+//!    ([`crate::learn::distill`]): AUTO on each episode's true dynamics (a
+//!    privileged teacher) labels every state the student visits; the
+//!    student reads a history of past steps ([`crate::policy::history`]), so
+//!    it can tell the dynamics apart from what it observes;
+//! 2. **Reptile + GAIL** (the paper's Algorithm 2, [`crate::learn::reptile`])
+//!    from the student: tasks drawn from the same distribution, AUTO
+//!    demonstrations per task, GAIL inner steps whose behaviour-cloning line
+//!    uses DAgger relabelling of the visited states
+//!    ([`crate::learn::gail::GailConfig::dagger`]).
+//!
+//! Everything is deterministic for a seed and independent of `threads`.
+
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+
+use super::runs::{train, training_seed_base, Learner, RunError, Start};
+use crate::learn::demos::Demonstrator;
+use crate::learn::distill::{DistillConfig, DistillError, Distiller};
+use crate::learn::gail::GailError;
+use crate::learn::meta::{ExpertPool, TaskDistribution};
+use crate::learn::overlay::overlay_table;
+use crate::learn::reptile::ReptileConfig;
+use crate::nn::ActorCritic;
+use crate::policy::history::HistorySpec;
+use crate::policy::normaliser::Normaliser;
+use crate::sim::scenario::{Scenario, ScenarioError};
+use crate::sim::vec_env::VecEnv;
+
+/// The recipe file's schema; paths are relative to the file's folder.
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RecipeFile {
+    tasks: PathBuf,
+    starts: Option<PathBuf>,
+    distill_steps: u64,
+    meta_steps: u64,
+    demo_tasks: usize,
+    demo_episodes: usize,
+    #[serde(default)]
+    distill: toml::Table,
+    #[serde(default)]
+    reptile: toml::Table,
+}
+
+/// A loaded recipe.
+#[derive(Clone, Debug)]
+pub struct MetaRecipe {
+    /// The file it came from.
+    pub path: PathBuf,
+    /// The meta-training task distribution.
+    pub tasks: Scenario,
+    /// A second distillation stream of the same tasks with short episodes
+    /// (more throw recoveries per sample), if any.
+    pub starts: Option<Scenario>,
+    /// Env steps of the distillation stage.
+    pub distill_steps: u64,
+    /// Env steps of the Reptile + GAIL stage.
+    pub meta_steps: u64,
+    /// Tasks AUTO demonstrates for the expert pool.
+    pub demo_tasks: usize,
+    /// AUTO episodes per demonstrated task.
+    pub demo_episodes: usize,
+    /// The distillation's configuration (the file's `[distill]` over
+    /// [`DistillConfig::default`]).
+    pub distill: DistillConfig,
+    /// The meta-learner's (the file's `[reptile]` over
+    /// [`ReptileConfig::reptile_gail`]); its `ppo` network and history are
+    /// the distilled student's.
+    pub reptile: ReptileConfig,
+}
+
+/// Why a recipe could not be loaded or trained.
+#[derive(Debug, thiserror::Error)]
+pub enum RecipeError {
+    /// The file could not be read.
+    #[error("cannot read recipe {path}")]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// The OS error.
+        source: std::io::Error,
+    },
+    /// The file's content was refused.
+    #[error("recipe {path}: {reason}")]
+    Invalid {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        reason: String,
+    },
+    /// A scenario named by the recipe did not load.
+    #[error("recipe {path}")]
+    Scenario {
+        /// The recipe file.
+        path: PathBuf,
+        /// Why the scenario was refused.
+        source: ScenarioError,
+    },
+    /// The distillation refused its inputs.
+    #[error(transparent)]
+    Distill(#[from] DistillError),
+    /// The expert pool could not be built.
+    #[error(transparent)]
+    Gail(#[from] GailError),
+    /// The meta-training stage failed.
+    #[error(transparent)]
+    Run(#[from] RunError),
+}
+
+impl MetaRecipe {
+    /// Reads and checks a recipe file.
+    pub fn load(path: impl AsRef<Path>) -> Result<MetaRecipe, RecipeError> {
+        let path = path.as_ref().to_path_buf();
+        let text = std::fs::read_to_string(&path).map_err(|source| RecipeError::Read {
+            path: path.clone(),
+            source,
+        })?;
+        let invalid = |reason: String| RecipeError::Invalid {
+            path: path.clone(),
+            reason,
+        };
+        let f: RecipeFile = toml::from_str(&text).map_err(|e| invalid(e.to_string()))?;
+        let dir = path.parent().unwrap_or(Path::new("."));
+        let scenario = |p: &Path| {
+            Scenario::load(dir.join(p)).map_err(|source| RecipeError::Scenario {
+                path: path.clone(),
+                source,
+            })
+        };
+        let tasks = scenario(&f.tasks)?;
+        let starts = f.starts.as_deref().map(scenario).transpose()?;
+        let distill: DistillConfig = overlay_table(&DistillConfig::default(), f.distill)
+            .map_err(|e| invalid(format!("[distill]: {e}")))?;
+        distill.validate().map_err(|e| invalid(e.to_string()))?;
+        let mut reptile: ReptileConfig = overlay_table(&ReptileConfig::reptile_gail(), f.reptile)
+            .map_err(|e| invalid(format!("[reptile]: {e}")))?;
+        // The second stage continues the student: same network, same history.
+        reptile.ppo.hidden = distill.hidden.clone();
+        reptile.ppo.activation = distill.activation;
+        reptile.ppo.history = distill.history;
+        reptile.validate().map_err(|e| invalid(e.to_string()))?;
+        if f.distill_steps == 0 || f.meta_steps == 0 || f.demo_tasks == 0 || f.demo_episodes == 0 {
+            return Err(invalid(
+                "distill_steps, meta_steps, demo_tasks and demo_episodes must be positive".into(),
+            ));
+        }
+        Ok(MetaRecipe {
+            path,
+            tasks,
+            starts,
+            distill_steps: f.distill_steps,
+            meta_steps: f.meta_steps,
+            demo_tasks: f.demo_tasks,
+            demo_episodes: f.demo_episodes,
+            distill,
+            reptile,
+        })
+    }
+
+    /// The recipe with every budget divided by `factor` (at least one
+    /// round / iteration each): `--quick` runs and tests.
+    pub fn scaled_down(&self, factor: u64) -> MetaRecipe {
+        let f = factor.max(1);
+        let mut r = self.clone();
+        r.distill_steps = (r.distill_steps / f).max(1);
+        r.meta_steps = (r.meta_steps / f).max(1);
+        r.demo_tasks = (r.demo_tasks / f as usize).max(1);
+        r
+    }
+}
+
+/// A trained network with its normaliser and input layout.
+#[derive(Clone, Debug)]
+pub struct Net {
+    /// Architecture.
+    pub model: ActorCritic,
+    /// Parameters `[actor | log_std | critic]`.
+    pub params: Vec<f32>,
+    /// Frozen normaliser.
+    pub normaliser: Normaliser,
+    /// Input layout.
+    pub history: HistorySpec,
+    /// Env steps of the stage that made it.
+    pub env_steps: u64,
+}
+
+/// Both stages' results.
+#[derive(Clone, Debug)]
+pub struct MetaTrained {
+    /// The distilled student (stage 1).
+    pub student: Net,
+    /// The meta-policy (stage 2).
+    pub meta: Net,
+    /// Pairs in the expert pool and its mean AUTO return.
+    pub pool: (usize, f64),
+}
+
+/// Trains `recipe` with `seed`: distillation, then Reptile + GAIL from the
+/// student. `log` hears one line per stage.
+pub fn train_meta(
+    recipe: &MetaRecipe,
+    seed: u64,
+    threads: usize,
+    log: &mut dyn FnMut(&str),
+) -> Result<MetaTrained, RecipeError> {
+    let cfg = &recipe.distill;
+    let mut d = Distiller::new(cfg.clone(), seed, recipe.distill_steps)?;
+    // Physics is cheap next to labelling: one env thread per stream (the
+    // labelling runs on the rayon pool).
+    let mut venvs = vec![VecEnv::new(
+        recipe.tasks.clone(),
+        cfg.n_envs,
+        training_seed_base(seed),
+        1,
+    )];
+    if let Some(s) = &recipe.starts {
+        // 2^20 episode seeds per stream, inside this seed's 2^24 block.
+        venvs.push(VecEnv::new(
+            s.clone(),
+            cfg.n_envs,
+            training_seed_base(seed) + (1 << 20),
+            1,
+        ));
+    }
+    for v in &venvs {
+        d.attach(v);
+    }
+    while d.env_steps < recipe.distill_steps {
+        d.round(&mut venvs);
+    }
+    drop(venvs);
+    log(&format!(
+        "seed {seed}: distilled {} env steps ({} rounds)",
+        d.env_steps, d.round
+    ));
+    let student = Net {
+        model: d.model.clone(),
+        params: d.params.clone(),
+        normaliser: d.normaliser.clone(),
+        history: cfg.history_spec(),
+        env_steps: d.env_steps,
+    };
+    let dist = TaskDistribution::new(recipe.tasks.clone(), recipe.reptile.zone_fraction);
+    let pool = ExpertPool::collect(
+        &mut Demonstrator::Auto,
+        &dist,
+        recipe.demo_tasks,
+        recipe.demo_episodes,
+        0.0,
+        seed,
+        student.history,
+    )?;
+    let pool_figures = (pool.pairs(), pool.mean_return());
+    let learner = Learner::ReptileGail {
+        cfg: recipe.reptile.clone(),
+        pool,
+    };
+    let start = Start {
+        model: student.model.clone(),
+        params: student.params.clone(),
+        normaliser: student.normaliser.clone(),
+    };
+    let t = train(
+        &learner,
+        Some(start),
+        seed,
+        recipe.meta_steps,
+        threads,
+        None,
+        &mut |_| {},
+    )?;
+    log(&format!(
+        "seed {seed}: Reptile + GAIL {} env steps over {} demonstrated pairs",
+        t.env_steps, pool_figures.0
+    ));
+    Ok(MetaTrained {
+        meta: Net {
+            model: t.model,
+            params: t.params,
+            normaliser: t.normaliser,
+            history: student.history,
+            env_steps: t.env_steps,
+        },
+        student,
+        pool: pool_figures,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn shipped() -> MetaRecipe {
+        MetaRecipe::load(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/policies/recipes/meta.toml"
+        ))
+        .unwrap()
+    }
+
+    #[test]
+    fn the_shipped_recipe_loads_with_the_students_network() {
+        let r = shipped();
+        assert_eq!(r.tasks.name, "tasks-wide");
+        assert_eq!(r.reptile.ppo.history, r.distill.history);
+        assert!(r.distill.history > 0);
+        assert!(r.reptile.gail.dagger);
+        assert_eq!(r.reptile.ppo.hidden, r.distill.hidden);
+    }
+
+    #[test]
+    fn a_tiny_recipe_trains_both_stages_deterministically() {
+        let mut r = shipped().scaled_down(1000);
+        r.distill.n_envs = 4;
+        r.distill.round_steps = 50;
+        r.reptile.tasks = 2;
+        r.reptile.inner_iters = 1;
+        let run = || train_meta(&r, 3, 1, &mut |_| {}).unwrap();
+        let (a, b) = (run(), run());
+        assert_eq!(a.meta.params, b.meta.params);
+        assert_ne!(a.meta.params, a.student.params, "stage 2 moved the student");
+        assert!(a.meta.params.iter().all(|v| v.is_finite()));
+        assert_eq!(a.meta.history, r.distill.history_spec());
+    }
+
+    #[test]
+    fn bad_recipes_are_refused_naming_the_problem() {
+        let dir = tempfile::tempdir().unwrap();
+        let write = |text: &str| {
+            let p = dir.path().join("r.toml");
+            std::fs::write(&p, text).unwrap();
+            p
+        };
+        let base = "tasks = \"t.toml\"\ndistill_steps = 10\nmeta_steps = 10\ndemo_tasks = 1\ndemo_episodes = 1\n";
+        std::fs::write(
+            dir.path().join("t.toml"),
+            "name = \"t\"\ndescription = \"d\"\n",
+        )
+        .unwrap();
+        assert!(MetaRecipe::load(write(base)).is_ok());
+        let e = MetaRecipe::load(write(&format!("{base}[distill]\nreplai = 2.0\n")))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("replai") && e.contains("r.toml"), "{e}");
+        let e = MetaRecipe::load(write(&base.replace("t.toml", "missing.toml"))).unwrap_err();
+        assert!(matches!(e, RecipeError::Scenario { .. }), "{e}");
+        let e = MetaRecipe::load(write(&base.replace("meta_steps = 10", "meta_steps = 0")))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("meta_steps"), "{e}");
+        let e = MetaRecipe::load(dir.path().join("none.toml")).unwrap_err();
+        assert!(matches!(e, RecipeError::Read { .. }));
+    }
+}
