@@ -30,6 +30,7 @@
 //! inputs or a diverged adaptation; 130 interrupted (nothing written).
 
 use std::cell::{Cell, RefCell};
+use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -54,7 +55,7 @@ use metafly::learn::eval::{EpisodeOutcome, EvalSummary};
 use metafly::mav::proto::{AckResult, Mode};
 use metafly::mav::tlog::TlogWriter;
 use metafly::mav::LinkStats;
-use metafly::policy::PolicyFile;
+use metafly::policy::{History, HistorySpec, PolicyFile};
 use metafly::sim::obs::{failure, Failure, FAILURE_REWARD};
 
 use super::fly::{runtime, seconds};
@@ -199,10 +200,25 @@ fn setup(a: &AdaptArgs) -> Result<Setup> {
 // Pure bookkeeping of the flights (no I/O).
 
 /// Builds the rollout's segments from the companion's events.
+///
+/// For a policy with a history it also rebuilds, exactly, the network
+/// input the sampler used at every state it acted on: a mirror [`History`]
+/// takes every answered [`Step`](metafly::companion::Step) in event order
+/// (the observation and the action the sampler returned), and is reset
+/// wherever the Step says the companion reset the policy's history
+/// (`history_reset`). The mirror sees every answered state, also those
+/// whose transition is left out of the rollout, since they are in the
+/// policy's past all the same. A truncated segment's bootstrap input is the
+/// mirror's view of its last state had the history gone on.
 #[derive(Debug, Default)]
 pub struct Collector {
     pairer: Pairer,
-    open: Option<(Segment, Transition)>,
+    open: Option<(Segment, Transition, Vec<f64>)>,
+    /// The sampler's history as the companion drove it.
+    mirror: Option<History>,
+    /// The last states seen: time stamp, the input the policy used (if it
+    /// acted), the input had its history gone on.
+    recent: VecDeque<(u32, Option<Vec<f64>>, Vec<f64>)>,
     /// Finished segments.
     pub segments: Vec<Segment>,
     /// Transitions collected (flight steps under the policy's control).
@@ -214,11 +230,20 @@ pub struct Collector {
 }
 
 impl Collector {
-    /// A collector of at most `budget` transitions.
+    /// A collector of at most `budget` transitions for a memoryless policy.
     pub fn new(budget: usize) -> Self {
         Collector {
             budget,
             ..Collector::default()
+        }
+    }
+
+    /// A collector for a sampler over the history layout `spec`, created
+    /// when that sampler starts flying (both histories start empty).
+    pub fn with_history(budget: usize, spec: HistorySpec) -> Self {
+        Collector {
+            mirror: (!spec.is_none()).then(|| History::new(spec)),
+            ..Collector::new(budget)
         }
     }
 
@@ -238,11 +263,46 @@ impl Collector {
                 self.pairer.reset();
             }
             e => {
+                if let Event::Step(s) = e {
+                    self.mirror_step(s);
+                }
                 if let Some(tr) = self.pairer.on_event(e) {
                     self.on_transition(tr);
                 }
             }
         }
+    }
+
+    /// Advances the mirror history by one state, as the sampler did.
+    fn mirror_step(&mut self, s: &metafly::companion::Step) {
+        let Some(h) = &mut self.mirror else {
+            return;
+        };
+        let d = h.spec().input_dim();
+        let mut gone_on = vec![0.0; d];
+        h.features(&s.obs, &mut gone_on);
+        let used = s.action.map(|a| {
+            if s.history_reset {
+                h.reset();
+            }
+            let mut x = vec![0.0; d];
+            h.features(&s.obs, &mut x);
+            h.push(&s.obs, a.map(|v| v.clamp(-1.0, 1.0)));
+            x
+        });
+        if self.recent.len() == 3 {
+            self.recent.pop_front();
+        }
+        self.recent.push_back((s.time_boot_ms, used, gone_on));
+    }
+
+    /// The mirror's inputs of the state stamped `t`: (used, gone on).
+    fn inputs_of(&self, t: u32) -> Option<(&Option<Vec<f64>>, &Vec<f64>)> {
+        self.recent
+            .iter()
+            .rev()
+            .find(|r| r.0 == t)
+            .map(|r| (&r.1, &r.2))
     }
 
     fn on_transition(&mut self, tr: Transition) {
@@ -254,37 +314,52 @@ impl Collector {
         if self.full() {
             return;
         }
+        // With a history: the input the sampler used at `from` and the one
+        // it would use at `to`; without both the pair cannot be trained on.
+        let inputs = match &self.mirror {
+            None => Some((Vec::new(), Vec::new())),
+            Some(_) => match (
+                self.inputs_of(tr.from.time_boot_ms),
+                self.inputs_of(tr.to.time_boot_ms),
+            ) {
+                (Some((Some(used), _)), Some((_, gone_on))) => {
+                    Some((used.clone(), gone_on.clone()))
+                }
+                _ => None,
+            },
+        };
+        let Some((input, next_input)) = inputs else {
+            self.skipped += 1;
+            self.close();
+            return;
+        };
         let continues = self
             .open
             .as_ref()
-            .is_some_and(|(_, last)| last.to.time_boot_ms == tr.from.time_boot_ms);
+            .is_some_and(|(_, last, _)| last.to.time_boot_ms == tr.from.time_boot_ms);
         if !continues {
             self.close();
         }
-        let (seg, last) = self.open.get_or_insert_with(|| {
-            (
-                Segment {
-                    obs: Vec::new(),
-                    actions: Vec::new(),
-                    end: SegmentEnd::Terminal,
-                },
-                tr.clone(),
-            )
-        });
+        let (seg, last, last_input) = self
+            .open
+            .get_or_insert_with(|| (Segment::new(SegmentEnd::Terminal), tr.clone(), Vec::new()));
         seg.obs.push(tr.from.obs);
         seg.actions.push(action);
+        seg.inputs.extend_from_slice(&input);
         *last = tr;
+        *last_input = next_input;
         self.steps += 1;
     }
 
     /// Ends the open segment: terminal on a failure state, else truncated.
     pub fn close(&mut self) {
-        if let Some((mut seg, last)) = self.open.take() {
+        if let Some((mut seg, last, last_input)) = self.open.take() {
             seg.end = if failure(&last.to.obs).is_some() {
                 SegmentEnd::Terminal
             } else {
                 SegmentEnd::Truncated {
                     last_obs: last.to.obs,
+                    last_input,
                 }
             };
             self.segments.push(seg);
@@ -851,7 +926,7 @@ async fn online(a: &AdaptArgs, s: Setup) -> Result<ExitCode> {
             on.restart(Pilot::Policy);
         }
         b.set_message("flying");
-        let mut c = Collector::new(steps_per_inner);
+        let mut c = Collector::with_history(steps_per_inner, policy.history());
         let ended = on
             .run(std::future::pending(), |e| {
                 c.on_event(e);
@@ -1013,6 +1088,7 @@ mod tests {
             obs,
             action: thrust.map(|u| u.map(|v| 2.0 * v - 1.0)),
             thrust_setpoint: thrust,
+            history_reset: false,
         }))
     }
 
@@ -1051,7 +1127,13 @@ mod tests {
         assert_eq!(segs[0].actions, vec![[0.0, 0.0]; 3]);
         let mut last = [0.0; 8];
         last[0] = 5.0;
-        assert_eq!(segs[0].end, SegmentEnd::Truncated { last_obs: last });
+        assert_eq!(
+            segs[0].end,
+            SegmentEnd::Truncated {
+                last_obs: last,
+                last_input: vec![]
+            }
+        );
         assert_eq!(c.skipped, 2);
     }
 
@@ -1072,6 +1154,7 @@ mod tests {
             obs: fail,
             action: Some([0.0, 0.0]),
             thrust_setpoint: Some([0.5, 0.5]),
+            history_reset: false,
         })));
         c.on_event(&servo(17 * 8, [1500, 1500]));
         c.on_event(&Event::VehicleMode {

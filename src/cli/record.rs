@@ -426,6 +426,7 @@ mod tests {
             obs,
             action: None,
             thrust_setpoint: None,
+            history_reset: false,
         }))
     }
 

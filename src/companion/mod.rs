@@ -492,6 +492,11 @@ pub struct Step {
     pub action: Option<Action>,
     /// The thrust sent [rear, front], if any.
     pub thrust_setpoint: Option<[f32; 2]>,
+    /// The policy's history was reset just before it acted on this state
+    /// (always false when `action` is `None`): with it, a listener can
+    /// rebuild exactly the inputs a history policy saw (on-site adaptation
+    /// trains on them) without re-deriving the companion's reset rules.
+    pub history_reset: bool,
 }
 
 /// Why the companion is done.
@@ -1387,6 +1392,7 @@ impl Companion {
                     obs,
                     action: None,
                     thrust_setpoint: None,
+                    history_reset: false,
                 })));
             }
             return;
@@ -1424,6 +1430,7 @@ impl Companion {
                 obs,
                 action: Some(action),
                 thrust_setpoint: Some(thrust_setpoint),
+                history_reset: !continuous,
             })));
         }
     }

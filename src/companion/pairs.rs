@@ -133,6 +133,7 @@ mod tests {
             obs: [t as f64 / 1000.0; 8],
             action: thrust.map(|u| u.map(thrust_to_action)),
             thrust_setpoint: thrust,
+            history_reset: false,
         }
     }
 

@@ -1594,6 +1594,25 @@ fn the_policy_history_is_reset_at_each_break_in_the_flight_and_only_then() {
         "{log}"
     );
     assert!(r.c.stats().history_resets >= 4);
+    // Every answered Step reports whether the history was reset before it:
+    // the same sequence the policy saw.
+    let flags: String = r
+        .events
+        .iter()
+        .filter_map(|e| match e {
+            Event::Step(s) if s.action.is_some() => Some(if s.history_reset { "Ra" } else { "a" }),
+            Event::Step(s) => {
+                assert!(!s.history_reset);
+                None
+            }
+            _ => None,
+        })
+        .collect();
+    assert_eq!(
+        flags,
+        ["Ra", "Raaaaaaaaaa", "", "aa", "Raaa", &log].concat(),
+        "reset flags of the Step events"
+    );
 }
 
 #[test]

@@ -103,12 +103,13 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
-use super::demos::Demos;
+use super::demos::{DemoPair, Demos};
 use super::eval::EvalSummary;
 use super::gail::{Discriminator, ExpertData, GailConfig, GailError, DISC_IN};
 use super::ppo::gae;
 use crate::frames::ACTION_MAPPING;
 use crate::nn::{clip_grad_norm, Adam, AdamConfig, InitGains, Mlp, MlpWorkspace};
+use crate::policy::history::{HistorySpec, PAD_ACTION};
 use crate::policy::{MlpPolicy, Normaliser, Policy, PolicyFile, PolicyFileError};
 use crate::sim::env::Env;
 use crate::sim::scenario::Scenario;
@@ -321,12 +322,22 @@ pub enum AdaptError {
         /// The policy's (this build's) layout.
         expected: String,
     },
-    /// The policy reads a history of past steps, which on-site adaptation
-    /// does not rebuild from flights and demonstrations yet.
+    /// The policy reads a history, and the demonstrations' sequence cannot
+    /// give the inputs it would have seen (see [`check_demos_for_history`]).
     #[error(
-        "the policy reads a history of {len} past steps (metafly-policy/2); on-site adaptation of history policies is not supported by this build"
+        "demonstration pair {pair} (episode {episode}, t {t}): field {field}: {what}; the policy reads a history of {len} past steps, so every demo episode must hold its steps from t = 0 on, in order and without gaps, to rebuild the inputs it would have seen"
     )]
-    HistoryPolicy {
+    DemoHistory {
+        /// 1-based index of the offending pair in the file's order.
+        pair: usize,
+        /// Its episode.
+        episode: u32,
+        /// Its step index.
+        t: u32,
+        /// The field at fault (`t` or `episode`).
+        field: &'static str,
+        /// What is wrong.
+        what: String,
         /// The policy's history length.
         len: usize,
     },
@@ -382,8 +393,25 @@ pub struct Segment {
     pub obs: Vec<Obs>,
     /// Exactly what [`Sampler::act`] returned for each observation.
     pub actions: Vec<Action>,
+    /// For a policy with a history: the unnormalised network input the
+    /// sampler computed at each observation ([`Sampler::last_input`]),
+    /// `input_dim` values each, row-major. Empty for a memoryless policy,
+    /// whose input is the observation. See the module docs.
+    pub inputs: Vec<f64>,
     /// How the piece ended.
     pub end: SegmentEnd,
+}
+
+impl Segment {
+    /// An empty segment ending `end`.
+    pub fn new(end: SegmentEnd) -> Segment {
+        Segment {
+            obs: Vec::new(),
+            actions: Vec::new(),
+            inputs: Vec::new(),
+            end,
+        }
+    }
 }
 
 /// How a [`Segment`] ended.
@@ -397,11 +425,19 @@ pub enum SegmentEnd {
     Truncated {
         /// The observation after the last recorded action.
         last_obs: Obs,
+        /// For a policy with a history: the network input at `last_obs` had
+        /// the flight gone on, i.e. after the segment's last step entered
+        /// the history ([`Sampler::input_at`]); the critic's bootstrap
+        /// reads it. Empty for a memoryless policy.
+        last_input: Vec<f64>,
     },
 }
 
 /// The stochastic rollout policy of the next inner step:
-/// `clip(μ(s) + σ ε, −1, 1)` with the adapter's current actor and σ.
+/// `clip(μ(s) + σ ε, −1, 1)` with the adapter's current actor and σ. With
+/// a history policy it keeps the policy's [`crate::policy::History`]
+/// exactly as [`MlpPolicy`] does (same `reset` and `history_break`), except
+/// that what enters it is the action flown, the sample.
 #[derive(Clone, Debug)]
 pub struct Sampler {
     policy: MlpPolicy,
@@ -420,12 +456,32 @@ impl Sampler {
     pub fn std(&self) -> [f32; ACT_DIM] {
         self.std
     }
+
+    /// The history layout of the inputs.
+    pub fn history_spec(&self) -> HistorySpec {
+        self.policy.history_spec()
+    }
+
+    /// The unnormalised network input of the last [`Policy::act`] call
+    /// (`history_spec().input_dim()` values): what a [`Segment`] records.
+    pub fn last_input(&self) -> &[f64] {
+        self.policy.input()
+    }
+
+    /// The network input at `obs` if the flight goes on from here (the
+    /// history so far; nothing is recorded): a truncated segment's
+    /// `last_input`.
+    pub fn input_at(&self, obs: &Obs) -> Vec<f64> {
+        let mut out = vec![0.0; self.history_spec().input_dim()];
+        self.policy.history().features(obs, &mut out);
+        out
+    }
 }
 
 impl Policy for Sampler {
     fn act(&mut self, obs: &Obs) -> Action {
         let mu = self.policy.mean(obs);
-        std::array::from_fn(|k| {
+        let a = std::array::from_fn(|k| {
             let e: f64 = self.rng.sample(StandardNormal);
             let a = mu[k] + self.std[k] * e as f32;
             // A NaN mean (only from a NaN observation) flies hover thrust.
@@ -434,8 +490,70 @@ impl Policy for Sampler {
             } else {
                 a.clamp(-1.0, 1.0)
             }
-        })
+        });
+        self.policy.record(obs, a);
+        a
     }
+
+    fn reset(&mut self) {
+        self.policy.reset();
+    }
+
+    fn history_break(&mut self) {
+        self.policy.history_break();
+    }
+}
+
+/// Checks that demonstrations can give a policy reading the history `spec`
+/// the inputs it would have seen at every pair: every episode's pairs must
+/// be contiguous in the file and run `t = 0, 1, 2, …` without a gap (the
+/// inputs are rebuilt by [`crate::policy::history::replay_inputs`], which
+/// would silently restart the history at a gap or a missing start and so
+/// train on inputs no flight produces). Always true for a memoryless
+/// policy.
+pub fn check_demos_for_history(spec: HistorySpec, pairs: &[DemoPair]) -> Result<(), AdaptError> {
+    if spec.is_none() {
+        return Ok(());
+    }
+    let mut seen = std::collections::HashSet::new();
+    let mut last: Option<&DemoPair> = None;
+    for (i, p) in pairs.iter().enumerate() {
+        let err = |field, what: String| AdaptError::DemoHistory {
+            pair: i + 1,
+            episode: p.episode,
+            t: p.t,
+            field,
+            what,
+            len: spec.len,
+        };
+        match last {
+            Some(q) if q.episode == p.episode => {
+                if p.t != q.t.wrapping_add(1) {
+                    return Err(err(
+                        "t",
+                        format!("expected {} after t {} of the same episode", q.t + 1, q.t),
+                    ));
+                }
+            }
+            _ => {
+                if !seen.insert(p.episode) {
+                    return Err(err(
+                        "episode",
+                        "the episode appeared earlier in the file, then another one".into(),
+                    ));
+                }
+                if p.t != 0 {
+                    return Err(err(
+                        "t",
+                        "the episode's first pair must have t 0 (its earlier steps are missing)"
+                            .into(),
+                    ));
+                }
+            }
+        }
+        last = Some(p);
+    }
+    Ok(())
 }
 
 /// Figures of one inner step.
@@ -579,9 +697,12 @@ pub struct Adapter {
     /// The actor parameters that may change (ranges of the actor's).
     trainable: Vec<std::ops::Range<usize>>,
     normaliser: Normaliser,
+    /// The policy's input layout (memoryless or a history).
+    history: HistorySpec,
     disc: Discriminator,
     expert: ExpertData,
-    /// Demo observations normalised by the policy's normaliser.
+    /// The policy's network inputs at the demo pairs (with a history:
+    /// rebuilt from the demo sequence), normalised by its normaliser.
     expert_x: Vec<f32>,
     expert_rows: Vec<f32>,
     adam: Adam<f32>,
@@ -632,11 +753,6 @@ impl Adapter {
         seed: u64,
     ) -> Result<Adapter, AdaptError> {
         cfg.validate()?;
-        if !policy.history().is_none() {
-            return Err(AdaptError::HistoryPolicy {
-                len: policy.history().len,
-            });
-        }
         if demos.header.obs_layout != OBS_LAYOUT {
             return Err(AdaptError::ObsLayout {
                 found: demos.header.obs_layout.clone(),
@@ -649,8 +765,10 @@ impl Adapter {
                 expected: ACTION_MAPPING.into(),
             });
         }
+        let history = policy.history();
+        check_demos_for_history(history, &demos.pairs)?;
         // Failure ends only matter for DAC's absorbing rows, which are off.
-        let expert = ExpertData::from_pairs(&demos.pairs, u32::MAX)?;
+        let expert = ExpertData::with_history(&demos.pairs, u32::MAX, history)?;
         let (early_steps, early_weight) = (cfg.bc_early_steps, cfg.bc_early_weight);
         let model = policy.model();
         let actor = model.actor.clone();
@@ -683,8 +801,12 @@ impl Adapter {
         let normaliser = policy.normaliser().clone();
         let disc = Discriminator::new(&cfg.disc, expert.normaliser(), seed)?;
         let expert_rows = expert.rows(&disc, false);
-        let mut expert_x = vec![0.0f32; expert.len() * OBS_DIM];
-        normaliser.apply_rows(&expert.obs, &mut expert_x);
+        let mut expert_x = vec![0.0f32; expert.len() * history.input_dim()];
+        if history.is_none() {
+            normaliser.apply_rows(&expert.obs, &mut expert_x);
+        } else {
+            normaliser.apply_flat(&expert.inputs, &mut expert_x);
+        }
         let adam = Adam::new(
             params.len(),
             AdamConfig {
@@ -728,6 +850,7 @@ impl Adapter {
             critic,
             params,
             normaliser,
+            history,
             disc,
             expert,
             expert_x,
@@ -781,6 +904,11 @@ impl Adapter {
         self.actor.n_params()
     }
 
+    /// Network inputs per step (`8 + 10·H`).
+    fn in_dim(&self) -> usize {
+        self.history.input_dim()
+    }
+
     fn log_std(&self) -> [f32; ACT_DIM] {
         let a = self.a_len();
         std::array::from_fn(|k| self.params[a + k])
@@ -790,7 +918,12 @@ impl Adapter {
     pub fn sampler(&self, seed: u64) -> Sampler {
         let a = self.a_len();
         Sampler {
-            policy: MlpPolicy::new(&self.actor, &self.params[..a], self.normaliser.clone()),
+            policy: MlpPolicy::with_history(
+                &self.actor,
+                &self.params[..a],
+                self.normaliser.clone(),
+                self.history,
+            ),
             std: self.log_std().map(f32::exp),
             rng: ChaCha8Rng::seed_from_u64(seed ^ 0x7361_6d70),
             step: self.steps_done,
@@ -827,10 +960,11 @@ impl Adapter {
             );
         }
         prov.evaluation = Some(ev);
-        PolicyFile::new(
+        PolicyFile::with_history(
             self.base.model().clone(),
             params,
             self.normaliser.clone(),
+            self.history,
             prov,
         )
         .expect("the input's architecture with finite parameters (rollbacks keep them finite)")
@@ -967,24 +1101,34 @@ impl Adapter {
             {
                 return Err(bad(i, format!("action {k} is not finite")));
             }
-            if let SegmentEnd::Truncated { last_obs } = &s.end {
+            if let SegmentEnd::Truncated { last_obs, .. } = &s.end {
                 if last_obs.iter().any(|v| !v.is_finite()) {
                     return Err(bad(i, "last_obs is not finite".into()));
                 }
             }
+            self.check_inputs(s).map_err(|w| bad(i, w))?;
             n += s.obs.len();
         }
         if n == 0 {
             return Err(AdaptError::NoSamples { step });
         }
+        let d = self.in_dim();
         let mut obs: Vec<Obs> = Vec::with_capacity(n);
+        let mut raw: Vec<f64> = Vec::with_capacity(n * d);
         let mut actions = Vec::with_capacity(n * ACT_DIM);
         let mut dones = vec![false; n];
         let mut bootstrap = vec![0.0f32; n];
-        let mut truncated: Vec<(usize, Obs)> = Vec::new();
+        let mut truncated: Vec<usize> = Vec::new();
+        let mut last_raw: Vec<f64> = Vec::new();
         let mut terminal = 0;
         for s in rollout.iter().filter(|s| !s.obs.is_empty()) {
             obs.extend_from_slice(&s.obs);
+            if s.inputs.is_empty() {
+                // Memoryless (checked above): the input is the observation.
+                s.obs.iter().for_each(|o| raw.extend_from_slice(o));
+            } else {
+                raw.extend_from_slice(&s.inputs);
+            }
             for a in &s.actions {
                 actions.extend(a.iter().map(|v| v.clamp(-1.0, 1.0)));
             }
@@ -992,11 +1136,21 @@ impl Adapter {
             dones[last] = true;
             match &s.end {
                 SegmentEnd::Terminal => terminal += 1,
-                SegmentEnd::Truncated { last_obs } => truncated.push((last, *last_obs)),
+                SegmentEnd::Truncated {
+                    last_obs,
+                    last_input,
+                } => {
+                    truncated.push(last);
+                    if last_input.is_empty() {
+                        last_raw.extend_from_slice(last_obs);
+                    } else {
+                        last_raw.extend_from_slice(last_input);
+                    }
+                }
             }
         }
-        let mut x = vec![0.0f32; n * OBS_DIM];
-        self.normaliser.apply_rows(&obs, &mut x);
+        let mut x = vec![0.0f32; n * d];
+        self.normaliser.apply_flat(&raw, &mut x);
         let a = self.a_len();
         let mut ws = MlpWorkspace::new();
         let means = self.actor.forward_batch(&self.params[..a], &x, &mut ws);
@@ -1018,12 +1172,11 @@ impl Adapter {
         let cp = &self.params[a + ACT_DIM..];
         let values = self.critic.forward_batch(cp, &x, &mut ws).to_vec();
         if !truncated.is_empty() {
-            let last: Vec<Obs> = truncated.iter().map(|t| t.1).collect();
-            let mut lx = vec![0.0f32; last.len() * OBS_DIM];
-            self.normaliser.apply_rows(&last, &mut lx);
+            let mut lx = vec![0.0f32; last_raw.len()];
+            self.normaliser.apply_flat(&last_raw, &mut lx);
             let v = self.critic.forward_batch(cp, &lx, &mut ws);
-            for ((i, _), &v) in truncated.iter().zip(v) {
-                bootstrap[*i] = self.cfg.gamma as f32 * v;
+            for (&i, &v) in truncated.iter().zip(v) {
+                bootstrap[i] = self.cfg.gamma as f32 * v;
             }
         }
         let mut rows = Vec::with_capacity(n * DISC_IN);
@@ -1044,6 +1197,90 @@ impl Adapter {
             dones,
             terminal,
         })
+    }
+
+    /// Checks a segment's network inputs against its own sequence (see the
+    /// module docs, "Policies with a history"): one row per observation,
+    /// each starting with its observation, finite, and each row's history
+    /// either empty (reset) or the previous row's shifted by this
+    /// segment's previous step; the same for a truncated end's
+    /// `last_input`. The first row's past precedes the segment and is taken
+    /// as recorded.
+    fn check_inputs(&self, s: &Segment) -> Result<(), String> {
+        const E: usize = OBS_DIM + ACT_DIM;
+        let d = self.in_dim();
+        let h = self.history.len;
+        let last_input = match &s.end {
+            SegmentEnd::Truncated {
+                last_obs,
+                last_input,
+            } if !(h == 0 && last_input.is_empty()) => Some((last_obs, last_input)),
+            _ => None,
+        };
+        if s.inputs.is_empty() && last_input.is_none() {
+            if h == 0 || s.obs.is_empty() {
+                return Ok(());
+            }
+            return Err(format!(
+                "inputs: none, but the policy reads a history of {h} past steps and must be trained on the {d} inputs the sampler used at each step"
+            ));
+        }
+        if s.inputs.len() != s.obs.len() * d {
+            return Err(format!(
+                "inputs: {} values for {} observations of {d} inputs each",
+                s.inputs.len(),
+                s.obs.len()
+            ));
+        }
+        let pad = PAD_ACTION.map(f64::from);
+        let is_pad = |e: &[f64]| e[..OBS_DIM].iter().all(|&v| v == 0.0) && e[OBS_DIM..] == pad;
+        let n = s.obs.len();
+        let rows: Vec<&[f64]> = s.inputs.chunks_exact(d).collect();
+        let name = |k: usize| {
+            if k < n {
+                format!("inputs row {k}")
+            } else {
+                "last_input".to_string()
+            }
+        };
+        // Row k (k = n: last_input) at observation `obs`.
+        let check = |k: usize, row: &[f64], obs: &Obs| -> Result<(), String> {
+            if let Some(i) = row.iter().position(|v| !v.is_finite()) {
+                return Err(format!("{}: value {i} is not finite", name(k)));
+            }
+            if row[..OBS_DIM] != obs[..] {
+                return Err(format!("{}: does not start with its observation", name(k)));
+            }
+            if k == 0 || h == 0 {
+                return Ok(());
+            }
+            let (prev, prev_obs, prev_a) = (rows[k - 1], &s.obs[k - 1], &s.actions[k - 1]);
+            // The same arithmetic as History::features, so equality is exact.
+            let newest = &row[OBS_DIM..OBS_DIM + E];
+            let continued = (0..OBS_DIM).all(|i| newest[i] == obs[i] - prev_obs[i])
+                && (0..ACT_DIM)
+                    .all(|i| newest[OBS_DIM + i] == f64::from(prev_a[i].clamp(-1.0, 1.0)))
+                && row[OBS_DIM + E..] == prev[OBS_DIM..d - E];
+            let reset = row[OBS_DIM..].chunks_exact(E).all(is_pad);
+            if continued || reset {
+                Ok(())
+            } else {
+                Err(format!(
+                    "{}: its history is neither empty nor the previous row's continued by the previous step",
+                    name(k)
+                ))
+            }
+        };
+        for (k, (row, o)) in rows.iter().zip(&s.obs).enumerate() {
+            check(k, row, o)?;
+        }
+        if let Some((last_obs, li)) = last_input {
+            if li.len() != d {
+                return Err(format!("last_input: {} values, expected {d}", li.len()));
+            }
+            check(n, li, last_obs)?;
+        }
+        Ok(())
     }
 
     /// Discriminator pretraining: demo pairs against the unadapted
@@ -1122,7 +1359,7 @@ impl Adapter {
         let a = self.a_len();
         let m = self.cfg.bc_batch;
         let mut ws = MlpWorkspace::new();
-        let mut xb = Vec::with_capacity(m * OBS_DIM);
+        let mut xb = Vec::with_capacity(m * self.in_dim());
         let mut ab = Vec::with_capacity(m * ACT_DIM);
         let mut d = vec![0.0f32; m * ACT_DIM];
         let mut g = vec![0.0f32; a];
@@ -1204,7 +1441,8 @@ impl Adapter {
                     .partition_point(|&c| c <= u)
                     .min(self.expert.len() - 1)
             };
-            xb.extend_from_slice(&self.expert_x[k * OBS_DIM..(k + 1) * OBS_DIM]);
+            let d = self.in_dim();
+            xb.extend_from_slice(&self.expert_x[k * d..(k + 1) * d]);
             ab.extend_from_slice(&self.expert.actions[k]);
         }
     }
@@ -1244,7 +1482,8 @@ impl Adapter {
         gae_run(&b.values, adv, &mut returns);
         let mut perm: Vec<usize> = (0..n).collect();
         let bs = cfg.ppo_batch.min(n);
-        let mut xb = Vec::with_capacity(bs * OBS_DIM);
+        let d = self.in_dim();
+        let mut xb = Vec::with_capacity(bs * d);
         let mut rb = Vec::with_capacity(bs);
         let mut dv = vec![0.0f32; bs];
         // Critic warm-up: regress on the λ-returns, then recompute them
@@ -1257,7 +1496,7 @@ impl Adapter {
                     xb.clear();
                     rb.clear();
                     for &i in chunk {
-                        xb.extend_from_slice(&b.x[i * OBS_DIM..(i + 1) * OBS_DIM]);
+                        xb.extend_from_slice(&b.x[i * d..(i + 1) * d]);
                         rb.push(returns[i]);
                     }
                     let v = self
@@ -1303,7 +1542,7 @@ impl Adapter {
                 advb.clear();
                 rb.clear();
                 for &i in chunk {
-                    xb.extend_from_slice(&b.x[i * OBS_DIM..(i + 1) * OBS_DIM]);
+                    xb.extend_from_slice(&b.x[i * d..(i + 1) * d]);
                     ab.extend_from_slice(&b.actions[i * ACT_DIM..(i + 1) * ACT_DIM]);
                     lpo.push(b.logp[i]);
                     advb.push(adv[i]);
@@ -1450,7 +1689,9 @@ fn normalise(x: &mut [f32]) {
 /// Flies `sampler` on episodes of `scenario` (seeds `seed, seed + 1, …`)
 /// for exactly `steps` env steps (0 → no segment) and returns the pieces:
 /// failures end [`SegmentEnd::Terminal`], time limits and the budget's cut
-/// [`SegmentEnd::Truncated`].
+/// [`SegmentEnd::Truncated`]. The sampler's history follows evaluation's
+/// rules (reset at each episode, broken after its first step, which spans
+/// the throw); a history sampler's inputs are recorded as it computed them.
 pub fn collect_offline(
     scenario: &Scenario,
     sampler: &mut Sampler,
@@ -1461,17 +1702,22 @@ pub fn collect_offline(
     let mut out = Vec::new();
     let mut left = steps;
     let mut episode = 0u64;
+    let with_inputs = !sampler.history_spec().is_none();
     while left > 0 {
         let mut obs = scenario.reset(&mut env, seed.wrapping_add(episode));
         episode += 1;
-        let mut seg = Segment {
-            obs: Vec::new(),
-            actions: Vec::new(),
-            end: SegmentEnd::Terminal,
-        };
+        // The same history rules as evaluation (`learn::eval::run_episode`).
+        sampler.reset();
+        let mut seg = Segment::new(SegmentEnd::Terminal);
         loop {
             let a = sampler.act(&obs);
+            if with_inputs {
+                seg.inputs.extend_from_slice(sampler.last_input());
+            }
             let r = env.step(a);
+            if env.steps() == 1 {
+                sampler.history_break();
+            }
             seg.obs.push(obs);
             seg.actions.push(a);
             left -= 1;
@@ -1480,7 +1726,14 @@ pub fn collect_offline(
                 seg.end = if r.failure.is_some() {
                     SegmentEnd::Terminal
                 } else {
-                    SegmentEnd::Truncated { last_obs: obs }
+                    SegmentEnd::Truncated {
+                        last_obs: obs,
+                        last_input: if with_inputs {
+                            sampler.input_at(&obs)
+                        } else {
+                            Vec::new()
+                        },
+                    }
                 };
                 break;
             }
@@ -1527,13 +1780,30 @@ mod tests {
     use crate::learn::demos::DemoHeader;
     use crate::learn::meta::demo_seed_base;
     use crate::nn::{Activation, ActorCritic};
-    use crate::policy::Provenance;
+    use crate::policy::{History, Provenance};
 
     fn small_policy(seed: u64) -> PolicyFile {
         let model = ActorCritic::mlp_64x64(OBS_DIM, ACT_DIM, Activation::Tanh);
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let params = model.init::<f32, _>(-0.5, &mut rng);
         PolicyFile::new(model, params, Normaliser::identity(), Provenance::default()).unwrap()
+    }
+
+    /// A random policy over a history of `h` steps, with a normaliser that
+    /// is not the identity (so that normalisation is exercised).
+    fn history_policy(seed: u64, h: usize) -> PolicyFile {
+        let spec = HistorySpec::new(h);
+        let d = spec.input_dim();
+        let model = ActorCritic::mlp_64x64(d, ACT_DIM, Activation::Tanh);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let params = model.init::<f32, _>(-0.5, &mut rng);
+        let mut stats = crate::policy::RunningStats::new(d);
+        for _ in 0..50 {
+            let x: Vec<f64> = (0..d).map(|_| rng.random_range(-0.5..0.5)).collect();
+            stats.push(&x);
+        }
+        let norm = Normaliser::from_stats(&stats).unwrap();
+        PolicyFile::with_history(model, params, norm, spec, Provenance::default()).unwrap()
     }
 
     fn meta() -> PolicyFile {
@@ -1596,17 +1866,18 @@ mod tests {
             Segment {
                 obs: vec![o(0.1), o(0.2), o(0.3)],
                 actions: vec![[0.1, 0.2], [1.0, -1.0], [0.0, 0.5]],
+                inputs: vec![],
                 end: SegmentEnd::Terminal,
             },
-            Segment {
-                obs: vec![],
-                actions: vec![],
-                end: SegmentEnd::Terminal,
-            },
+            Segment::new(SegmentEnd::Terminal),
             Segment {
                 obs: vec![o(-0.1), o(-0.2)],
                 actions: vec![[0.3, 0.3], [2.0, -0.2]],
-                end: SegmentEnd::Truncated { last_obs: last },
+                inputs: vec![],
+                end: SegmentEnd::Truncated {
+                    last_obs: last,
+                    last_input: vec![],
+                },
             },
         ];
         let b = ad.build_batch(&rollout, 1).unwrap();
@@ -1851,6 +2122,281 @@ mod tests {
         );
         assert_eq!(choose(&before, &after), Choice::Adapted);
         assert_eq!(choose(&after, &before), Choice::Original);
+    }
+
+    /// The network inputs of a history policy over `segs` by the documented
+    /// rules, independently of the sampler: each segment is one episode's
+    /// run of steps at `t0[i]..` (a gap in t = steps flown by someone else).
+    fn replayed(spec: HistorySpec, segs: &[Segment], t: &[Vec<u32>], episode: &[u32]) -> Vec<f64> {
+        use crate::policy::history::{replay_inputs, RecordedStep};
+        replay_inputs(
+            spec,
+            segs.iter().zip(t).zip(episode).flat_map(|((s, t), &e)| {
+                s.obs
+                    .iter()
+                    .zip(&s.actions)
+                    .zip(t)
+                    .map(move |((o, a), &t)| RecordedStep {
+                        episode: e,
+                        t,
+                        obs: o,
+                        action: *a,
+                    })
+            }),
+        )
+    }
+
+    #[test]
+    fn a_history_learner_trains_on_exactly_the_inputs_the_sampler_flew() {
+        let spec = HistorySpec::new(3);
+        let d = spec.input_dim();
+        let policy = history_policy(11, 3);
+        // Hover-like means (the output layer's weights shrunk) so that the
+        // random network flies the 30 steps without crashing.
+        let mut policy = policy;
+        {
+            let model = policy.model().clone();
+            let mut p = policy.params().to_vec();
+            let parts = model.split_mut(&mut p);
+            model
+                .actor
+                .layer_mut(parts.actor, 2)
+                .w
+                .iter_mut()
+                .for_each(|w| *w *= 0.05);
+            policy = PolicyFile::with_history(
+                model,
+                p,
+                policy.normaliser().clone(),
+                spec,
+                Provenance::default(),
+            )
+            .unwrap();
+        }
+        let sc = Scenario::shipped("heavy").unwrap();
+        let mut ad = Adapter::new(&policy, &demos("heavy", 1), fast_cfg(), 2).unwrap();
+        let mut s = ad.sampler(5);
+        // One episode flown by hand: the sampler from the throw (t = 0) to
+        // t = 11, a hand-back (AUTO flies t = 12..19, the sampler is not
+        // asked), then the sampler again from a fresh history, as the
+        // companion resets it when it takes control back.
+        let mut env = Env::new(sc.params);
+        let seed = 4242;
+        let mut obs = sc.reset(&mut env, seed);
+        let mut auto = crate::control::ObsPilot::new(&sc.episode_params(seed));
+        s.reset();
+        let mut flown = Vec::new();
+        let mut segs = vec![Segment::new(SegmentEnd::Terminal)];
+        let mut ts = vec![Vec::new()];
+        for t in 0..30u32 {
+            let ours = !(12..20).contains(&t);
+            if t == 20 {
+                s.reset();
+                segs.push(Segment::new(SegmentEnd::Terminal));
+                ts.push(Vec::new());
+            }
+            let a = if ours { s.act(&obs) } else { auto.act(&obs) };
+            let r = env.step(a);
+            if t == 0 {
+                s.history_break();
+            }
+            if ours {
+                let seg = segs.last_mut().unwrap();
+                flown.extend_from_slice(s.last_input());
+                seg.inputs.extend_from_slice(s.last_input());
+                seg.obs.push(obs);
+                seg.actions.push(a);
+                ts.last_mut().unwrap().push(t);
+            }
+            if t == 11 || t == 29 {
+                segs.last_mut().unwrap().end = SegmentEnd::Truncated {
+                    last_obs: r.obs,
+                    last_input: s.input_at(&r.obs),
+                };
+            }
+            assert!(!r.done, "the test needs one long episode");
+            obs = r.obs;
+        }
+        // The sampler's history follows the documented rules: broken after
+        // the throw step, forgotten over the hand-back.
+        assert_eq!(flown, replayed(spec, &segs, &ts, &[0, 0]));
+        let mut fresh = vec![0.0; d];
+        History::new(spec).features(&segs[0].obs[1], &mut fresh);
+        assert_eq!(&flown[d..2 * d], &fresh[..], "t = 1 starts afresh");
+        assert_ne!(&flown[2 * d..3 * d], &fresh[..]);
+        // ... then the offline collector's episodes (several throws, a cut
+        // by the budget).
+        let mut s2 = ad.sampler(6);
+        let more = collect_offline(&sc, &mut s2, 700, 99);
+        assert!(more.len() >= 2);
+        let eps: Vec<u32> = (0..more.len() as u32).collect();
+        let tt: Vec<Vec<u32>> = more
+            .iter()
+            .map(|s| (0..s.obs.len() as u32).collect())
+            .collect();
+        let want = replayed(spec, &more, &tt, &eps);
+        assert_eq!(
+            more.iter()
+                .flat_map(|s| s.inputs.clone())
+                .collect::<Vec<_>>(),
+            want
+        );
+        segs.extend(more);
+        // The learner's inputs are those, normalised, row for row, and the
+        // bootstrap of a truncated end reads the input had the flight gone on.
+        let b = ad.build_batch(&segs, 1).unwrap();
+        let raw: Vec<f64> = segs.iter().flat_map(|s| s.inputs.clone()).collect();
+        let mut x = vec![0.0f32; raw.len()];
+        policy.normaliser().apply_flat(&raw, &mut x);
+        assert_eq!(b.x, x);
+        let SegmentEnd::Truncated {
+            last_input,
+            last_obs,
+        } = &segs[0].end
+        else {
+            panic!("truncated")
+        };
+        let mut h = History::new(spec);
+        for (o, a) in segs[0].obs.iter().zip(&segs[0].actions).skip(1) {
+            h.push(o, *a);
+        }
+        let mut li = vec![0.0; d];
+        h.features(last_obs, &mut li);
+        assert_eq!(last_input, &li);
+        let mut lx = vec![0.0f32; d];
+        policy.normaliser().apply_flat(last_input, &mut lx);
+        let a = ad.a_len();
+        let v = ad
+            .critic
+            .forward_batch(&ad.params[a + ACT_DIM..], &lx, &mut MlpWorkspace::new())[0];
+        assert!((b.bootstrap[11] - 0.99 * v).abs() < 1e-6);
+        // The discriminator sees the observations alone.
+        assert_eq!(
+            &b.rows[..DISC_IN],
+            &ad.disc.pair_row(&segs[0].obs[0], &b.actions[..2])[..]
+        );
+        // Inputs that do not belong to their steps are refused, never trained on.
+        let mut shifted = segs.clone();
+        shifted[1].inputs.rotate_left(d);
+        let mut missing = segs.clone();
+        missing[0].inputs.clear();
+        let mut short = segs.clone();
+        short[0].end = SegmentEnd::Truncated {
+            last_obs: *last_obs,
+            last_input: vec![],
+        };
+        for (bad, k) in [(shifted, 1), (missing, 0), (short, 0)] {
+            match ad.inner_step(&bad) {
+                Err(AdaptError::BadSegment { segment, what, .. }) => {
+                    assert_eq!(segment, k, "{what}")
+                }
+                other => panic!("expected BadSegment, got {other:?}"),
+            }
+        }
+        assert!(ad.inner_step(&segs).is_ok());
+    }
+
+    #[test]
+    fn a_history_policy_adapts_offline_and_keeps_its_history() {
+        let policy = history_policy(12, 4);
+        let sc = Scenario::shipped("weak-rear-motor").unwrap();
+        let cfg = AdaptConfig {
+            steps: 2,
+            ..fast_cfg()
+        };
+        let (adapted, reports) = adapt_offline(
+            &policy,
+            &demos("weak-rear-motor", 1),
+            &sc,
+            &cfg,
+            300,
+            3,
+            |_| {},
+        )
+        .unwrap();
+        assert_eq!(reports.len(), 2);
+        for r in &reports {
+            assert!(!r.rolled_back, "{r:?}");
+            for v in [
+                r.disc_loss,
+                r.policy_loss,
+                r.value_loss,
+                r.bc_loss,
+                r.approx_kl,
+            ] {
+                assert!(v.is_finite(), "{r:?}");
+            }
+        }
+        assert_ne!(adapted.actor_params(), policy.actor_params());
+        assert_eq!(adapted.history(), HistorySpec::new(4));
+        let text = adapted.to_json();
+        assert!(
+            text.contains(crate::policy::POLICY_FORMAT_V2),
+            "saved as v2"
+        );
+        let back = PolicyFile::from_json(text.as_bytes()).unwrap();
+        assert_eq!(back.history(), HistorySpec::new(4));
+        assert_eq!(back.params(), adapted.params());
+        assert_eq!(back.normaliser(), policy.normaliser());
+        let ev = evaluate_on(&mut back.policy(), &sc, 5000, 3, |_| {});
+        assert!(ev.mean_return.is_finite());
+    }
+
+    #[test]
+    fn demos_that_cannot_give_the_history_are_refused() {
+        let policy = history_policy(13, 2);
+        let good = demos("default", 2);
+        assert!(Adapter::new(&policy, &good, fast_cfg(), 0).is_ok());
+        let second = good.pairs.iter().position(|p| p.episode == 1).unwrap();
+        let cases: [(&str, Box<dyn Fn(&mut Demos)>, usize, &str); 3] = [
+            (
+                "a gap",
+                Box::new(|d| {
+                    d.pairs.remove(10);
+                }),
+                11,
+                "t",
+            ),
+            (
+                "no start",
+                Box::new(move |d| {
+                    d.pairs.drain(second..second + 5);
+                }),
+                second + 1,
+                "t",
+            ),
+            (
+                "split episode",
+                Box::new(|d| {
+                    let p = d.pairs[0];
+                    d.pairs.push(p);
+                }),
+                good.pairs.len() + 1,
+                "episode",
+            ),
+        ];
+        for (what, edit, pair, field) in cases {
+            let mut d = good.clone();
+            edit(&mut d);
+            let e = Adapter::new(&policy, &d, fast_cfg(), 0).err().unwrap();
+            match &e {
+                AdaptError::DemoHistory {
+                    pair: p,
+                    field: f,
+                    len: 2,
+                    ..
+                } => {
+                    assert_eq!((*p, *f), (pair, field), "{what}: {e}")
+                }
+                other => panic!("{what}: expected DemoHistory, got {other:?}"),
+            }
+            assert!(e.to_string().contains(&format!("field {field}")), "{e}");
+            // A memoryless policy does not read a history: the same demos serve.
+            assert!(
+                Adapter::new(&small_policy(1), &d, fast_cfg(), 0).is_ok(),
+                "{what}"
+            );
+        }
     }
 
     #[test]

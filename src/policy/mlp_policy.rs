@@ -72,6 +72,25 @@ impl MlpPolicy {
         self.net.forward(&self.x, &mut y);
         y
     }
+
+    /// The unnormalised network input of the last [`MlpPolicy::mean`] (or
+    /// `act`) call: `history_spec().input_dim()` values.
+    pub fn input(&self) -> &[f64] {
+        &self.raw
+    }
+
+    /// The history the next input is built from.
+    pub fn history(&self) -> &History {
+        &self.history
+    }
+
+    /// Records that `action` was applied after `obs`: what `act` does with
+    /// its own clipped mean, for a caller that flies another action derived
+    /// from [`MlpPolicy::mean`] (adaptation's stochastic sampler), so that
+    /// its history holds what was really flown.
+    pub fn record(&mut self, obs: &Obs, action: Action) {
+        self.history.push(obs, action);
+    }
 }
 
 impl Policy for MlpPolicy {
@@ -81,7 +100,7 @@ impl Policy for MlpPolicy {
     #[inline]
     fn act(&mut self, obs: &Obs) -> Action {
         let a = self.mean(obs).map(clip_unit);
-        self.history.push(obs, a);
+        self.record(obs, a);
         a
     }
 
