@@ -48,7 +48,8 @@ use metafly::companion::{
 use metafly::io::url::DEFAULT_COMPANION;
 use metafly::io::{Connection, Driver, IoError, Link, Note};
 use metafly::learn::adapt::{
-    adapt_offline, choose, AdaptConfig, Adapter, Choice, InnerStepReport, Segment, SegmentEnd,
+    adapt_offline, check_demos_for_history, choose, AdaptConfig, Adapter, Choice, InnerStepReport,
+    Segment, SegmentEnd, Trainable,
 };
 use metafly::learn::demos::Demos;
 use metafly::learn::eval::{EpisodeOutcome, EvalSummary};
@@ -79,6 +80,10 @@ pub struct AdaptArgs {
     /// Inner steps K.
     #[arg(long, default_value_t = 5)]
     pub steps: u32,
+    /// What adapts: all, last-layer, output-bias, in-out-biases, biases or
+    /// auto (in-out-biases for a memoryless policy, biases with a history).
+    #[arg(long, value_parser = parse_trainable)]
+    pub trainable: Option<Trainable>,
     /// Where the kept policy goes (default: beside the input, `.adapted.json`).
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -129,6 +134,12 @@ pub struct AdaptArgs {
     /// No status lines.
     #[arg(long, short)]
     pub quiet: bool,
+}
+
+fn parse_trainable(s: &str) -> Result<Trainable, String> {
+    serde_json::from_value(serde_json::Value::String(s.into())).map_err(|_| {
+        format!("{s:?}: expected all, last-layer, output-bias, in-out-biases, biases or auto")
+    })
 }
 
 /// The output path: `--out`, or the input's name with `.adapted.json`.
@@ -182,10 +193,21 @@ fn setup(a: &AdaptArgs) -> Result<Setup> {
     let steps_per_inner = (fs.as_secs_f64() * RATE_HZ).round().max(1.0) as usize;
     let policy = PolicyFile::load(&a.policy).context("--policy")?;
     let demos = metafly::learn::demos::read(&a.demos).context("--demos")?;
-    let cfg = AdaptConfig {
+    check_demos_for_history(policy.history(), &demos.pairs).with_context(|| {
+        format!(
+            "--demos {} cannot serve --policy {} (its history.len is {})",
+            a.demos.display(),
+            a.policy.display(),
+            policy.history().len
+        )
+    })?;
+    let mut cfg = AdaptConfig {
         steps: a.steps,
         ..AdaptConfig::default()
     };
+    if let Some(t) = a.trainable {
+        cfg.trainable = t;
+    }
     cfg.validate()?;
     Ok(Setup {
         policy,
@@ -1171,6 +1193,186 @@ mod tests {
         assert_eq!(c.steps, 7);
     }
 
+    /// Every state a sampler acted on and the input it computed there.
+    type InputLog = std::sync::Arc<std::sync::Mutex<Vec<(Obs, Vec<f64>)>>>;
+
+    /// The adapter's sampler, logging the input it computed at every state.
+    struct Logged {
+        sampler: metafly::learn::adapt::Sampler,
+        log: InputLog,
+    }
+    impl metafly::policy::Policy for Logged {
+        fn act(&mut self, obs: &Obs) -> metafly::sim::Action {
+            let a = self.sampler.act(obs);
+            let input = self.sampler.last_input().to_vec();
+            self.log.lock().unwrap().push((*obs, input));
+            a
+        }
+        fn reset(&mut self) {
+            self.sampler.reset();
+        }
+    }
+
+    /// A random policy over a 3-step history whose means stay near hover.
+    fn history_policy() -> PolicyFile {
+        use metafly::nn::{Activation, ActorCritic};
+        use rand::SeedableRng;
+        let spec = HistorySpec::new(3);
+        let model = ActorCritic::mlp_64x64(spec.input_dim(), 2, Activation::Tanh);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(8);
+        let mut params = model.init::<f32, _>(-0.5, &mut rng);
+        let parts = model.split_mut(&mut params);
+        let out = model.actor.layer_mut(parts.actor, 2);
+        out.w.iter_mut().for_each(|w| *w *= 0.05);
+        let norm = metafly::policy::Normaliser::identity_dim(spec.input_dim());
+        PolicyFile::with_history(model, params, norm, spec, Default::default()).unwrap()
+    }
+
+    #[test]
+    fn over_the_link_segments_carry_exactly_the_inputs_the_sampler_used() {
+        use metafly::companion::{Companion, CompanionConfig, Pilot};
+        use metafly::mav::proto::{Envelope, COMPANION_COMPID};
+        use metafly::vehicle::{Vehicle, VehicleConfig};
+        use std::time::Duration;
+        let policy = history_policy();
+        let demos = metafly::experiments::adapt::auto_demos(
+            &metafly::sim::scenario::Scenario::shipped("default").unwrap(),
+            1 << 42,
+            1,
+        );
+        let cfg = AdaptConfig {
+            bc_steps: 5,
+            disc_pretrain_steps: 5,
+            ..AdaptConfig::default()
+        };
+        let mut ad = Adapter::new(&policy, &demos, cfg, 1).unwrap();
+        let log = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+        let pilot = Logged {
+            sampler: ad.sampler(2),
+            log: log.clone(),
+        };
+        // The SITL vehicle and the companion, sans-IO on virtual time, the
+        // messages handed over directly. Ten steps into a segment the link
+        // drops the vehicle's messages for one state (a 33 ms gap: the
+        // companion keeps the history, the pairer drops the transition),
+        // ten steps into the next one for three (67 ms: the history is
+        // reset).
+        let t0 = std::time::Instant::now();
+        let mut now = t0;
+        let mut v = Vehicle::new(
+            VehicleConfig {
+                first_seed: 31,
+                ..VehicleConfig::default()
+            },
+            t0,
+        );
+        let ccfg = CompanionConfig {
+            step_events: true,
+            pilot: Pilot::Policy,
+            episodes: u32::MAX,
+            ..CompanionConfig::default()
+        };
+        let mut c = Companion::new(ccfg, Box::new(pilot)).unwrap();
+        c.handle_timeout(t0);
+        let mut collector = Collector::with_history(600, policy.history());
+        let mut acted = Vec::new();
+        let mut drop_until: Option<std::time::Instant> = None;
+        let mut drops = 0;
+        while !collector.full() && now < t0 + Duration::from_secs(30) {
+            loop {
+                let mut moved = false;
+                while let Some(m) = v.poll_transmit() {
+                    moved = true;
+                    if drop_until.is_none_or(|u| now > u) {
+                        let msg = Envelope {
+                            sysid: 1,
+                            compid: 1,
+                            msg: m,
+                        };
+                        c.handle_message(now, msg);
+                    }
+                }
+                while let Some(m) = c.poll_transmit() {
+                    moved = true;
+                    let msg = Envelope {
+                        sysid: 1,
+                        compid: COMPANION_COMPID,
+                        msg: m,
+                    };
+                    v.handle_message(now, msg);
+                }
+                while let Some(e) = c.poll_event() {
+                    moved = true;
+                    if let Event::Step(s) = &e {
+                        if s.action.is_some() {
+                            acted.push((**s).clone());
+                        }
+                    }
+                    collector.on_event(&e);
+                }
+                if !moved {
+                    break;
+                }
+            }
+            let open = collector.open.as_ref().map_or(0, |o| o.0.obs.len());
+            // (A segment cut by a lost state stays open until the next
+            // transition: wait well past the last loss.)
+            let quiet = drop_until.is_none_or(|u| now > u + Duration::from_millis(200));
+            if drops < 2 && open == 10 && quiet {
+                let lost = if drops == 0 { 20 } else { 55 };
+                drop_until = Some(now + Duration::from_millis(lost));
+                drops += 1;
+            }
+            let next = [v.poll_timeout(), c.poll_timeout()]
+                .into_iter()
+                .flatten()
+                .min()
+                .expect("the vehicle always has a timer");
+            now = now.max(next);
+            if v.poll_timeout().is_some_and(|t| t <= now) {
+                v.handle_timeout(now);
+            }
+            if c.poll_timeout().is_some_and(|t| t <= now) {
+                c.handle_timeout(now);
+            }
+        }
+        assert!(collector.full(), "the budget was flown");
+        assert_eq!(drops, 2, "both losses happened mid-segment");
+        let segs = collector.take();
+        // Every answered state, its Step and the sampler's own input.
+        let log = log.lock().unwrap();
+        assert_eq!(log.len(), acted.len());
+        let d = policy.history().input_dim();
+        let mut from = 0;
+        let mut resumed_with_a_past = 0;
+        for seg in &segs {
+            assert_eq!(seg.inputs.len(), seg.obs.len() * d);
+            // Segments are in flight order: find each one's run of states.
+            let k = (from..acted.len())
+                .find(|&k| acted[k..].iter().zip(&seg.obs).all(|(s, o)| s.obs == *o))
+                .expect("each segment is a run of answered states");
+            for (i, row) in seg.inputs.chunks_exact(d).enumerate() {
+                assert_eq!(log[k + i].0, seg.obs[i]);
+                assert_eq!(row, &log[k + i].1[..], "state {} of a segment", i);
+            }
+            if !acted[k].history_reset
+                && seg.inputs[8..18] != [0., 0., 0., 0., 0., 0., 0., 0., -1., -1.]
+            {
+                resumed_with_a_past += 1;
+            }
+            from = k + seg.obs.len();
+        }
+        assert!(segs.len() >= 3, "{} segments", segs.len());
+        assert!(
+            resumed_with_a_past >= 1,
+            "the one-state gap starts a segment inside a continuing history"
+        );
+        assert!(acted.iter().filter(|s| s.history_reset).count() >= 3);
+        // The learner accepts them: its checks find every row consistent.
+        let r = ad.inner_step(&segs).unwrap();
+        assert_eq!(r.samples, 600);
+    }
+
     #[test]
     fn the_budget_caps_the_collection() {
         let mut c = Collector::new(3);
@@ -1231,6 +1433,7 @@ mod tests {
             policy: p.clone(),
             demos: dir.path().join("d.jsonl"),
             steps: 1,
+            trainable: None,
             out,
             flight_seconds_per_step: 1.0,
             eval_flights: 1,

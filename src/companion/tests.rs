@@ -1562,7 +1562,11 @@ impl Counting {
 #[test]
 fn the_policy_history_is_reset_at_each_break_in_the_flight_and_only_then() {
     let p = Counting::default();
-    let mut r = Rig::with_policy(CompanionConfig::default(), Box::new(p.clone()));
+    let cfg = CompanionConfig {
+        step_events: true,
+        ..CompanionConfig::default()
+    };
+    let mut r = Rig::with_policy(cfg, Box::new(p.clone()));
     r.heartbeat(false, Mode::Idle);
     r.target(4.0, -4.0);
     r.at(100);

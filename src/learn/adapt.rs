@@ -60,7 +60,9 @@
 //! 3. **line 10 of the next iteration**: `bc_steps` Adam steps of
 //!    behaviour cloning on the demos.
 //!
-//! **What adapts** ([`Trainable`], default [`Trainable::InOutBiases`]):
+//! **What adapts** ([`Trainable`], default [`Trainable::Auto`]: for a
+//! memoryless policy [`Trainable::InOutBiases`], for a history policy
+//! [`Trainable::Biases`], see below):
 //! only the actor's first- and output-layer biases; log σ and the critic
 //! learn freely. 3600 rollout pairs cannot move a 4,866-parameter actor
 //! usefully, and cloning a few AUTO episodes into all its weights destroys
@@ -75,6 +77,54 @@
 //! adds nothing over discriminator + behaviour cloning (85.0 vs 85.1 % of
 //! AUTO on average); it is kept because it is the GAIL inner loop the
 //! issue specifies and costs 0.3 s.
+//!
+//! # Policies with a history
+//!
+//! A `metafly-policy/2` policy reads `[o_t | Δo_k, a_{t−k}]`
+//! ([`crate::policy::history`]), and every input the learner trains on is
+//! the one the policy saw (or, for a demonstration, would have seen):
+//!
+//! * **Flight**: the [`Sampler`] keeps the policy's [`crate::policy::History`]
+//!   exactly as [`MlpPolicy`] does (`reset`, `history_break`), pushing the
+//!   action it flew, and **records** the input it used
+//!   ([`Sampler::last_input`]) rather than having the learner rebuild it:
+//!   in flight the companion resets the history for reasons no segment
+//!   shows (a lost state, a mode change, servo outputs that stopped
+//!   following), and a segment's first state may sit inside a history that
+//!   began before it (one lost state splits a segment but not the
+//!   history). Segments carry these as [`Segment::inputs`], and a truncated
+//!   end the input at `last_obs` had the flight gone on
+//!   ([`Sampler::input_at`]) for the critic's bootstrap. Offline,
+//!   [`collect_offline`] copies them from the sampler (reset per episode,
+//!   broken after the throw step, as evaluation does); over MAVLink,
+//!   `metafly adapt`'s collector mirrors the sampler's history from the
+//!   companion's `Step` events, which report each reset.
+//! * **Checked, not trusted**: [`Adapter::inner_step`] refuses
+//!   ([`AdaptError::BadSegment`]) a history policy's segment without
+//!   inputs, and any row that does not start with its observation or whose
+//!   history is neither empty nor the previous row's shifted by the
+//!   previous step of the segment: inputs that belong to other steps are
+//!   never trained on.
+//! * **Demonstrations** are sequences: their inputs are rebuilt by
+//!   [`crate::policy::history::replay_inputs`] (history broken after `t =
+//!   0`). Rebuilding is exact only if every episode's pairs are contiguous
+//!   and run `t = 0, 1, …` without a gap; [`check_demos_for_history`]
+//!   refuses anything else ([`AdaptError::DemoHistory`], naming the pair
+//!   and the field).
+//! * **Normalisation**: the policy's `8 + 10H`-dim normaliser normalises
+//!   the inputs for actor and critic; the discriminator reads the raw
+//!   observation of each pair (the first 8 dims), as in [`super::gail`].
+//! * The adapted file is `metafly-policy/2` with the input's history.
+//!
+//! **What adapts for a history policy**: every bias ([`Trainable::Biases`]).
+//! Measured on the 8-step stand-in (88-128-128-2 ReLU) on heavy, laggy and
+//! weak-rear-motor, K = 5, three adaptation seeds, validation episodes
+//! 5000–5199 (`docs/adaptation.md`): failures 12.8 % before, 10.9 % with the
+//! first- and output-layer biases, 10.3 % with all biases (and a higher
+//! return in 9 of 9 runs); the last layer or all weights make failures
+//! worse. The margin is small (about one episode in 200) but the same on
+//! every seed. Memoryless policies keep [`Trainable::InOutBiases`], which
+//! is what was measured for them.
 //!
 //! # Divergence
 //!
@@ -133,6 +183,22 @@ pub enum Trainable {
     /// Every layer's biases (BitFit): offsets of the features, the hidden
     /// set-points and the actions, 130 numbers for a 64×64 actor.
     Biases,
+    /// The measured choice for the policy at hand: [`Trainable::InOutBiases`]
+    /// for a memoryless policy, [`Trainable::Biases`] for one with a history
+    /// (see the module docs).
+    Auto,
+}
+
+impl Trainable {
+    /// What adapts for a policy over `history`: [`Trainable::Auto`]
+    /// resolved, any other choice as it is.
+    pub fn resolve(self, history: HistorySpec) -> Trainable {
+        match self {
+            Trainable::Auto if history.is_none() => Trainable::InOutBiases,
+            Trainable::Auto => Trainable::Biases,
+            t => t,
+        }
+    }
 }
 
 /// Adaptation hyper-parameters. [`Default`] is what the held-out targets
@@ -216,7 +282,7 @@ impl Default for AdaptConfig {
     fn default() -> Self {
         AdaptConfig {
             steps: 5,
-            trainable: Trainable::InOutBiases,
+            trainable: Trainable::Auto,
             gamma: 0.99,
             gae_lambda: 0.95,
             clip_range: 0.2,
@@ -822,7 +888,7 @@ impl Adapter {
             },
         );
         let last = *actor.layers().last().expect("validated actor");
-        let trainable = match cfg.trainable {
+        let trainable = match cfg.trainable.resolve(history) {
             Trainable::All => std::iter::once(0..actor.n_params()).collect(),
             Trainable::LastLayer => {
                 std::iter::once(last.w_offset..last.b_offset + last.outputs).collect()
@@ -837,7 +903,7 @@ impl Adapter {
                     last.b_offset..last.b_offset + last.outputs,
                 ]
             }
-            Trainable::Biases => actor
+            Trainable::Biases | Trainable::Auto => actor
                 .layers()
                 .iter()
                 .map(|l| l.b_offset..l.b_offset + l.outputs)
@@ -2327,7 +2393,19 @@ mod tests {
                 assert!(v.is_finite(), "{r:?}");
             }
         }
-        assert_ne!(adapted.actor_params(), policy.actor_params());
+        // By default a history policy adapts every bias (BitFit), and only them.
+        let hidden = policy.model().actor.layers()[1];
+        let (before, after) = (policy.actor_params(), adapted.actor_params());
+        let b = hidden.b_offset..hidden.b_offset + hidden.outputs;
+        assert_ne!(before[b.clone()], after[b]);
+        assert_eq!(
+            before[hidden.w_offset..hidden.b_offset],
+            after[hidden.w_offset..hidden.b_offset]
+        );
+        assert_eq!(
+            Trainable::Auto.resolve(HistorySpec::NONE),
+            Trainable::InOutBiases
+        );
         assert_eq!(adapted.history(), HistorySpec::new(4));
         let text = adapted.to_json();
         assert!(
@@ -2348,36 +2426,18 @@ mod tests {
         let good = demos("default", 2);
         assert!(Adapter::new(&policy, &good, fast_cfg(), 0).is_ok());
         let second = good.pairs.iter().position(|p| p.episode == 1).unwrap();
-        let cases: [(&str, Box<dyn Fn(&mut Demos)>, usize, &str); 3] = [
-            (
-                "a gap",
-                Box::new(|d| {
-                    d.pairs.remove(10);
-                }),
-                11,
-                "t",
-            ),
-            (
-                "no start",
-                Box::new(move |d| {
-                    d.pairs.drain(second..second + 5);
-                }),
-                second + 1,
-                "t",
-            ),
-            (
-                "split episode",
-                Box::new(|d| {
-                    let p = d.pairs[0];
-                    d.pairs.push(p);
-                }),
-                good.pairs.len() + 1,
-                "episode",
-            ),
+        let mut gap = good.clone();
+        gap.pairs.remove(10);
+        let mut no_start = good.clone();
+        no_start.pairs.drain(second..second + 5);
+        let mut split = good.clone();
+        split.pairs.push(good.pairs[0]);
+        let cases = [
+            ("a gap", gap, 11, "t"),
+            ("no start", no_start, second + 1, "t"),
+            ("split episode", split, good.pairs.len() + 1, "episode"),
         ];
-        for (what, edit, pair, field) in cases {
-            let mut d = good.clone();
-            edit(&mut d);
+        for (what, d, pair, field) in cases {
             let e = Adapter::new(&policy, &d, fast_cfg(), 0).err().unwrap();
             match &e {
                 AdaptError::DemoHistory {
