@@ -30,6 +30,7 @@
 //! inputs or a diverged adaptation; 130 interrupted (nothing written).
 
 use std::cell::{Cell, RefCell};
+use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -47,14 +48,15 @@ use metafly::companion::{
 use metafly::io::url::DEFAULT_COMPANION;
 use metafly::io::{Connection, Driver, IoError, Link, Note};
 use metafly::learn::adapt::{
-    adapt_offline, choose, AdaptConfig, Adapter, Choice, InnerStepReport, Segment, SegmentEnd,
+    adapt_offline, check_demos_for_history, choose, AdaptConfig, Adapter, Choice, InnerStepReport,
+    Segment, SegmentEnd, Trainable,
 };
 use metafly::learn::demos::Demos;
 use metafly::learn::eval::{EpisodeOutcome, EvalSummary};
 use metafly::mav::proto::{AckResult, Mode};
 use metafly::mav::tlog::TlogWriter;
 use metafly::mav::LinkStats;
-use metafly::policy::PolicyFile;
+use metafly::policy::{History, HistorySpec, PolicyFile};
 use metafly::sim::obs::{failure, Failure, FAILURE_REWARD};
 
 use super::fly::{runtime, seconds};
@@ -78,6 +80,10 @@ pub struct AdaptArgs {
     /// Inner steps K.
     #[arg(long, default_value_t = 5)]
     pub steps: u32,
+    /// What adapts: all, last-layer, output-bias, in-out-biases, biases or
+    /// auto (in-out-biases for a memoryless policy, biases with a history).
+    #[arg(long, value_parser = parse_trainable)]
+    pub trainable: Option<Trainable>,
     /// Where the kept policy goes (default: beside the input, `.adapted.json`).
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -128,6 +134,12 @@ pub struct AdaptArgs {
     /// No status lines.
     #[arg(long, short)]
     pub quiet: bool,
+}
+
+fn parse_trainable(s: &str) -> Result<Trainable, String> {
+    serde_json::from_value(serde_json::Value::String(s.into())).map_err(|_| {
+        format!("{s:?}: expected all, last-layer, output-bias, in-out-biases, biases or auto")
+    })
 }
 
 /// The output path: `--out`, or the input's name with `.adapted.json`.
@@ -181,10 +193,21 @@ fn setup(a: &AdaptArgs) -> Result<Setup> {
     let steps_per_inner = (fs.as_secs_f64() * RATE_HZ).round().max(1.0) as usize;
     let policy = PolicyFile::load(&a.policy).context("--policy")?;
     let demos = metafly::learn::demos::read(&a.demos).context("--demos")?;
-    let cfg = AdaptConfig {
+    check_demos_for_history(policy.history(), &demos.pairs).with_context(|| {
+        format!(
+            "--demos {} cannot serve --policy {} (its history.len is {})",
+            a.demos.display(),
+            a.policy.display(),
+            policy.history().len
+        )
+    })?;
+    let mut cfg = AdaptConfig {
         steps: a.steps,
         ..AdaptConfig::default()
     };
+    if let Some(t) = a.trainable {
+        cfg.trainable = t;
+    }
     cfg.validate()?;
     Ok(Setup {
         policy,
@@ -199,10 +222,25 @@ fn setup(a: &AdaptArgs) -> Result<Setup> {
 // Pure bookkeeping of the flights (no I/O).
 
 /// Builds the rollout's segments from the companion's events.
+///
+/// For a policy with a history it also rebuilds, exactly, the network
+/// input the sampler used at every state it acted on: a mirror [`History`]
+/// takes every answered [`Step`](metafly::companion::Step) in event order
+/// (the observation and the action the sampler returned), and is reset
+/// wherever the Step says the companion reset the policy's history
+/// (`history_reset`). The mirror sees every answered state, also those
+/// whose transition is left out of the rollout, since they are in the
+/// policy's past all the same. A truncated segment's bootstrap input is the
+/// mirror's view of its last state had the history gone on.
 #[derive(Debug, Default)]
 pub struct Collector {
     pairer: Pairer,
-    open: Option<(Segment, Transition)>,
+    open: Option<(Segment, Transition, Vec<f64>)>,
+    /// The sampler's history as the companion drove it.
+    mirror: Option<History>,
+    /// The last states seen: time stamp, the input the policy used (if it
+    /// acted), the input had its history gone on.
+    recent: VecDeque<(u32, Option<Vec<f64>>, Vec<f64>)>,
     /// Finished segments.
     pub segments: Vec<Segment>,
     /// Transitions collected (flight steps under the policy's control).
@@ -214,11 +252,20 @@ pub struct Collector {
 }
 
 impl Collector {
-    /// A collector of at most `budget` transitions.
+    /// A collector of at most `budget` transitions for a memoryless policy.
     pub fn new(budget: usize) -> Self {
         Collector {
             budget,
             ..Collector::default()
+        }
+    }
+
+    /// A collector for a sampler over the history layout `spec`, created
+    /// when that sampler starts flying (both histories start empty).
+    pub fn with_history(budget: usize, spec: HistorySpec) -> Self {
+        Collector {
+            mirror: (!spec.is_none()).then(|| History::new(spec)),
+            ..Collector::new(budget)
         }
     }
 
@@ -238,11 +285,46 @@ impl Collector {
                 self.pairer.reset();
             }
             e => {
+                if let Event::Step(s) = e {
+                    self.mirror_step(s);
+                }
                 if let Some(tr) = self.pairer.on_event(e) {
                     self.on_transition(tr);
                 }
             }
         }
+    }
+
+    /// Advances the mirror history by one state, as the sampler did.
+    fn mirror_step(&mut self, s: &metafly::companion::Step) {
+        let Some(h) = &mut self.mirror else {
+            return;
+        };
+        let d = h.spec().input_dim();
+        let mut gone_on = vec![0.0; d];
+        h.features(&s.obs, &mut gone_on);
+        let used = s.action.map(|a| {
+            if s.history_reset {
+                h.reset();
+            }
+            let mut x = vec![0.0; d];
+            h.features(&s.obs, &mut x);
+            h.push(&s.obs, a.map(|v| v.clamp(-1.0, 1.0)));
+            x
+        });
+        if self.recent.len() == 3 {
+            self.recent.pop_front();
+        }
+        self.recent.push_back((s.time_boot_ms, used, gone_on));
+    }
+
+    /// The mirror's inputs of the state stamped `t`: (used, gone on).
+    fn inputs_of(&self, t: u32) -> Option<(&Option<Vec<f64>>, &Vec<f64>)> {
+        self.recent
+            .iter()
+            .rev()
+            .find(|r| r.0 == t)
+            .map(|r| (&r.1, &r.2))
     }
 
     fn on_transition(&mut self, tr: Transition) {
@@ -254,37 +336,52 @@ impl Collector {
         if self.full() {
             return;
         }
+        // With a history: the input the sampler used at `from` and the one
+        // it would use at `to`; without both the pair cannot be trained on.
+        let inputs = match &self.mirror {
+            None => Some((Vec::new(), Vec::new())),
+            Some(_) => match (
+                self.inputs_of(tr.from.time_boot_ms),
+                self.inputs_of(tr.to.time_boot_ms),
+            ) {
+                (Some((Some(used), _)), Some((_, gone_on))) => {
+                    Some((used.clone(), gone_on.clone()))
+                }
+                _ => None,
+            },
+        };
+        let Some((input, next_input)) = inputs else {
+            self.skipped += 1;
+            self.close();
+            return;
+        };
         let continues = self
             .open
             .as_ref()
-            .is_some_and(|(_, last)| last.to.time_boot_ms == tr.from.time_boot_ms);
+            .is_some_and(|(_, last, _)| last.to.time_boot_ms == tr.from.time_boot_ms);
         if !continues {
             self.close();
         }
-        let (seg, last) = self.open.get_or_insert_with(|| {
-            (
-                Segment {
-                    obs: Vec::new(),
-                    actions: Vec::new(),
-                    end: SegmentEnd::Terminal,
-                },
-                tr.clone(),
-            )
-        });
+        let (seg, last, last_input) = self
+            .open
+            .get_or_insert_with(|| (Segment::new(SegmentEnd::Terminal), tr.clone(), Vec::new()));
         seg.obs.push(tr.from.obs);
         seg.actions.push(action);
+        seg.inputs.extend_from_slice(&input);
         *last = tr;
+        *last_input = next_input;
         self.steps += 1;
     }
 
     /// Ends the open segment: terminal on a failure state, else truncated.
     pub fn close(&mut self) {
-        if let Some((mut seg, last)) = self.open.take() {
+        if let Some((mut seg, last, last_input)) = self.open.take() {
             seg.end = if failure(&last.to.obs).is_some() {
                 SegmentEnd::Terminal
             } else {
                 SegmentEnd::Truncated {
                     last_obs: last.to.obs,
+                    last_input,
                 }
             };
             self.segments.push(seg);
@@ -851,7 +948,7 @@ async fn online(a: &AdaptArgs, s: Setup) -> Result<ExitCode> {
             on.restart(Pilot::Policy);
         }
         b.set_message("flying");
-        let mut c = Collector::new(steps_per_inner);
+        let mut c = Collector::with_history(steps_per_inner, policy.history());
         let ended = on
             .run(std::future::pending(), |e| {
                 c.on_event(e);
@@ -1013,6 +1110,7 @@ mod tests {
             obs,
             action: thrust.map(|u| u.map(|v| 2.0 * v - 1.0)),
             thrust_setpoint: thrust,
+            history_reset: false,
         }))
     }
 
@@ -1051,7 +1149,13 @@ mod tests {
         assert_eq!(segs[0].actions, vec![[0.0, 0.0]; 3]);
         let mut last = [0.0; 8];
         last[0] = 5.0;
-        assert_eq!(segs[0].end, SegmentEnd::Truncated { last_obs: last });
+        assert_eq!(
+            segs[0].end,
+            SegmentEnd::Truncated {
+                last_obs: last,
+                last_input: vec![]
+            }
+        );
         assert_eq!(c.skipped, 2);
     }
 
@@ -1072,6 +1176,7 @@ mod tests {
             obs: fail,
             action: Some([0.0, 0.0]),
             thrust_setpoint: Some([0.5, 0.5]),
+            history_reset: false,
         })));
         c.on_event(&servo(17 * 8, [1500, 1500]));
         c.on_event(&Event::VehicleMode {
@@ -1086,6 +1191,186 @@ mod tests {
         assert_eq!(segs[1].obs.len(), 4);
         assert_eq!(segs[1].end, SegmentEnd::Terminal);
         assert_eq!(c.steps, 7);
+    }
+
+    /// Every state a sampler acted on and the input it computed there.
+    type InputLog = std::sync::Arc<std::sync::Mutex<Vec<(Obs, Vec<f64>)>>>;
+
+    /// The adapter's sampler, logging the input it computed at every state.
+    struct Logged {
+        sampler: metafly::learn::adapt::Sampler,
+        log: InputLog,
+    }
+    impl metafly::policy::Policy for Logged {
+        fn act(&mut self, obs: &Obs) -> metafly::sim::Action {
+            let a = self.sampler.act(obs);
+            let input = self.sampler.last_input().to_vec();
+            self.log.lock().unwrap().push((*obs, input));
+            a
+        }
+        fn reset(&mut self) {
+            self.sampler.reset();
+        }
+    }
+
+    /// A random policy over a 3-step history whose means stay near hover.
+    fn history_policy() -> PolicyFile {
+        use metafly::nn::{Activation, ActorCritic};
+        use rand::SeedableRng;
+        let spec = HistorySpec::new(3);
+        let model = ActorCritic::mlp_64x64(spec.input_dim(), 2, Activation::Tanh);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(8);
+        let mut params = model.init::<f32, _>(-0.5, &mut rng);
+        let parts = model.split_mut(&mut params);
+        let out = model.actor.layer_mut(parts.actor, 2);
+        out.w.iter_mut().for_each(|w| *w *= 0.05);
+        let norm = metafly::policy::Normaliser::identity_dim(spec.input_dim());
+        PolicyFile::with_history(model, params, norm, spec, Default::default()).unwrap()
+    }
+
+    #[test]
+    fn over_the_link_segments_carry_exactly_the_inputs_the_sampler_used() {
+        use metafly::companion::{Companion, CompanionConfig, Pilot};
+        use metafly::mav::proto::{Envelope, COMPANION_COMPID};
+        use metafly::vehicle::{Vehicle, VehicleConfig};
+        use std::time::Duration;
+        let policy = history_policy();
+        let demos = metafly::experiments::adapt::auto_demos(
+            &metafly::sim::scenario::Scenario::shipped("default").unwrap(),
+            1 << 42,
+            1,
+        );
+        let cfg = AdaptConfig {
+            bc_steps: 5,
+            disc_pretrain_steps: 5,
+            ..AdaptConfig::default()
+        };
+        let mut ad = Adapter::new(&policy, &demos, cfg, 1).unwrap();
+        let log = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+        let pilot = Logged {
+            sampler: ad.sampler(2),
+            log: log.clone(),
+        };
+        // The SITL vehicle and the companion, sans-IO on virtual time, the
+        // messages handed over directly. Ten steps into a segment the link
+        // drops the vehicle's messages for one state (a 33 ms gap: the
+        // companion keeps the history, the pairer drops the transition),
+        // ten steps into the next one for three (67 ms: the history is
+        // reset).
+        let t0 = std::time::Instant::now();
+        let mut now = t0;
+        let mut v = Vehicle::new(
+            VehicleConfig {
+                first_seed: 31,
+                ..VehicleConfig::default()
+            },
+            t0,
+        );
+        let ccfg = CompanionConfig {
+            step_events: true,
+            pilot: Pilot::Policy,
+            episodes: u32::MAX,
+            ..CompanionConfig::default()
+        };
+        let mut c = Companion::new(ccfg, Box::new(pilot)).unwrap();
+        c.handle_timeout(t0);
+        let mut collector = Collector::with_history(600, policy.history());
+        let mut acted = Vec::new();
+        let mut drop_until: Option<std::time::Instant> = None;
+        let mut drops = 0;
+        while !collector.full() && now < t0 + Duration::from_secs(30) {
+            loop {
+                let mut moved = false;
+                while let Some(m) = v.poll_transmit() {
+                    moved = true;
+                    if drop_until.is_none_or(|u| now > u) {
+                        let msg = Envelope {
+                            sysid: 1,
+                            compid: 1,
+                            msg: m,
+                        };
+                        c.handle_message(now, msg);
+                    }
+                }
+                while let Some(m) = c.poll_transmit() {
+                    moved = true;
+                    let msg = Envelope {
+                        sysid: 1,
+                        compid: COMPANION_COMPID,
+                        msg: m,
+                    };
+                    v.handle_message(now, msg);
+                }
+                while let Some(e) = c.poll_event() {
+                    moved = true;
+                    if let Event::Step(s) = &e {
+                        if s.action.is_some() {
+                            acted.push((**s).clone());
+                        }
+                    }
+                    collector.on_event(&e);
+                }
+                if !moved {
+                    break;
+                }
+            }
+            let open = collector.open.as_ref().map_or(0, |o| o.0.obs.len());
+            // (A segment cut by a lost state stays open until the next
+            // transition: wait well past the last loss.)
+            let quiet = drop_until.is_none_or(|u| now > u + Duration::from_millis(200));
+            if drops < 2 && open == 10 && quiet {
+                let lost = if drops == 0 { 20 } else { 55 };
+                drop_until = Some(now + Duration::from_millis(lost));
+                drops += 1;
+            }
+            let next = [v.poll_timeout(), c.poll_timeout()]
+                .into_iter()
+                .flatten()
+                .min()
+                .expect("the vehicle always has a timer");
+            now = now.max(next);
+            if v.poll_timeout().is_some_and(|t| t <= now) {
+                v.handle_timeout(now);
+            }
+            if c.poll_timeout().is_some_and(|t| t <= now) {
+                c.handle_timeout(now);
+            }
+        }
+        assert!(collector.full(), "the budget was flown");
+        assert_eq!(drops, 2, "both losses happened mid-segment");
+        let segs = collector.take();
+        // Every answered state, its Step and the sampler's own input.
+        let log = log.lock().unwrap();
+        assert_eq!(log.len(), acted.len());
+        let d = policy.history().input_dim();
+        let mut from = 0;
+        let mut resumed_with_a_past = 0;
+        for seg in &segs {
+            assert_eq!(seg.inputs.len(), seg.obs.len() * d);
+            // Segments are in flight order: find each one's run of states.
+            let k = (from..acted.len())
+                .find(|&k| acted[k..].iter().zip(&seg.obs).all(|(s, o)| s.obs == *o))
+                .expect("each segment is a run of answered states");
+            for (i, row) in seg.inputs.chunks_exact(d).enumerate() {
+                assert_eq!(log[k + i].0, seg.obs[i]);
+                assert_eq!(row, &log[k + i].1[..], "state {} of a segment", i);
+            }
+            if !acted[k].history_reset
+                && seg.inputs[8..18] != [0., 0., 0., 0., 0., 0., 0., 0., -1., -1.]
+            {
+                resumed_with_a_past += 1;
+            }
+            from = k + seg.obs.len();
+        }
+        assert!(segs.len() >= 3, "{} segments", segs.len());
+        assert!(
+            resumed_with_a_past >= 1,
+            "the one-state gap starts a segment inside a continuing history"
+        );
+        assert!(acted.iter().filter(|s| s.history_reset).count() >= 3);
+        // The learner accepts them: its checks find every row consistent.
+        let r = ad.inner_step(&segs).unwrap();
+        assert_eq!(r.samples, 600);
     }
 
     #[test]
@@ -1148,6 +1433,7 @@ mod tests {
             policy: p.clone(),
             demos: dir.path().join("d.jsonl"),
             steps: 1,
+            trainable: None,
             out,
             flight_seconds_per_step: 1.0,
             eval_flights: 1,
