@@ -15,7 +15,7 @@ fn quick_adapt_experiment_improves_the_return_on_a_shifted_scenario() {
         .arg(&out)
         .args([
             "--policy",
-            "policies/meta.json",
+            "policies/meta-default.json",
             "--expert",
             "policies/expert.json",
         ])

@@ -236,3 +236,41 @@ print(disarm, confirmed)
     );
     assert!(sim.wait(LONG).success());
 }
+
+/// The shipped meta-policy reads a history of past steps (metafly-policy/2):
+/// the companion builds it from the MAVLink states of a vehicle with a
+/// different rigid-body model, thrown as usual, and it still reaches and
+/// holds every target.
+#[test]
+fn the_shipped_history_meta_policy_reaches_the_python_vehicles_targets() {
+    let p = free_udp_port();
+    let mut sim = python_sim(&[
+        "--connect",
+        &format!("udpout:127.0.0.1:{p}"),
+        "--lockstep",
+        "--episodes",
+        "3",
+        "--seed",
+        "1000",
+    ]);
+    let meta = root().join("policies/meta.json");
+    let mut fly = fly_policy(
+        &meta,
+        &[
+            "--connect",
+            &format!("udpin:127.0.0.1:{p}"),
+            "--lockstep",
+            "--episodes",
+            "3",
+            "--json",
+        ],
+    );
+    let status = fly.wait(LONG);
+    assert!(status.success(), "{status}: {}", fly.stderr());
+    for ep in json_lines(&mut sim, 3, LONG) {
+        assert_reached(&ep);
+    }
+    let s = last_json(&mut fly);
+    assert_eq!(s["episodes_flown"], 3, "{s}");
+    assert!(sim.wait(LONG).success());
+}

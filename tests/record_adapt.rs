@@ -38,7 +38,7 @@ fn adapt(args: &[&str]) -> Proc {
 }
 
 fn meta_policy() -> PathBuf {
-    root().join("policies/meta.json")
+    root().join("policies/meta-default.json")
 }
 
 /// Demonstrations of the SITL's AUTO controller on `scenario`, `episodes`

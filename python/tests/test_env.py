@@ -80,7 +80,7 @@ def test_reference_fixtures_replay_bit_exact(root: Path) -> None:
 
 def test_truncation_at_the_time_limit() -> None:
     env = Drone2dEnv(scenario="default")
-    policy = metafly.Policy.load(Path(__file__).resolve().parents[2] / "policies" / "meta.json")
+    policy = metafly.Policy.load(Path(__file__).resolve().parents[2] / "policies" / "meta-default.json")
     obs, _ = env.reset(seed=1000)
     for t in range(500):
         obs, r, term, trunc, _ = env.step(policy.act(obs))

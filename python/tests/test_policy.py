@@ -14,7 +14,7 @@ from metafly import Drone2dEnv, Policy
 
 
 def test_act_single_and_batched_agree(root: Path) -> None:
-    p = Policy.load(root / "policies" / "meta.json")
+    p = Policy.load(root / "policies" / "meta-default.json")
     env = Drone2dEnv()
     rows = []
     obs, _ = env.reset(seed=1000)
@@ -88,7 +88,7 @@ def test_bad_policy_files_raise_value_error(tmp_path: Path, root: Path) -> None:
     corrupt.write_bytes(b'{"format": "metafly-policy/1", "actor": [1, 2')
     with pytest.raises(ValueError, match="corrupt.json"):
         Policy.load(corrupt)
-    text = (root / "policies" / "meta.json").read_text()
+    text = (root / "policies" / "meta-default.json").read_text()
     wrong = tmp_path / "wrong.json"
     wrong.write_text(text.replace("metafly-policy/1", "metafly-policy/9", 1))
     with pytest.raises(ValueError, match="wrong.json"):
@@ -103,7 +103,8 @@ def test_a_history_policy_keeps_its_past_and_refuses_batches(root: Path) -> None
     path = root / "tests" / "fixtures" / "history-h8.json"
     p = Policy.load(path)
     assert p.history == 8
-    assert Policy.load(root / "policies" / "meta.json").history == 0
+    assert Policy.load(root / "policies" / "meta-default.json").history == 0
+    assert Policy.load(root / "policies" / "meta.json").history == 8
     env = Drone2dEnv(scenario="laggy")
     obs, _ = env.reset(seed=1003)
     first = [p.act(obs)]

@@ -22,7 +22,7 @@ def local_ray():
 
 
 def _common(root: Path) -> list[str]:
-    return ["--quick", "--expert", str(root / "policies" / "expert.json"), "--policy", str(root / "policies" / "meta.json")]
+    return ["--quick", "--expert", str(root / "policies" / "expert.json"), "--policy", str(root / "policies" / "meta-default.json")]
 
 
 def test_quick_fig11_on_ray_equals_the_serial_run(local_ray, root: Path, tmp_path: Path, capsys) -> None:

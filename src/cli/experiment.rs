@@ -27,8 +27,8 @@ pub struct ExperimentArgs {
     /// The expert policy file for demonstrations (trained with PPO if missing).
     #[arg(long, default_value = "policies/expert.json")]
     pub expert: PathBuf,
-    /// Fig. 9's well-trained policy (trained if missing).
-    #[arg(long, default_value = "policies/meta.json")]
+    /// Fig. 9's well-trained policy and the meta-policy of `experiment adapt` (default: the memoryless paper reproduction those docs report; `generalise` trains its own).
+    #[arg(long, default_value = "policies/meta-default.json")]
     pub policy: PathBuf,
     /// Env threads per run.
     #[arg(long, default_value_t = 2)]

@@ -7,7 +7,7 @@
 //! * the **expert** is the AUTO controller on the scenario's true dynamics
 //!   ([`ObsPilot`](crate::control::ObsPilot), reset per episode); its demos are
 //!   [`DEMO_EPISODES`] episodes on demo seeds ([`demo_seed_base`]);
-//! * the **meta-policy** (`--policy`, default `policies/meta.json`) is
+//! * the **meta-policy** (`--policy`, default `policies/meta-default.json`, the memoryless paper reproduction whose figures `docs/adaptation.md` reports; the shipped history policy is measured by `experiment generalise`) is
 //!   evaluated unadapted and after K = 1, 3, 5 inner steps of
 //!   [`Adapter`] with [`AdaptConfig::default`], each step flying
 //!   [`FLIGHT_STEPS_PER_INNER`] env steps (12 s at 60 Hz: 60 s over K = 5)
@@ -360,7 +360,7 @@ pub fn run(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Report, AdaptExperi
     let meta_path = o
         .policy
         .clone()
-        .unwrap_or_else(|| PathBuf::from("policies/meta.json"));
+        .unwrap_or_else(|| PathBuf::from("policies/meta-default.json"));
     let meta = PolicyFile::load(&meta_path)?;
     let expert = PolicyFile::load(&o.expert)?;
     let seeds = o.seeds.unwrap_or(if o.quick { 2 } else { 5 }) as u64;

@@ -5,7 +5,7 @@
 //! For each training seed `s` (1 … N; seed 1 is `policies/meta.json`'s
 //! command) the recipe `policies/recipes/meta.toml` is trained
 //! ([`super::meta_recipe::train_meta`]; cached under `target/generalise/`
-//! per code revision, recipe and seed), then on each scenario of
+//! per recipe and seed), then on each scenario of
 //! [`SCENARIOS`] (the default task, the five changed ones and two outside
 //! the training ranges):
 //!
@@ -166,8 +166,8 @@ fn fnv(text: &str) -> u64 {
     })
 }
 
-/// The meta-policy of training seed `seed`: the cached file when it was made
-/// by this code revision from this recipe, else trained and cached.
+/// The meta-policy of training seed `seed`: the cached file when its key
+/// (recipe content and budgets, seed) matches, else trained and cached.
 fn meta_policy(
     recipe: &MetaRecipe,
     seed: u64,
@@ -176,21 +176,17 @@ fn meta_policy(
     log: &mut dyn FnMut(&str),
 ) -> Result<PolicyFile, GeneraliseError> {
     let text = std::fs::read_to_string(&recipe.path).map_err(|e| io_err(&recipe.path, e))?;
-    let tag = vec![
-        "metafly experiment generalise".to_string(),
-        format!(
-            "recipe {} (fnv {:016x}, budgets {} + {})",
-            recipe.path.display(),
-            fnv(&text),
-            recipe.distill_steps,
-            recipe.meta_steps
-        ),
-    ];
-    let rev = env!("METAFLY_GIT_REV");
+    let key = format!(
+        "recipe fnv {:016x}, budgets {} + {} steps, {} demo tasks, seed {seed}\n",
+        fnv(&text),
+        recipe.distill_steps,
+        recipe.meta_steps,
+        recipe.demo_tasks
+    );
     let path = cache.join(format!("meta-seed{seed}.json"));
-    if let Ok(f) = PolicyFile::load(&path) {
-        let p = &f.provenance;
-        if p.seed == seed && p.code_revision == rev && p.command_line == tag {
+    let key_path = cache.join(format!("meta-seed{seed}.key"));
+    if std::fs::read_to_string(&key_path).is_ok_and(|k| k == key) {
+        if let Ok(f) = PolicyFile::load(&path) {
             log(&format!("seed {seed}: reusing {}", path.display()));
             return Ok(f);
         }
@@ -210,9 +206,12 @@ fn meta_policy(
         normaliser,
         history,
         Provenance {
-            command_line: tag,
+            command_line: vec![
+                "metafly experiment generalise".into(),
+                format!("--recipe {}", recipe.path.display()),
+            ],
             seed,
-            code_revision: rev.into(),
+            code_revision: env!("METAFLY_GIT_REV").into(),
             env_steps: env_steps + t.student.env_steps,
             wall_time_s: t0.elapsed().as_secs_f64(),
             evaluation: None,
@@ -220,6 +219,7 @@ fn meta_policy(
     )?;
     std::fs::create_dir_all(cache).map_err(|e| io_err(cache, e))?;
     f.save_atomic(&path)?;
+    std::fs::write(&key_path, key).map_err(|e| io_err(&key_path, e))?;
     Ok(f)
 }
 
@@ -493,7 +493,7 @@ fn write_outputs(
         let p = o.out_dir.join(file);
         line_plot(
             &p,
-            &format!("meta-policy vs inner steps K ({seeds} training seeds, 95 % CI)"),
+            &format!("meta-policy vs inner steps K ({seeds} training seed(s), 95 % CI)"),
             "inner adaptation steps K",
             y,
             &series(off),

@@ -1873,7 +1873,11 @@ mod tests {
     }
 
     fn meta() -> PolicyFile {
-        PolicyFile::load(concat!(env!("CARGO_MANIFEST_DIR"), "/policies/meta.json")).unwrap()
+        PolicyFile::load(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/policies/meta-default.json"
+        ))
+        .unwrap()
     }
 
     fn demos(sc: &str, episodes: usize) -> Demos {

@@ -157,7 +157,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     p.add_argument("--seeds", type=int, default=None, help="seeds per configuration")
     p.add_argument("--out", default=None, help="output directory (default docs/results, or target/experiments-quick with --quick)")
     p.add_argument("--expert", default="policies/expert.json", help="the expert policy file")
-    p.add_argument("--policy", default="policies/meta.json", help="Fig. 9's well-trained policy")
+    p.add_argument("--policy", default="policies/meta-default.json", help="Fig. 9's well-trained policy")
     p.add_argument("--threads", type=int, default=1, help="env threads (and Ray CPUs) per run")
     p.add_argument("--address", default=None, help="address of an existing Ray cluster (default: start a local one)")
     p.add_argument("--workers", type=int, default=None, help="CPUs of the local Ray (default: all)")
