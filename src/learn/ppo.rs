@@ -111,7 +111,7 @@ pub struct PpoConfig {
     /// The soft bound `b` of the action-bound loss.
     pub bound: f64,
     /// Past steps the policy sees (`H` of [`crate::policy::history`]; 0 =
-    /// memoryless). Every lane keeps its own [`History`], broken after an
+    /// memoryless). Every lane keeps its own [`History`](crate::policy::history::History), broken after an
     /// episode's first step as evaluation and flight break it.
     pub history: usize,
 }
