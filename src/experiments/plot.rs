@@ -76,14 +76,17 @@ pub struct Series {
 }
 
 #[cfg(feature = "plots")]
-/// The palette of the series, in order.
-pub const COLORS: [RGBColor; 6] = [
+/// The palette of the series, in order (eight, so that the eight
+/// scenarios of `experiment generalise` never share a colour).
+pub const COLORS: [RGBColor; 8] = [
     RGBColor(31, 119, 180),
     RGBColor(255, 127, 14),
     RGBColor(44, 160, 44),
     RGBColor(214, 39, 40),
     RGBColor(148, 103, 189),
     RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(127, 127, 127),
 ];
 
 #[cfg(feature = "plots")]
