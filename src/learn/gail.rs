@@ -819,7 +819,6 @@ impl Gail {
             return f64::NAN;
         }
         let m = self.cfg.bc_batch;
-        let a_len = self.ppo.model.actor.n_params();
         let mut total = 0.0f64;
         let mut acts = Vec::with_capacity(m * ACT_DIM);
         let d = self.ppo.input_dim();
@@ -837,30 +836,41 @@ impl Gail {
                 self.ppo.normaliser.apply_into(self.expert.input(k), row);
                 acts.extend_from_slice(&self.expert.actions[k]);
             }
-            let actor = &self.ppo.model.actor;
-            let params = &self.ppo.params[..a_len];
-            let mu = actor.forward_batch(params, &self.bc_obs, &mut self.bc_ws);
-            self.bc_d.resize(mu.len(), 0.0);
             let inv = 1.0 / m as f32;
-            let mut loss = 0.0f64;
-            for ((d, &u), &a) in self.bc_d.iter_mut().zip(mu).zip(&acts) {
-                let e = u - a;
-                loss += 0.5 * (e * e) as f64;
-                *d = e * inv;
-            }
-            total += loss / m as f64;
-            self.bc_grads.fill(0.0);
-            actor.backward_batch(
-                params,
-                &mut self.bc_ws,
-                &self.bc_d,
-                &mut self.bc_grads,
-                None,
-            );
-            self.bc_adam
-                .step(&mut self.ppo.params[..a_len], &self.bc_grads);
+            total += self.bc_adam_step(|mu, d_mu| {
+                let mut loss = 0.0f64;
+                for ((d, &u), &a) in d_mu.iter_mut().zip(mu).zip(&acts) {
+                    let e = u - a;
+                    loss += 0.5 * (e * e) as f64;
+                    *d = e * inv;
+                }
+                loss / m as f64
+            });
         }
         total / self.cfg.bc_steps as f64
+    }
+
+    /// One behaviour-cloning Adam step on the actor for the minibatch in
+    /// `bc_obs`: `loss` gets the means and fills ∂loss/∂μ, returning the
+    /// loss.
+    fn bc_adam_step(&mut self, loss: impl FnOnce(&[f32], &mut [f32]) -> f64) -> f64 {
+        let a_len = self.ppo.model.actor.n_params();
+        let actor = &self.ppo.model.actor;
+        let params = &self.ppo.params[..a_len];
+        let mu = actor.forward_batch(params, &self.bc_obs, &mut self.bc_ws);
+        self.bc_d.resize(mu.len(), 0.0);
+        let l = loss(mu, &mut self.bc_d);
+        self.bc_grads.fill(0.0);
+        actor.backward_batch(
+            params,
+            &mut self.bc_ws,
+            &self.bc_d,
+            &mut self.bc_grads,
+            None,
+        );
+        self.bc_adam
+            .step(&mut self.ppo.params[..a_len], &self.bc_grads);
+        l
     }
 
     /// Line 10 with DAgger relabelling: `bc_steps` Adam steps of the
@@ -868,42 +878,33 @@ impl Gail {
     /// ([`super::distill::bc_loss`]) on minibatches of the teacher-labelled
     /// states aggregated so far.
     fn dagger_cloning(&mut self) -> f64 {
-        let t = self.teacher.as_ref().expect("teacher");
+        // Out of `self` while the steps borrow the learner mutably.
+        let t = self.teacher.take().expect("teacher");
         let n = t.weights.len();
-        if self.cfg.bc_steps == 0 || n == 0 {
-            return f64::NAN;
-        }
-        let (m, d) = (self.cfg.bc_batch, t.dim);
-        let a_len = self.ppo.model.actor.n_params();
-        let (mut labels, mut weights) = (Vec::with_capacity(m * ACT_DIM), Vec::with_capacity(m));
-        let mut total = 0.0f64;
-        for _ in 0..self.cfg.bc_steps {
-            self.bc_obs.clear();
-            labels.clear();
-            weights.clear();
-            for _ in 0..m {
-                let k = self.rng.random_range(0..n);
-                self.bc_obs.extend_from_slice(&t.x[k * d..(k + 1) * d]);
-                labels.extend_from_slice(&t.labels[k * ACT_DIM..(k + 1) * ACT_DIM]);
-                weights.push(t.weights[k]);
+        let loss = if self.cfg.bc_steps == 0 || n == 0 {
+            f64::NAN
+        } else {
+            let (m, d) = (self.cfg.bc_batch, t.dim);
+            let (mut labels, mut weights) =
+                (Vec::with_capacity(m * ACT_DIM), Vec::with_capacity(m));
+            let mut total = 0.0f64;
+            for _ in 0..self.cfg.bc_steps {
+                self.bc_obs.clear();
+                labels.clear();
+                weights.clear();
+                for _ in 0..m {
+                    let k = self.rng.random_range(0..n);
+                    self.bc_obs.extend_from_slice(&t.x[k * d..(k + 1) * d]);
+                    labels.extend_from_slice(&t.labels[k * ACT_DIM..(k + 1) * ACT_DIM]);
+                    weights.push(t.weights[k]);
+                }
+                total +=
+                    self.bc_adam_step(|mu, d_mu| bc_loss(mu, &labels, &weights, true, d_mu) as f64);
             }
-            let actor = &self.ppo.model.actor;
-            let params = &self.ppo.params[..a_len];
-            let mu = actor.forward_batch(params, &self.bc_obs, &mut self.bc_ws);
-            self.bc_d.resize(mu.len(), 0.0);
-            total += bc_loss(mu, &labels, &weights, true, &mut self.bc_d) as f64;
-            self.bc_grads.fill(0.0);
-            actor.backward_batch(
-                params,
-                &mut self.bc_ws,
-                &self.bc_d,
-                &mut self.bc_grads,
-                None,
-            );
-            self.bc_adam
-                .step(&mut self.ppo.params[..a_len], &self.bc_grads);
-        }
-        total / self.cfg.bc_steps as f64
+            total / self.cfg.bc_steps as f64
+        };
+        self.teacher = Some(t);
+        loss
     }
 
     /// Discriminator rows of the last rollout (observations recovered from
