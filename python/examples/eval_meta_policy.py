@@ -35,8 +35,12 @@ def main() -> None:
     env = gymnasium.make("metafly/Drone2d-v0", render_mode="rgb_array")
     obs, _ = env.reset(seed=1000)
     ret, steps = 0.0, 0
+    policy.reset()
     while True:
         obs, r, terminated, truncated, _ = env.step(policy.act(obs))
+        if steps == 0:
+            # The first step spans the throw and fall: not a control period.
+            policy.history_break()
         ret += r
         steps += 1
         if terminated or truncated:

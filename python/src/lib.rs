@@ -539,6 +539,13 @@ impl CorePolicy {
         self.policy.reset();
     }
 
+    /// Forgets the history after an episode's first step, which in the env
+    /// spans the throw and the motor-off fall (what `metafly eval` and the
+    /// companion do); a no-op for a memoryless policy.
+    fn history_break(&mut self) {
+        self.policy.history_break();
+    }
+
     /// The action (2,) float32 for one observation (8,).
     fn act_one<'py>(
         &mut self,

@@ -120,5 +120,10 @@ def test_a_history_policy_keeps_its_past_and_refuses_batches(root: Path) -> None
         obs, *_ = env.step(again[-1])
         again.append(p.act(obs))
     assert all(np.array_equal(a, b) for a, b in zip(first, again))
+    # history_break() forgets the past as reset() does: the next action is
+    # a fresh policy's on the same observation, and differs from flying on.
+    fresh = Policy.load(path)
+    p.history_break()
+    assert np.array_equal(p.act(obs), fresh.act(obs))
     with pytest.raises(ValueError, match="history of 8 past steps"):
         p.act(np.zeros((3, 8)))

@@ -46,6 +46,12 @@ class Policy:
         """Forgets the history; call it at each episode start."""
         self._core.reset()
 
+    def history_break(self) -> None:
+        """Forgets the history after an episode's first step, which spans the
+        throw and the motor-off fall (as ``metafly eval`` and the companion
+        do); nothing for a memoryless policy."""
+        self._core.history_break()
+
     def act(self, obs: np.ndarray) -> np.ndarray:
         """The action for one observation ``(8,)`` → ``(2,)`` float32, or for
         a batch ``(n, 8)`` → ``(n, 2)``. Observations must be finite. A
