@@ -15,7 +15,7 @@ use std::time::Instant;
 use serde::Serialize;
 
 use crate::experiments::adapt::{auto_demos, DEMO_EPISODES, FLIGHT_STEPS_PER_INNER};
-use crate::learn::adapt::{adapt_episode_base, collect_offline, AdaptConfig, AdaptError, Adapter};
+use crate::learn::adapt::{drive_offline, AdaptConfig, AdaptError, Session, SessionConfig};
 use crate::learn::meta::demo_seed_base;
 use crate::policy::PolicyFile;
 use crate::sim::scenario::Scenario;
@@ -103,22 +103,16 @@ pub fn run(
         steps_s: Vec::new(),
     };
     for rep in 0..repeats.max(1) as u64 {
+        let session_cfg = SessionConfig {
+            steps_per_inner: FLIGHT_STEPS_PER_INNER,
+            eval_flights: 0,
+            seed: rep,
+        };
         let t0 = Instant::now();
-        let mut ad = Adapter::new(policy, &demos, cfg.clone(), rep)?;
+        let mut s = Session::new(policy, &demos, cfg.clone(), session_cfg)?;
         r.setup_s.push(t0.elapsed().as_secs_f64());
         let mut spent = 0.0;
-        for k in 0..cfg.steps as u64 {
-            let mut s = ad.sampler(rep ^ (k << 32));
-            let segs = collect_offline(
-                scenario,
-                &mut s,
-                FLIGHT_STEPS_PER_INNER,
-                adapt_episode_base(rep, k),
-            );
-            let t = Instant::now();
-            ad.inner_step(&segs)?;
-            spent += t.elapsed().as_secs_f64();
-        }
+        drive_offline(&mut s, scenario, 0, |step, _| spent += step.compute_s)?;
         r.steps_s.push(spent);
     }
     Ok(r)

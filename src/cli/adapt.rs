@@ -11,57 +11,43 @@
 //! alternately, and the better is kept (`learn::adapt::choose`) and written
 //! atomically to `--out` (never the input file).
 //!
-//! Collection ([`Collector`]): a transition (state k, action, state k+1)
-//! counts only when the SERVO_OUTPUT_RAW of state k+1 shows the thrust we
-//! sent for state k, so throw and fall steps, AUTO after a hand-back or a
-//! fallback, and answers lost on the link are left out. A segment is a run
-//! of such consecutive transitions; it ends `Terminal` when its last state
-//! is a failure (the vehicle ends the episode there), `Truncated` on
-//! anything else (time limit, the safety envelope's hand-back, the budget,
-//! a stale link).
-//!
-//! Returns are the env's reward recomputed from the observations
-//! (`sim::obs::shaped_reward`, −10 for a failure): for reporting only, the
-//! learner never sees them. A hand-back by the safety envelope during an
-//! evaluation flight counts as that flight's failure (−10, flight over).
+//! The sequence is the library's `learn::adapt::Session`; this file only
+//! carries out its orders over the link (collection by
+//! `learn::adapt::Collector`, scoring by `companion::score::Scorer`) or, with
+//! `--offline`, hands it to `learn::adapt::drive_offline`, and prints.
 //!
 //! Exit codes: 0 done; 1 link lost (the input policy is kept, nothing is
 //! written, what was collected is reported); 2 bad arguments, refused
 //! inputs or a diverged adaptation; 130 interrupted (nothing written).
 
 use std::cell::{Cell, RefCell};
-use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 
-use metafly::companion::pairs::{Pairer, Transition};
+use metafly::companion::score::Scorer;
 use metafly::companion::{
     Companion, CompanionConfig, Event, HandBack, OnShutdown, Pilot, SafetyEnvelope,
 };
 use metafly::io::url::DEFAULT_COMPANION;
-use metafly::io::{Connection, Driver, IoError, Link, Note};
+use metafly::io::{Connection, Driver, IoError, Link, Note, Shutdown};
 use metafly::learn::adapt::{
-    adapt_offline, check_demos_for_history, choose, AdaptConfig, Adapter, Choice, InnerStepReport,
-    Segment, SegmentEnd, Trainable,
+    check_demos_for_history, drive_offline, AdaptConfig, Choice, Collector, Finished,
+    InnerStepReport, Order, Segment, Session, SessionConfig, Trainable,
 };
 use metafly::learn::demos::Demos;
 use metafly::learn::eval::{EpisodeOutcome, EvalSummary};
-use metafly::mav::proto::{AckResult, Mode};
+use metafly::mav::proto::AckResult;
 use metafly::mav::tlog::TlogWriter;
 use metafly::mav::LinkStats;
-use metafly::policy::{History, HistorySpec, PolicyFile};
-use metafly::sim::obs::{failure, Failure, FAILURE_REWARD};
+use metafly::policy::{HistorySpec, PolicyFile};
 
 use super::fly::{runtime, seconds};
 use super::link_opts;
-use super::record::step_reward;
 
 /// States per second of flight (the contract's 60 Hz).
 const RATE_HZ: f64 = 60.0;
@@ -219,297 +205,6 @@ fn setup(a: &AdaptArgs) -> Result<Setup> {
 }
 
 // ---------------------------------------------------------------------------
-// Pure bookkeeping of the flights (no I/O).
-
-/// Builds the rollout's segments from the companion's events.
-///
-/// For a policy with a history it also rebuilds, exactly, the network
-/// input the sampler used at every state it acted on: a mirror [`History`]
-/// takes every answered [`Step`](metafly::companion::Step) in event order
-/// (the observation and the action the sampler returned), and is reset
-/// wherever the Step says the companion reset the policy's history
-/// (`history_reset`). The mirror sees every answered state, also those
-/// whose transition is left out of the rollout, since they are in the
-/// policy's past all the same. A truncated segment's bootstrap input is the
-/// mirror's view of its last state had the history gone on.
-#[derive(Debug, Default)]
-pub struct Collector {
-    pairer: Pairer,
-    open: Option<(Segment, Transition, Vec<f64>)>,
-    /// The sampler's history as the companion drove it.
-    mirror: Option<History>,
-    /// The last states seen: time stamp, the input the policy used (if it
-    /// acted), the input had its history gone on.
-    recent: VecDeque<(u32, Option<Vec<f64>>, Vec<f64>)>,
-    /// Finished segments.
-    pub segments: Vec<Segment>,
-    /// Transitions collected (flight steps under the policy's control).
-    pub steps: usize,
-    /// Stop accepting transitions at this many.
-    pub budget: usize,
-    /// Transitions not driven by our setpoints (throw, fall, AUTO, lost answers).
-    pub skipped: u64,
-}
-
-impl Collector {
-    /// A collector of at most `budget` transitions for a memoryless policy.
-    pub fn new(budget: usize) -> Self {
-        Collector {
-            budget,
-            ..Collector::default()
-        }
-    }
-
-    /// A collector for a sampler over the history layout `spec`, created
-    /// when that sampler starts flying (both histories start empty).
-    pub fn with_history(budget: usize, spec: HistorySpec) -> Self {
-        Collector {
-            mirror: (!spec.is_none()).then(|| History::new(spec)),
-            ..Collector::new(budget)
-        }
-    }
-
-    /// True once the budget is spent.
-    pub fn full(&self) -> bool {
-        self.steps >= self.budget
-    }
-
-    /// Handles one event.
-    pub fn on_event(&mut self, e: &Event) {
-        match e {
-            Event::VehicleMode { .. }
-            | Event::EpisodeStarted(_)
-            | Event::EpisodeEnded(_)
-            | Event::LinkLost => {
-                self.close();
-                self.pairer.reset();
-            }
-            e => {
-                if let Event::Step(s) = e {
-                    self.mirror_step(s);
-                }
-                if let Some(tr) = self.pairer.on_event(e) {
-                    self.on_transition(tr);
-                }
-            }
-        }
-    }
-
-    /// Advances the mirror history by one state, as the sampler did.
-    fn mirror_step(&mut self, s: &metafly::companion::Step) {
-        let Some(h) = &mut self.mirror else {
-            return;
-        };
-        let d = h.spec().input_dim();
-        let mut gone_on = vec![0.0; d];
-        h.features(&s.obs, &mut gone_on);
-        let used = s.action.map(|a| {
-            if s.history_reset {
-                h.reset();
-            }
-            let mut x = vec![0.0; d];
-            h.features(&s.obs, &mut x);
-            h.push(&s.obs, a.map(|v| v.clamp(-1.0, 1.0)));
-            x
-        });
-        if self.recent.len() == 3 {
-            self.recent.pop_front();
-        }
-        self.recent.push_back((s.time_boot_ms, used, gone_on));
-    }
-
-    /// The mirror's inputs of the state stamped `t`: (used, gone on).
-    fn inputs_of(&self, t: u32) -> Option<(&Option<Vec<f64>>, &Vec<f64>)> {
-        self.recent
-            .iter()
-            .rev()
-            .find(|r| r.0 == t)
-            .map(|r| (&r.1, &r.2))
-    }
-
-    fn on_transition(&mut self, tr: Transition) {
-        let Some(action) = tr.from.action.filter(|_| tr.followed_setpoint()) else {
-            self.skipped += 1;
-            self.close();
-            return;
-        };
-        if self.full() {
-            return;
-        }
-        // With a history: the input the sampler used at `from` and the one
-        // it would use at `to`; without both the pair cannot be trained on.
-        let inputs = match &self.mirror {
-            None => Some((Vec::new(), Vec::new())),
-            Some(_) => match (
-                self.inputs_of(tr.from.time_boot_ms),
-                self.inputs_of(tr.to.time_boot_ms),
-            ) {
-                (Some((Some(used), _)), Some((_, gone_on))) => {
-                    Some((used.clone(), gone_on.clone()))
-                }
-                _ => None,
-            },
-        };
-        let Some((input, next_input)) = inputs else {
-            self.skipped += 1;
-            self.close();
-            return;
-        };
-        let continues = self
-            .open
-            .as_ref()
-            .is_some_and(|(_, last, _)| last.to.time_boot_ms == tr.from.time_boot_ms);
-        if !continues {
-            self.close();
-        }
-        let (seg, last, last_input) = self
-            .open
-            .get_or_insert_with(|| (Segment::new(SegmentEnd::Terminal), tr.clone(), Vec::new()));
-        seg.obs.push(tr.from.obs);
-        seg.actions.push(action);
-        seg.inputs.extend_from_slice(&input);
-        *last = tr;
-        *last_input = next_input;
-        self.steps += 1;
-    }
-
-    /// Ends the open segment: terminal on a failure state, else truncated.
-    pub fn close(&mut self) {
-        if let Some((mut seg, last, last_input)) = self.open.take() {
-            seg.end = if failure(&last.to.obs).is_some() {
-                SegmentEnd::Terminal
-            } else {
-                SegmentEnd::Truncated {
-                    last_obs: last.to.obs,
-                    last_input,
-                }
-            };
-            self.segments.push(seg);
-        }
-    }
-
-    /// Closes and hands over the segments.
-    pub fn take(&mut self) -> Vec<Segment> {
-        self.close();
-        self.pairer.reset();
-        std::mem::take(&mut self.segments)
-    }
-}
-
-/// Scores whole episodes flown by a deterministic policy.
-#[derive(Debug, Default)]
-pub struct Scorer {
-    pairer: Pairer,
-    flight: Option<Flight>,
-    /// Episodes flown to their end.
-    pub outcomes: Vec<EpisodeOutcome>,
-    /// Flight steps scored.
-    pub steps: u64,
-}
-
-#[derive(Debug)]
-struct Flight {
-    ret: f64,
-    length: u32,
-    started: bool,
-    over: Option<Failure>,
-    last: Option<Transition>,
-}
-
-impl Scorer {
-    /// Handles one event; an episode counts only if it started while the
-    /// scorer was listening.
-    pub fn on_event(&mut self, e: &Event) {
-        match e {
-            Event::EpisodeStarted(_) => {
-                self.pairer.reset();
-                self.flight = Some(Flight {
-                    ret: 0.0,
-                    length: 0,
-                    started: false,
-                    over: None,
-                    last: None,
-                });
-            }
-            Event::EpisodeEnded(_) => {
-                self.pairer.reset();
-                if let Some(f) = self.flight.take() {
-                    self.finish(f);
-                }
-            }
-            Event::HandedBack(HandBack::Envelope(trip)) => {
-                use metafly::companion::EnvelopeTrip as T;
-                let why = match trip {
-                    T::Tilt(_) => Failure::Tilt,
-                    T::Floor(_) => Failure::Ground,
-                    T::Wall(_) | T::Ceiling(_) => Failure::OutOfBox,
-                };
-                self.abort(why);
-            }
-            // A fallback to AUTO mid-flight: the policy lost control. No
-            // `Failure` names it; `NonFinite` ("never flown on") is closest.
-            Event::VehicleMode {
-                armed: true, mode, ..
-            } if *mode != Some(Mode::Offboard)
-                && self.flight.as_ref().is_some_and(|f| f.started) =>
-            {
-                self.abort(Failure::NonFinite);
-            }
-            e => {
-                if let Some(tr) = self.pairer.on_event(e) {
-                    self.on_transition(tr);
-                }
-            }
-        }
-    }
-
-    fn abort(&mut self, why: Failure) {
-        if let Some(f) = &mut self.flight {
-            if f.over.is_none() {
-                f.over = Some(why);
-                f.ret += FAILURE_REWARD;
-                f.length += 1;
-            }
-        }
-    }
-
-    fn on_transition(&mut self, tr: Transition) {
-        let Some(f) = &mut self.flight else {
-            return;
-        };
-        if f.over.is_some() {
-            return;
-        }
-        // The flight starts with the first step our setpoint drove; a later
-        // step driven by an older answer (late on the link) still counts.
-        if !f.started && !tr.followed_setpoint() {
-            return;
-        }
-        f.started = true;
-        f.ret += step_reward(&tr.to.obs);
-        f.length += 1;
-        self.steps += 1;
-        f.last = Some(tr);
-    }
-
-    fn finish(&mut self, f: Flight) {
-        // Started means at least one scored step.
-        let Some(t) = &f.last else {
-            return;
-        };
-        let dist = (t.to.state.x - f64::from(t.to.target[0]))
-            .hypot(t.to.state.z - f64::from(t.to.target[1]));
-        self.outcomes.push(EpisodeOutcome {
-            seed: self.outcomes.len() as u64,
-            ret: f.ret,
-            length: f.length,
-            failure: f.over.or(failure(&t.to.obs)),
-            final_distance_m: dist,
-        });
-    }
-}
-
-// ---------------------------------------------------------------------------
 // The report.
 
 #[derive(Clone, Debug, serde::Serialize)]
@@ -630,8 +325,83 @@ pub fn run(a: AdaptArgs) -> Result<ExitCode> {
     if a.offline {
         offline(&a, s)
     } else {
-        runtime()?.block_on(online(&a, s))
+        let rt = runtime()?;
+        let r = rt.block_on(online(&a, s));
+        // An inner step still computing after an interrupt is abandoned,
+        // not waited for.
+        rt.shutdown_background();
+        r
     }
+}
+
+fn session_config(a: &AdaptArgs, s: &Setup) -> SessionConfig {
+    SessionConfig {
+        steps_per_inner: s.steps_per_inner,
+        eval_flights: a.eval_flights,
+        seed: a.seed,
+    }
+}
+
+/// The table and the kept file of a finished session; `on` says where it
+/// was evaluated.
+fn conclude(s: &Setup, f: &Finished, on: &str) -> Result<(Vec<Row>, Choice)> {
+    let (Some(before), Some(after), Some(kept)) = (&f.original_eval, &f.adapted_eval, f.kept)
+    else {
+        anyhow::bail!("the adaptation session ended without its evaluation");
+    };
+    let rows = vec![
+        Row::new("original", before, f.eval_steps[0]),
+        Row::new("adapted", after, f.eval_steps[1]),
+    ];
+    print_table(
+        &rows,
+        f.pairs as f64 / RATE_HZ,
+        f.pairs,
+        f.compute_s,
+        f.reports.len(),
+    );
+    save(f.kept_policy(&s.policy), &s.out)?;
+    eprintln!(
+        "kept the {} policy{on}: {}",
+        if kept == Choice::Adapted {
+            "adapted"
+        } else {
+            "original"
+        },
+        s.out.display()
+    );
+    Ok((rows, kept))
+}
+
+/// The `--json` summary of a finished session.
+fn print_json(
+    a: &AdaptArgs,
+    s: &Setup,
+    f: &Finished,
+    mode: &str,
+    (rows, kept): (Vec<Row>, Choice),
+    envelope_trips: u64,
+    link: Option<LinkStats>,
+) -> Result<()> {
+    let sum = Summary {
+        mode,
+        policy: a.policy.display().to_string(),
+        demos: a.demos.display().to_string(),
+        demo_pairs: s.demos.pairs.len(),
+        out: Some(s.out.display().to_string()),
+        kept: Some(kept),
+        inner_steps: &f.reports,
+        adaptation_flight_s: f.pairs as f64 / RATE_HZ,
+        adaptation_pairs: f.pairs,
+        segments: f.segments,
+        compute_s: f.compute_s,
+        evaluation: &rows,
+        stopped: "done",
+        envelope_trips,
+        link,
+    };
+    println!("{}", serde_json::to_string(&sum)?);
+    Ok(())
 }
 
 // ---------------------------------------------------------------------------
@@ -640,77 +410,21 @@ pub fn run(a: AdaptArgs) -> Result<ExitCode> {
 fn offline(a: &AdaptArgs, s: Setup) -> Result<ExitCode> {
     let name = a.scenario.as_deref().unwrap_or("default");
     let scenario = super::bench::scenario_arg(name).context("--scenario")?;
-    let t0 = Instant::now();
     let b = bar(a.steps, a.quiet);
-    let (adapted, reports) = adapt_offline(
-        &s.policy,
-        &s.demos,
-        &scenario,
-        &s.cfg,
-        s.steps_per_inner,
-        a.seed,
-        |r| {
-            say(&b, step_line(r));
-            b.inc(1);
-        },
-    )?;
+    let mut session = Session::new(&s.policy, &s.demos, s.cfg.clone(), session_config(a, &s))?;
+    drive_offline(&mut session, &scenario, a.eval_seed, |r, _| {
+        say(&b, step_line(r));
+        b.inc(1);
+    })?;
     b.finish_and_clear();
-    let compute_s = t0.elapsed().as_secs_f64();
-    let params = |seed| scenario.episode_params(seed);
-    let (before, _) =
-        metafly::learn::eval::evaluate(&mut s.policy.policy(), params, a.eval_seed, a.eval_flights);
-    let (after, _) =
-        metafly::learn::eval::evaluate(&mut adapted.policy(), params, a.eval_seed, a.eval_flights);
-    let kept = choose(&before, &after);
-    let steps_flown = |e: &EvalSummary| (e.mean_length * e.episodes as f64).round() as u64;
-    let rows = vec![
-        Row::new("original", &before, steps_flown(&before)),
-        Row::new("adapted", &after, steps_flown(&after)),
-    ];
-    let pairs: u64 = reports.iter().map(|r| r.samples as u64).sum();
-    print_table(
-        &rows,
-        pairs as f64 / RATE_HZ,
-        pairs,
-        compute_s,
-        reports.len(),
+    let f = session.finish();
+    let on = format!(
+        " on {} ({} episodes from seed {})",
+        scenario.name, a.eval_flights, a.eval_seed
     );
-    let file = match kept {
-        Choice::Adapted => &adapted,
-        Choice::Original => &s.policy,
-    };
-    save(file, &s.out)?;
-    eprintln!(
-        "kept the {} policy on {} ({} episodes from seed {}): {}",
-        if kept == Choice::Adapted {
-            "adapted"
-        } else {
-            "original"
-        },
-        scenario.name,
-        a.eval_flights,
-        a.eval_seed,
-        s.out.display()
-    );
+    let concluded = conclude(&s, &f, &on)?;
     if a.json {
-        let sum = Summary {
-            mode: "offline",
-            policy: a.policy.display().to_string(),
-            demos: a.demos.display().to_string(),
-            demo_pairs: s.demos.pairs.len(),
-            out: Some(s.out.display().to_string()),
-            kept: Some(kept),
-            inner_steps: &reports,
-            adaptation_flight_s: pairs as f64 / RATE_HZ,
-            adaptation_pairs: pairs,
-            segments: reports.iter().map(|r| r.segments).sum(),
-            compute_s,
-            evaluation: &rows,
-            stopped: "done",
-            envelope_trips: 0,
-            link: None,
-        };
-        println!("{}", serde_json::to_string(&sum)?);
+        print_json(a, &s, &f, "offline", concluded, 0, None)?;
     }
     Ok(ExitCode::SUCCESS)
 }
@@ -718,44 +432,11 @@ fn offline(a: &AdaptArgs, s: Setup) -> Result<ExitCode> {
 // ---------------------------------------------------------------------------
 // Online: over MAVLink.
 
-/// SIGINT / SIGTERM seen at any time of the run (one listener for the
-/// whole process, so a signal between two driver runs is not lost).
-#[derive(Default)]
-struct Signals {
-    fired: AtomicBool,
-    notify: tokio::sync::Notify,
-}
-
-impl Signals {
-    fn start() -> Arc<Signals> {
-        let s = Arc::new(Signals::default());
-        let s2 = s.clone();
-        tokio::spawn(async move {
-            super::fly::interrupted().await;
-            s2.fired.store(true, Ordering::SeqCst);
-            s2.notify.notify_waiters();
-        });
-        s
-    }
-
-    fn fired(&self) -> bool {
-        self.fired.load(Ordering::SeqCst)
-    }
-
-    async fn wait(&self) {
-        let n = self.notify.notified();
-        if self.fired() {
-            return;
-        }
-        n.await;
-    }
-}
-
 struct Online {
     driver: Driver<Companion>,
     /// The signing timestamp file's keeper, with `--sign-timestamp-file`.
     keeper: Option<link_opts::TimestampKeeper>,
-    signals: Arc<Signals>,
+    shutdown: Shutdown,
     quiet: bool,
     trips: u64,
 }
@@ -810,10 +491,10 @@ impl Online {
                 reached.notify_one();
             }
         };
-        let signals = self.signals.clone();
+        let shutdown = self.shutdown.clone();
         let stop = async {
             tokio::select! {
-                _ = signals.wait() => {}
+                _ = shutdown.wait() => {}
                 _ = goal => {}
                 _ = reached.notified() => {}
             }
@@ -832,7 +513,7 @@ impl Online {
                 Ok(Ended::LinkLost(e))
             }
             Err(e) => Err(e.into()),
-            Ok(_) if self.signals.fired() => Ok(Ended::Interrupted),
+            Ok(_) if self.shutdown.fired() => Ok(Ended::Interrupted),
             Ok(_) => Ok(Ended::Done),
         }
     }
@@ -852,16 +533,29 @@ impl Online {
         })
         .await
     }
+
+    /// Flies the installed sampler until `budget` transitions are in:
+    /// the segments, or how the run ended early and what it had collected.
+    async fn collect(
+        &mut self,
+        budget: usize,
+        history: HistorySpec,
+    ) -> Result<Result<Vec<Segment>, (Ended, u64)>> {
+        let mut c = Collector::with_history(budget, history);
+        let ended = self
+            .run(std::future::pending(), |e| {
+                c.on_event(e);
+                c.full()
+            })
+            .await?;
+        Ok(match ended {
+            Ended::Done => Ok(c.take()),
+            other => Err((other, c.steps as u64)),
+        })
+    }
 }
 
 async fn online(a: &AdaptArgs, s: Setup) -> Result<ExitCode> {
-    let Setup {
-        policy,
-        demos,
-        out,
-        cfg,
-        steps_per_inner,
-    } = s;
     let timeout = seconds("--timeout", a.timeout)?;
     let envelope = if a.no_envelope {
         None
@@ -888,12 +582,18 @@ async fn online(a: &AdaptArgs, s: Setup) -> Result<ExitCode> {
         .as_ref()
         .map(|p| TlogWriter::create(p).context("--tlog"))
         .transpose()?;
-    let t_setup = Instant::now();
-    let mut adapter = Adapter::new(&policy, &demos, cfg.clone(), a.seed)?;
-    let mut compute_s = t_setup.elapsed().as_secs_f64();
+    let mut session = Session::new(&s.policy, &s.demos, s.cfg.clone(), session_config(a, &s))?;
+    // The companion starts out flying the first inner step's sampler.
+    let Some(Order::Collect {
+        sampler, budget, ..
+    }) = session.poll()
+    else {
+        anyhow::bail!("an adaptation session starts with a flight");
+    };
+    let history = s.policy.history();
     let own_sysid = ccfg.vehicle_sysid.unwrap_or(1);
     let signing = a.signing.to_config()?;
-    let companion = Companion::new(ccfg, Box::new(adapter.sampler(a.seed))).context("companion")?;
+    let companion = Companion::new(ccfg, Box::new(sampler)).context("companion")?;
     let link = Link::open(&a.connect).await?;
     let bound = link
         .local_addr()
@@ -902,29 +602,26 @@ async fn online(a: &AdaptArgs, s: Setup) -> Result<ExitCode> {
         "metafly adapt: {}{bound}, policy {}, {} demo pairs, {} inner steps of {:.1} s flight",
         a.connect,
         a.policy.display(),
-        demos.pairs.len(),
+        s.demos.pairs.len(),
         a.steps,
-        steps_per_inner as f64 / RATE_HZ
+        s.steps_per_inner as f64 / RATE_HZ
     );
     let (driver, keeper) =
         link_opts::companion_driver(companion, own_sysid, signing.as_ref(), link, tlog, timeout)?;
     let mut on = Online {
         driver,
         keeper,
-        signals: Signals::start(),
+        shutdown: Shutdown::on_signals(),
         quiet: a.quiet,
         trips: 0,
     };
     let b = bar(a.steps, a.quiet);
-    let mut reports: Vec<InnerStepReport> = Vec::new();
-    let mut pairs_flown = 0u64;
-    let mut segments = 0usize;
 
     // What to say and do when the run stops early.
-    let stop_early = |why: Ended, reports: &[InnerStepReport], pairs: u64| -> ExitCode {
+    let stop_early = |why: Ended, steps_done: usize, pairs: u64| -> ExitCode {
+        b.finish_and_clear();
         let what = format!(
-            "{} of {} inner steps done, {pairs} pairs ({:.1} s of flight) collected",
-            reports.len(),
+            "{steps_done} of {} inner steps done, {pairs} pairs ({:.1} s of flight) collected",
             a.steps,
             pairs as f64 / RATE_HZ
         );
@@ -940,147 +637,105 @@ async fn online(a: &AdaptArgs, s: Setup) -> Result<ExitCode> {
         }
     };
 
-    for k in 0..a.steps {
-        // Fly the sampler until the budget is in.
-        if k > 0 {
-            let sampler = adapter.sampler(a.seed ^ (u64::from(k) << 32));
-            on.driver.endpoint_mut().set_policy(Box::new(sampler));
-            on.restart(Pilot::Policy);
-        }
-        b.set_message("flying");
-        let mut c = Collector::with_history(steps_per_inner, policy.history());
-        let ended = on
-            .run(std::future::pending(), |e| {
-                c.on_event(e);
-                c.full()
-            })
-            .await?;
-        let segs = c.take();
-        if !matches!(ended, Ended::Done) {
-            let n = pairs_flown + c.steps as u64;
-            b.finish_and_clear();
-            return Ok(stop_early(ended, &reports, n));
-        }
-        pairs_flown += c.steps as u64;
-        segments += segs.len();
-        // Learn while the vehicle holds in AUTO.
-        b.set_message("computing");
-        let (tx, rx) = tokio::sync::oneshot::channel();
-        let mut ad = adapter;
-        std::thread::spawn(move || {
-            let r = ad.inner_step(&segs);
-            let _ = tx.send((ad, r));
-        });
-        on.restart(Pilot::Vehicle { arm: false });
-        let result = RefCell::new(None);
-        let goal = async {
-            if let Ok(v) = rx.await {
-                *result.borrow_mut() = Some(v);
+    // Fly, learn while the vehicle holds on its own controller, fly
+    // again; then evaluate. The first sampler is already the companion's.
+    let mut flight_budget = Some(budget);
+    loop {
+        if let Some(budget) = flight_budget.take() {
+            b.set_message("flying");
+            match on.collect(budget, history).await? {
+                Ok(segments) => session.collected(segments),
+                Err((why, n)) => {
+                    let pairs = session.pairs() + n;
+                    return Ok(stop_early(why, session.reports().len(), pairs));
+                }
             }
+            continue;
+        }
+        let Some(order) = session.poll() else {
+            anyhow::bail!("the adaptation session waits for an answer it was not given");
         };
-        let ended = on.run(goal, |_| false).await?;
-        if !matches!(ended, Ended::Done) {
-            b.finish_and_clear();
-            return Ok(stop_early(ended, &reports, pairs_flown));
+        match order {
+            Order::Collect {
+                sampler, budget, ..
+            } => {
+                on.driver.endpoint_mut().set_policy(Box::new(sampler));
+                on.restart(Pilot::Policy);
+                flight_budget = Some(budget);
+            }
+            Order::Compute(work) => {
+                b.set_message("computing");
+                let job = tokio::task::spawn_blocking(move || work.run());
+                on.restart(Pilot::Vehicle { arm: false });
+                let result = RefCell::new(None);
+                let goal = async {
+                    if let Ok(c) = job.await {
+                        *result.borrow_mut() = Some(c);
+                    }
+                };
+                let ended = on.run(goal, |_| false).await?;
+                if !matches!(ended, Ended::Done) {
+                    return Ok(stop_early(ended, session.reports().len(), session.pairs()));
+                }
+                let Some(c) = result.into_inner() else {
+                    anyhow::bail!("the adaptation thread ended without a result");
+                };
+                let r = session.computed(c)?;
+                say(&b, step_line(r));
+                b.inc(1);
+            }
+            Order::Evaluate { flight, policy, .. } => {
+                if flight == 0 {
+                    b.finish_and_clear();
+                    eprintln!(
+                        "evaluating: {} whole episodes each for the original and the adapted policy",
+                        a.eval_flights
+                    );
+                }
+                // The vehicle finishes its episode on its own controller
+                // before a new one starts under ours.
+                match on.wait_disarmed().await? {
+                    Ended::Done => {}
+                    other => {
+                        return Ok(stop_early(other, session.reports().len(), session.pairs()))
+                    }
+                }
+                on.driver.endpoint_mut().set_policy(Box::new(policy));
+                on.restart(Pilot::Policy);
+                let mut sc = Scorer::default();
+                let ended = on
+                    .run(std::future::pending(), |e| {
+                        sc.on_event(e);
+                        !sc.outcomes.is_empty()
+                    })
+                    .await?;
+                if !matches!(ended, Ended::Done) {
+                    return Ok(stop_early(ended, session.reports().len(), session.pairs()));
+                }
+                let o = EpisodeOutcome {
+                    seed: (flight / 2) as u64,
+                    ..sc.outcomes[0]
+                };
+                session.evaluated(o, sc.steps);
+            }
+            Order::Done => break,
         }
-        let Some((ad, r)) = result.into_inner() else {
-            anyhow::bail!("the adaptation thread ended without a result");
-        };
-        adapter = ad;
-        let r = r?;
-        compute_s += r.compute_s;
-        say(&b, step_line(&r));
-        b.inc(1);
-        reports.push(r);
     }
-    b.finish_and_clear();
-
-    // Evaluate both, deterministic, on whole episodes flown alternately.
-    let adapted = adapter.policy();
-    let mut scores = [Scorer::default(), Scorer::default()];
-    let files = [&policy, &adapted];
-    eprintln!(
-        "evaluating: {} whole episodes each for the original and the adapted policy",
-        a.eval_flights
-    );
-    for flight in 0..2 * a.eval_flights {
-        let which = flight % 2;
-        // The vehicle finishes its episode on its own controller before a
-        // new one starts under ours.
-        match on.wait_disarmed().await? {
-            Ended::Done => {}
-            other => return Ok(stop_early(other, &reports, pairs_flown)),
-        }
-        on.driver
-            .endpoint_mut()
-            .set_policy(Box::new(files[which].policy()));
-        on.restart(Pilot::Policy);
-        let sc = &mut scores[which];
-        let before = sc.outcomes.len();
-        let ended = on
-            .run(std::future::pending(), |e| {
-                sc.on_event(e);
-                sc.outcomes.len() > before
-            })
-            .await?;
-        if !matches!(ended, Ended::Done) {
-            return Ok(stop_early(ended, &reports, pairs_flown));
-        }
+    if on.shutdown.fired() {
+        return Ok(stop_early(
+            Ended::Interrupted,
+            session.reports().len(),
+            session.pairs(),
+        ));
     }
-    let [s_orig, s_adapt] = &scores;
-    let before = EvalSummary::from_outcomes(&s_orig.outcomes);
-    let after = EvalSummary::from_outcomes(&s_adapt.outcomes);
-    let kept = choose(&before, &after);
-    let rows = vec![
-        Row::new("original", &before, s_orig.steps),
-        Row::new("adapted", &after, s_adapt.steps),
-    ];
-    if on.signals.fired() {
-        return Ok(stop_early(Ended::Interrupted, &reports, pairs_flown));
-    }
-    print_table(
-        &rows,
-        pairs_flown as f64 / RATE_HZ,
-        pairs_flown,
-        compute_s,
-        reports.len(),
-    );
-    let file = match kept {
-        Choice::Adapted => &adapted,
-        Choice::Original => &policy,
-    };
-    save(file, &out)?;
-    eprintln!(
-        "kept the {} policy: {}",
-        if kept == Choice::Adapted {
-            "adapted"
-        } else {
-            "original"
-        },
-        out.display()
-    );
+    let f = session.finish();
+    let concluded = conclude(&s, &f, "")?;
     // Leave the vehicle to its own controller.
     on.restart(Pilot::Vehicle { arm: false });
     let _ = on.run(async {}, |_| false).await;
     if a.json {
-        let sum = Summary {
-            mode: "mavlink",
-            policy: a.policy.display().to_string(),
-            demos: a.demos.display().to_string(),
-            demo_pairs: demos.pairs.len(),
-            out: Some(out.display().to_string()),
-            kept: Some(kept),
-            inner_steps: &reports,
-            adaptation_flight_s: pairs_flown as f64 / RATE_HZ,
-            adaptation_pairs: pairs_flown,
-            segments,
-            compute_s,
-            evaluation: &rows,
-            stopped: "done",
-            envelope_trips: on.trips,
-            link: Some(on.driver.link_stats()),
-        };
-        println!("{}", serde_json::to_string(&sum)?);
+        let link = Some(on.driver.link_stats());
+        print_json(a, &s, &f, "mavlink", concluded, on.trips, link)?;
     }
     if let Some(k) = on.keeper.take() {
         k.finish()?;
@@ -1091,335 +746,6 @@ async fn online(a: &AdaptArgs, s: Setup) -> Result<ExitCode> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use metafly::companion::Step;
-    use metafly::frames::NedState;
-    use metafly::learn::eval::ARRIVAL_RADIUS_M;
-    use metafly::sim::Obs;
-
-    fn step(t: u32, obs0: f64, thrust: Option<[f32; 2]>) -> Event {
-        let mut obs: Obs = [0.0; 8];
-        obs[0] = obs0;
-        Event::Step(Box::new(Step {
-            time_boot_ms: t,
-            state: NedState {
-                x: 4.0,
-                z: -4.0,
-                ..NedState::default()
-            },
-            target: [4.0, -4.0],
-            obs,
-            action: thrust.map(|u| u.map(|v| 2.0 * v - 1.0)),
-            thrust_setpoint: thrust,
-            history_reset: false,
-        }))
-    }
-
-    fn servo(t: u32, raw: [u16; 2]) -> Event {
-        Event::Servo {
-            time_usec: t * 1000,
-            servo_raw: raw,
-        }
-    }
-
-    /// States 0..n, each answered with 0.5/0.5; servo `raw(k)` on state k.
-    fn flight(n: u32, raw: impl Fn(u32) -> [u16; 2]) -> Vec<Event> {
-        let mut v = Vec::new();
-        for k in 0..n {
-            v.push(step(17 * k, k as f64, Some([0.5, 0.5])));
-            v.push(servo(17 * k, raw(k)));
-        }
-        v
-    }
-
-    #[test]
-    fn segments_hold_only_steps_driven_by_our_setpoints() {
-        let mut c = Collector::new(100);
-        // Two fall steps (motors off), then ours.
-        for e in flight(6, |k| if k <= 2 { [1000, 1000] } else { [1500, 1500] }) {
-            c.on_event(&e);
-        }
-        c.on_event(&Event::EpisodeEnded(1));
-        let segs = c.take();
-        assert_eq!(segs.len(), 1);
-        // Transitions 2→3, 3→4, 4→5.
-        assert_eq!(
-            segs[0].obs.iter().map(|o| o[0]).collect::<Vec<_>>(),
-            vec![2.0, 3.0, 4.0]
-        );
-        assert_eq!(segs[0].actions, vec![[0.0, 0.0]; 3]);
-        let mut last = [0.0; 8];
-        last[0] = 5.0;
-        assert_eq!(
-            segs[0].end,
-            SegmentEnd::Truncated {
-                last_obs: last,
-                last_input: vec![]
-            }
-        );
-        assert_eq!(c.skipped, 2);
-    }
-
-    #[test]
-    fn a_foreign_step_splits_and_a_failure_ends_terminal() {
-        let mut c = Collector::new(100);
-        // Step 3→4 was flown by someone else (AUTO after a hand-back).
-        for e in flight(8, |k| if k == 4 { [1400, 1400] } else { [1500, 1500] }) {
-            c.on_event(&e);
-        }
-        // A failure state ends the episode.
-        let mut fail = [0.0; 8];
-        fail[7] = -1.0;
-        c.on_event(&Event::Step(Box::new(Step {
-            time_boot_ms: 17 * 8,
-            state: NedState::default(),
-            target: [4.0, -4.0],
-            obs: fail,
-            action: Some([0.0, 0.0]),
-            thrust_setpoint: Some([0.5, 0.5]),
-            history_reset: false,
-        })));
-        c.on_event(&servo(17 * 8, [1500, 1500]));
-        c.on_event(&Event::VehicleMode {
-            armed: false,
-            mode: Some(Mode::Idle),
-            custom_mode: 0,
-        });
-        let segs = c.take();
-        assert_eq!(segs.len(), 2, "{segs:?}");
-        assert_eq!(segs[0].obs.len(), 3);
-        assert!(matches!(segs[0].end, SegmentEnd::Truncated { .. }));
-        assert_eq!(segs[1].obs.len(), 4);
-        assert_eq!(segs[1].end, SegmentEnd::Terminal);
-        assert_eq!(c.steps, 7);
-    }
-
-    /// Every state a sampler acted on and the input it computed there.
-    type InputLog = std::sync::Arc<std::sync::Mutex<Vec<(Obs, Vec<f64>)>>>;
-
-    /// The adapter's sampler, logging the input it computed at every state.
-    struct Logged {
-        sampler: metafly::learn::adapt::Sampler,
-        log: InputLog,
-    }
-    impl metafly::policy::Policy for Logged {
-        fn act(&mut self, obs: &Obs) -> metafly::sim::Action {
-            let a = self.sampler.act(obs);
-            let input = self.sampler.last_input().to_vec();
-            self.log.lock().unwrap().push((*obs, input));
-            a
-        }
-        fn reset(&mut self) {
-            self.sampler.reset();
-        }
-    }
-
-    /// A random policy over a 3-step history whose means stay near hover.
-    fn history_policy() -> PolicyFile {
-        use metafly::nn::{Activation, ActorCritic};
-        use rand::SeedableRng;
-        let spec = HistorySpec::new(3);
-        let model = ActorCritic::mlp_64x64(spec.input_dim(), 2, Activation::Tanh);
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(8);
-        let mut params = model.init::<f32, _>(-0.5, &mut rng);
-        let parts = model.split_mut(&mut params);
-        let out = model.actor.layer_mut(parts.actor, 2);
-        out.w.iter_mut().for_each(|w| *w *= 0.05);
-        let norm = metafly::policy::Normaliser::identity_dim(spec.input_dim());
-        PolicyFile::with_history(model, params, norm, spec, Default::default()).unwrap()
-    }
-
-    #[test]
-    fn over_the_link_segments_carry_exactly_the_inputs_the_sampler_used() {
-        use metafly::companion::{Companion, CompanionConfig, Pilot};
-        use metafly::mav::proto::{Envelope, COMPANION_COMPID};
-        use metafly::vehicle::{Vehicle, VehicleConfig};
-        use std::time::Duration;
-        let policy = history_policy();
-        let demos = metafly::experiments::adapt::auto_demos(
-            &metafly::sim::scenario::Scenario::shipped("default").unwrap(),
-            1 << 42,
-            1,
-        );
-        let cfg = AdaptConfig {
-            bc_steps: 5,
-            disc_pretrain_steps: 5,
-            ..AdaptConfig::default()
-        };
-        let mut ad = Adapter::new(&policy, &demos, cfg, 1).unwrap();
-        let log = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
-        let pilot = Logged {
-            sampler: ad.sampler(2),
-            log: log.clone(),
-        };
-        // The SITL vehicle and the companion, sans-IO on virtual time, the
-        // messages handed over directly. Ten steps into a segment the link
-        // drops the vehicle's messages for one state (a 33 ms gap: the
-        // companion keeps the history, the pairer drops the transition),
-        // ten steps into the next one for three (67 ms: the history is
-        // reset).
-        let t0 = std::time::Instant::now();
-        let mut now = t0;
-        let mut v = Vehicle::new(
-            VehicleConfig {
-                first_seed: 31,
-                ..VehicleConfig::default()
-            },
-            t0,
-        );
-        let ccfg = CompanionConfig {
-            step_events: true,
-            pilot: Pilot::Policy,
-            episodes: u32::MAX,
-            ..CompanionConfig::default()
-        };
-        let mut c = Companion::new(ccfg, Box::new(pilot)).unwrap();
-        c.handle_timeout(t0);
-        let mut collector = Collector::with_history(600, policy.history());
-        let mut acted = Vec::new();
-        let mut drop_until: Option<std::time::Instant> = None;
-        let mut drops = 0;
-        while !collector.full() && now < t0 + Duration::from_secs(30) {
-            loop {
-                let mut moved = false;
-                while let Some(m) = v.poll_transmit() {
-                    moved = true;
-                    if drop_until.is_none_or(|u| now > u) {
-                        let msg = Envelope {
-                            sysid: 1,
-                            compid: 1,
-                            msg: m,
-                        };
-                        c.handle_message(now, msg);
-                    }
-                }
-                while let Some(m) = c.poll_transmit() {
-                    moved = true;
-                    let msg = Envelope {
-                        sysid: 1,
-                        compid: COMPANION_COMPID,
-                        msg: m,
-                    };
-                    v.handle_message(now, msg);
-                }
-                while let Some(e) = c.poll_event() {
-                    moved = true;
-                    if let Event::Step(s) = &e {
-                        if s.action.is_some() {
-                            acted.push((**s).clone());
-                        }
-                    }
-                    collector.on_event(&e);
-                }
-                if !moved {
-                    break;
-                }
-            }
-            let open = collector.open.as_ref().map_or(0, |o| o.0.obs.len());
-            // (A segment cut by a lost state stays open until the next
-            // transition: wait well past the last loss.)
-            let quiet = drop_until.is_none_or(|u| now > u + Duration::from_millis(200));
-            if drops < 2 && open == 10 && quiet {
-                let lost = if drops == 0 { 20 } else { 55 };
-                drop_until = Some(now + Duration::from_millis(lost));
-                drops += 1;
-            }
-            let next = [v.poll_timeout(), c.poll_timeout()]
-                .into_iter()
-                .flatten()
-                .min()
-                .expect("the vehicle always has a timer");
-            now = now.max(next);
-            if v.poll_timeout().is_some_and(|t| t <= now) {
-                v.handle_timeout(now);
-            }
-            if c.poll_timeout().is_some_and(|t| t <= now) {
-                c.handle_timeout(now);
-            }
-        }
-        assert!(collector.full(), "the budget was flown");
-        assert_eq!(drops, 2, "both losses happened mid-segment");
-        let segs = collector.take();
-        // Every answered state, its Step and the sampler's own input.
-        let log = log.lock().unwrap();
-        assert_eq!(log.len(), acted.len());
-        let d = policy.history().input_dim();
-        let mut from = 0;
-        let mut resumed_with_a_past = 0;
-        for seg in &segs {
-            assert_eq!(seg.inputs.len(), seg.obs.len() * d);
-            // Segments are in flight order: find each one's run of states.
-            let k = (from..acted.len())
-                .find(|&k| acted[k..].iter().zip(&seg.obs).all(|(s, o)| s.obs == *o))
-                .expect("each segment is a run of answered states");
-            for (i, row) in seg.inputs.chunks_exact(d).enumerate() {
-                assert_eq!(log[k + i].0, seg.obs[i]);
-                assert_eq!(row, &log[k + i].1[..], "state {} of a segment", i);
-            }
-            if !acted[k].history_reset
-                && seg.inputs[8..18] != [0., 0., 0., 0., 0., 0., 0., 0., -1., -1.]
-            {
-                resumed_with_a_past += 1;
-            }
-            from = k + seg.obs.len();
-        }
-        assert!(segs.len() >= 3, "{} segments", segs.len());
-        assert!(
-            resumed_with_a_past >= 1,
-            "the one-state gap starts a segment inside a continuing history"
-        );
-        assert!(acted.iter().filter(|s| s.history_reset).count() >= 3);
-        // The learner accepts them: its checks find every row consistent.
-        let r = ad.inner_step(&segs).unwrap();
-        assert_eq!(r.samples, 600);
-    }
-
-    #[test]
-    fn the_budget_caps_the_collection() {
-        let mut c = Collector::new(3);
-        for e in flight(10, |_| [1500, 1500]) {
-            c.on_event(&e);
-        }
-        assert!(c.full());
-        let segs = c.take();
-        assert_eq!(segs.iter().map(|s| s.obs.len()).sum::<usize>(), 3);
-    }
-
-    #[test]
-    fn scores_count_whole_episodes_and_envelope_trips_fail() {
-        let mut s = Scorer::default();
-        // Not started while listening: ignored.
-        for e in flight(4, |_| [1500, 1500]) {
-            s.on_event(&e);
-        }
-        s.on_event(&Event::EpisodeEnded(1));
-        assert!(s.outcomes.is_empty());
-        s.on_event(&Event::EpisodeStarted(2));
-        for e in flight(5, |_| [1500, 1500]) {
-            s.on_event(&e);
-        }
-        s.on_event(&Event::EpisodeEnded(2));
-        assert_eq!(s.outcomes.len(), 1);
-        let o = s.outcomes[0];
-        assert_eq!(o.length, 4);
-        assert!(o.failure.is_none());
-        assert!(o.final_distance_m < ARRIVAL_RADIUS_M);
-        // obs[4] = obs[5] = 0: on target, 20 per step.
-        assert!((o.ret - 80.0).abs() < 1e-9, "{}", o.ret);
-        s.on_event(&Event::EpisodeStarted(3));
-        for e in flight(3, |_| [1500, 1500]) {
-            s.on_event(&e);
-        }
-        s.on_event(&Event::HandedBack(HandBack::Envelope(
-            metafly::companion::EnvelopeTrip::Floor(0.2),
-        )));
-        for e in flight(3, |_| [1500, 1500]) {
-            s.on_event(&e);
-        }
-        s.on_event(&Event::EpisodeEnded(3));
-        let o = s.outcomes[1];
-        assert_eq!(o.failure, Some(Failure::Ground));
-        assert!((o.ret - (40.0 + FAILURE_REWARD)).abs() < 1e-9, "{}", o.ret);
-    }
 
     #[test]
     fn the_output_never_names_the_input() {

@@ -208,24 +208,7 @@ pub async fn stop_signal(duration: Option<Duration>, why: Rc<Cell<Option<Stop>>>
     }
 }
 
-/// Resolves at Ctrl-C (SIGINT) or SIGTERM.
-pub async fn interrupted() {
-    #[cfg(unix)]
-    let term = async {
-        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-            Ok(mut s) => {
-                s.recv().await;
-            }
-            Err(_) => std::future::pending().await,
-        }
-    };
-    #[cfg(not(unix))]
-    let term = std::future::pending::<()>();
-    tokio::select! {
-        _ = tokio::signal::ctrl_c() => {}
-        _ = term => {}
-    }
-}
+pub use metafly::io::shutdown::interrupted;
 
 /// One episode as the companion saw it.
 #[derive(Clone, Debug, serde::Serialize)]

@@ -70,6 +70,10 @@ use crate::sim::obs::observe;
 use crate::sim::{Action, Obs};
 
 pub mod pairs;
+pub mod record;
+pub mod score;
+#[cfg(test)]
+pub(crate) mod test_events;
 #[cfg(test)]
 mod tests;
 

@@ -30,8 +30,8 @@ use super::figures::{Check, Options, Report};
 use super::plot::{line_plot, PlotError, Series};
 use super::stats::mean_ci;
 use crate::learn::adapt::{
-    adapt_episode_base, choose, collect_offline, AdaptConfig, AdaptError, Adapter, Choice,
-    Trainable,
+    adapt_episode_base, choose, drive_offline, AdaptConfig, AdaptError, Choice, Session,
+    SessionConfig, Trainable,
 };
 use crate::learn::demos::{DemoHeader, Demonstrator, Demos};
 use crate::learn::eval::{evaluate_demonstrator, run_episode, EvalSummary};
@@ -178,21 +178,14 @@ pub fn adapt_and_evaluate(
     eval_at: &[u32],
     log: &mut dyn FnMut(&str),
 ) -> Result<(PolicyFile, Vec<(u32, EvalSummary, f64)>), AdaptExperimentError> {
-    let t0 = std::time::Instant::now();
-    let mut ad = Adapter::new(meta, demos, cfg.clone(), seed)?;
-    let mut compute = t0.elapsed().as_secs_f64();
+    let session_cfg = SessionConfig {
+        steps_per_inner: FLIGHT_STEPS_PER_INNER,
+        eval_flights: 0,
+        seed,
+    };
+    let mut session = Session::new(meta, demos, cfg.clone(), session_cfg)?;
     let mut out = Vec::new();
-    for k in 0..cfg.steps {
-        let mut s = ad.sampler(seed ^ ((k as u64) << 32));
-        let segs = collect_offline(
-            sc,
-            &mut s,
-            FLIGHT_STEPS_PER_INNER,
-            adapt_episode_base(seed, k as u64),
-        );
-        let t0 = std::time::Instant::now();
-        let r = ad.inner_step(&segs)?;
-        compute += t0.elapsed().as_secs_f64();
+    drive_offline(&mut session, sc, eval_seed, |r, s| {
         if r.rolled_back {
             log(&format!(
                 "{} seed {seed} step {}: rolled back ({:?})",
@@ -200,11 +193,18 @@ pub fn adapt_and_evaluate(
             ));
         }
         if eval_at.contains(&r.step) || r.step == cfg.steps {
-            let e = evaluate_on(&mut ad.policy().policy(), sc, eval_seed, n_eval, |_| {});
+            let compute = s.compute_s();
+            let e = evaluate_on(
+                &mut s.adapted_policy().policy(),
+                sc,
+                eval_seed,
+                n_eval,
+                |_| {},
+            );
             out.push((r.step, e, compute));
         }
-    }
-    Ok((ad.policy(), out))
+    })?;
+    Ok((session.finish().adapted, out))
 }
 
 /// K = 5 of `cfg` with `demo_episodes` AUTO demo episodes per seed, scored

@@ -14,12 +14,14 @@
 //!   both ways into the .tlog; a shutdown future; flush at the end.
 //! * [`usage`]: the process's CPU time and resident memory (Linux `/proc`).
 //! * [`realtime`]: SCHED_FIFO and locked memory for `--realtime`.
+//! * [`shutdown`]: SIGINT/SIGTERM as one process-wide cancellation token.
 //!
 //! `docs/runtime.md` describes the runtime built on these.
 
 pub mod driver;
 pub mod link;
 pub mod realtime;
+pub mod shutdown;
 pub mod url;
 pub mod usage;
 
@@ -31,6 +33,7 @@ use std::time::Duration;
 
 pub use driver::{Driver, DriverOptions, DriverReport, Endpoint, Note};
 pub use link::{Link, Recv, TransportStats};
+pub use shutdown::Shutdown;
 pub use url::{Connection, ConnectionError};
 
 /// Why a driver could not start or had to stop.

@@ -131,16 +131,22 @@ pub fn evaluate(
     seed: u64,
     episodes: usize,
 ) -> (EvalSummary, Vec<EpisodeOutcome>) {
-    let mut env = Env::new(TaskParams::default());
     let outcomes: Vec<EpisodeOutcome> = (0..episodes as u64)
-        .map(|i| {
-            let s = seed + i;
-            let params = params_for(s);
-            let draws = crate::sim::env::python_draws(s, &params.mdp);
-            run_episode(policy, &mut env, params, draws, s)
-        })
+        .map(|i| evaluate_episode(policy, &params_for, seed + i))
         .collect();
     (EvalSummary::from_outcomes(&outcomes), outcomes)
+}
+
+/// Episode `seed` of [`evaluate`]: the task of `params_for(seed)`, the
+/// reference env's draws for that seed.
+pub fn evaluate_episode(
+    policy: &mut dyn Policy,
+    params_for: impl Fn(u64) -> TaskParams,
+    seed: u64,
+) -> EpisodeOutcome {
+    let params = params_for(seed);
+    let draws = crate::sim::env::python_draws(seed, &params.mdp);
+    run_episode(policy, &mut Env::new(params), params, draws, seed)
 }
 
 /// Evaluates a [`Demonstrator`] on episodes `seed, seed+1, …` of

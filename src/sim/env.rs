@@ -267,11 +267,7 @@ impl LaneEnv {
         self.steps += 1;
         let o = self.true_obs(drone, lane);
         let failure = obs::failure(&o);
-        let reward = if failure.is_some() {
-            obs::FAILURE_REWARD
-        } else {
-            obs::shaped_reward(&o)
-        };
+        let reward = obs::step_reward(&o);
         let done = failure.is_some() || self.steps == self.params.mdp.max_steps;
         StepResult {
             obs: self.sensed(o),

@@ -78,6 +78,17 @@ pub fn shaped_reward(o: &Obs) -> f64 {
 /// Reward that replaces the shaped one on failure.
 pub const FAILURE_REWARD: f64 = -10.0;
 
+/// The env's reward for arriving in `o`: [`FAILURE_REWARD`] on a
+/// [`failure`], else [`shaped_reward`]. The one definition the env steps
+/// with and the flight reports (scores, recordings) recompute.
+pub fn step_reward(o: &Obs) -> f64 {
+    if failure(o).is_some() {
+        FAILURE_REWARD
+    } else {
+        shaped_reward(o)
+    }
+}
+
 /// Why an observation means failure.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]

@@ -145,6 +145,12 @@
 //! checks the in-memory header (demos may be built without the reader) so
 //! that demos and policy provably share layout and mapping.
 
+mod collect;
+mod session;
+
+pub use collect::{collect_offline, Collector};
+pub use session::{drive_offline, Computed, Finished, Order, Session, SessionConfig, Work};
+
 use std::time::Instant;
 
 use rand::seq::SliceRandom;
@@ -161,7 +167,6 @@ use crate::frames::ACTION_MAPPING;
 use crate::nn::{clip_grad_norm, Adam, AdamConfig, InitGains, Mlp, MlpWorkspace};
 use crate::policy::history::{HistorySpec, PAD_ACTION};
 use crate::policy::{MlpPolicy, Normaliser, Policy, PolicyFile, PolicyFileError};
-use crate::sim::env::Env;
 use crate::sim::scenario::Scenario;
 use crate::sim::{Action, Obs, ACT_DIM, OBS_DIM, OBS_LAYOUT};
 
@@ -450,6 +455,9 @@ pub enum AdaptError {
     /// The adapted policy could not be bundled.
     #[error(transparent)]
     PolicyFile(#[from] PolicyFileError),
+    /// A [`Session`] was given an answer it did not order.
+    #[error("adaptation session: {0}")]
+    Session(&'static str),
 }
 
 /// One contiguous piece of flight flown by a [`Sampler`].
@@ -1752,67 +1760,11 @@ fn normalise(x: &mut [f32]) {
     }
 }
 
-/// Flies `sampler` on episodes of `scenario` (seeds `seed, seed + 1, …`)
-/// for exactly `steps` env steps (0 → no segment) and returns the pieces:
-/// failures end [`SegmentEnd::Terminal`], time limits and the budget's cut
-/// [`SegmentEnd::Truncated`]. The sampler's history follows evaluation's
-/// rules (reset at each episode, broken after its first step, which spans
-/// the throw); a history sampler's inputs are recorded as it computed them.
-pub fn collect_offline(
-    scenario: &Scenario,
-    sampler: &mut Sampler,
-    steps: usize,
-    seed: u64,
-) -> Vec<Segment> {
-    let mut env = Env::new(scenario.params);
-    let mut out = Vec::new();
-    let mut left = steps;
-    let mut episode = 0u64;
-    let with_inputs = !sampler.history_spec().is_none();
-    while left > 0 {
-        let mut obs = scenario.reset(&mut env, seed.wrapping_add(episode));
-        episode += 1;
-        // The same history rules as evaluation (`learn::eval::run_episode`).
-        sampler.reset();
-        let mut seg = Segment::new(SegmentEnd::Terminal);
-        loop {
-            let a = sampler.act(&obs);
-            if with_inputs {
-                seg.inputs.extend_from_slice(sampler.last_input());
-            }
-            let r = env.step(a);
-            if env.steps() == 1 {
-                sampler.history_break();
-            }
-            seg.obs.push(obs);
-            seg.actions.push(a);
-            left -= 1;
-            obs = r.obs;
-            if r.done || left == 0 {
-                seg.end = if r.failure.is_some() {
-                    SegmentEnd::Terminal
-                } else {
-                    SegmentEnd::Truncated {
-                        last_obs: obs,
-                        last_input: if with_inputs {
-                            sampler.input_at(&obs)
-                        } else {
-                            Vec::new()
-                        },
-                    }
-                };
-                break;
-            }
-        }
-        out.push(seg);
-    }
-    out
-}
-
 /// Offline adaptation in the in-process SITL core: K inner steps, each
 /// flying the step's sampler for `flight_steps_per_inner` env steps on
 /// episodes [`adapt_episode_base`]`(seed, k)..` of `scenario`; `on_step`
-/// sees each report. Returns the adapted policy and the reports.
+/// sees each report. A [`Session`] without evaluation, driven by
+/// [`drive_offline`]. Returns the adapted policy and the reports.
 pub fn adapt_offline(
     policy: &PolicyFile,
     demos: &Demos,
@@ -1822,21 +1774,15 @@ pub fn adapt_offline(
     seed: u64,
     mut on_step: impl FnMut(&InnerStepReport),
 ) -> Result<(PolicyFile, Vec<InnerStepReport>), AdaptError> {
-    let mut ad = Adapter::new(policy, demos, cfg.clone(), seed)?;
-    let mut reports = Vec::with_capacity(cfg.steps as usize);
-    for k in 0..cfg.steps as u64 {
-        let mut sampler = ad.sampler(seed ^ (k << 32));
-        let segs = collect_offline(
-            scenario,
-            &mut sampler,
-            flight_steps_per_inner,
-            adapt_episode_base(seed, k),
-        );
-        let r = ad.inner_step(&segs)?;
-        on_step(&r);
-        reports.push(r);
-    }
-    Ok((ad.policy(), reports))
+    let session_cfg = SessionConfig {
+        steps_per_inner: flight_steps_per_inner,
+        eval_flights: 0,
+        seed,
+    };
+    let mut s = Session::new(policy, demos, cfg.clone(), session_cfg)?;
+    drive_offline(&mut s, scenario, 0, |r, _| on_step(r))?;
+    let f = s.finish();
+    Ok((f.adapted, f.reports))
 }
 
 #[cfg(test)]
@@ -1847,6 +1793,7 @@ mod tests {
     use crate::learn::meta::demo_seed_base;
     use crate::nn::{Activation, ActorCritic};
     use crate::policy::{History, Provenance};
+    use crate::sim::env::Env;
 
     fn small_policy(seed: u64) -> PolicyFile {
         let model = ActorCritic::mlp_64x64(OBS_DIM, ACT_DIM, Activation::Tanh);
