@@ -792,7 +792,7 @@ impl Ppo {
                     w.mb_val_old.push(self.values[i]);
                 }
                 if self.cfg.normalize_advantage && m > 1 {
-                    normalise(&mut w.mb_adv);
+                    normalise_advantages(&mut w.mb_adv);
                 }
                 let (pl, vl, cf, kl) = self.minibatch_grads(&mut w, m, ent_coef);
                 if self.cfg.target_kl.is_some_and(|t| kl > 1.5 * t) {
@@ -1044,7 +1044,10 @@ pub fn gae(
     }
 }
 
-fn normalise(x: &mut [f32]) {
+/// Normalises advantages to zero mean and unit (unbiased) standard
+/// deviation, in f64: the one normalisation of PPO and of adaptation's
+/// PPO step.
+pub(crate) fn normalise_advantages(x: &mut [f32]) {
     let n = x.len() as f64;
     let mean = x.iter().map(|&v| v as f64).sum::<f64>() / n;
     // SB3 uses torch's unbiased std.
@@ -1342,7 +1345,7 @@ mod tests {
     #[test]
     fn advantage_normalisation_is_zero_mean_unit_std() {
         let mut x = [1.0f32, 2.0, 3.0, 4.0];
-        normalise(&mut x);
+        normalise_advantages(&mut x);
         let mean: f32 = x.iter().sum::<f32>() / 4.0;
         let var: f32 = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / 3.0;
         assert!(mean.abs() < 1e-6 && (var - 1.0).abs() < 1e-5);

@@ -45,7 +45,7 @@ pub mod tanh;
 
 pub use actor_critic::{ActorCritic, ActorCriticParams, ActorCriticParamsMut};
 pub use adam::{clip_grad_norm, l2_norm, Adam, AdamConfig};
-pub use gaussian::{clip_unit, DiagGaussian};
+pub use gaussian::{censored_log_prob, clip_unit, DiagGaussian};
 pub use infer::InferenceMlp;
 pub use init::{orthogonal, InitGains};
 pub use kernels::Backend;

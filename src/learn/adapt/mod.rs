@@ -162,8 +162,9 @@ use serde::{Deserialize, Serialize};
 use super::demos::{DemoPair, Demos};
 use super::eval::EvalSummary;
 use super::gail::{Discriminator, ExpertData, GailConfig, GailError, DISC_IN};
-use super::ppo::gae;
+use super::ppo::{gae, normalise_advantages};
 use crate::frames::ACTION_MAPPING;
+use crate::nn::censored_log_prob;
 use crate::nn::{clip_grad_norm, Adam, AdamConfig, InitGains, Mlp, MlpWorkspace};
 use crate::policy::history::{HistorySpec, PAD_ACTION};
 use crate::policy::{MlpPolicy, Normaliser, Policy, PolicyFile, PolicyFileError};
@@ -689,57 +690,6 @@ pub fn choose(original: &EvalSummary, adapted: &EvalSummary) -> Choice {
         Choice::Adapted
     } else {
         Choice::Original
-    }
-}
-
-/// `ln Φ(x)` of the standard normal CDF, accurate for all `x` (no
-/// underflow in the far left tail).
-fn ln_norm_cdf(x: f64) -> f64 {
-    // Φ(x) = erfc(−x/√2)/2.
-    ln_erfc(-x * std::f64::consts::FRAC_1_SQRT_2) - std::f64::consts::LN_2
-}
-
-/// `ln erfc(z)`: Chebyshev fit of Numerical Recipes' `erfcc` (fractional
-/// error of `erfc` below 1.2·10⁻⁷ everywhere), written in log form for
-/// `z ≥ 0` so that the far tail neither underflows nor loses precision.
-fn ln_erfc(z: f64) -> f64 {
-    if z < 0.0 {
-        // erfc(z) = 2 − erfc(−z) ∈ (1, 2]: no precision issue.
-        return (2.0 - ln_erfc(-z).exp()).ln();
-    }
-    let t = 1.0 / (1.0 + 0.5 * z);
-    let poly = -1.265_512_23
-        + t * (1.000_023_68
-            + t * (0.374_091_96
-                + t * (0.096_784_18
-                    + t * (-0.186_288_06
-                        + t * (0.278_868_07
-                            + t * (-1.135_203_98
-                                + t * (1.488_515_87 + t * (-0.822_152_23 + t * 0.170_872_77))))))));
-    t.ln() - z * z + poly
-}
-
-/// `ln N(x; 0, 1)`.
-fn ln_norm_pdf(x: f64) -> f64 {
-    -0.5 * x * x - 0.918_938_533_204_672_8
-}
-
-/// Log-likelihood of one flown (clipped) action component under
-/// `N(μ, σ²)` clipped to [−1, 1], with ∂/∂μ and ∂/∂log σ.
-fn censored_log_prob(mu: f64, log_std: f64, a: f64) -> (f64, f64, f64) {
-    let sigma = log_std.exp();
-    if a >= 1.0 || a <= -1.0 {
-        // P(sample beyond the bound) = Φ(x), x = s(μ − s)/σ with s = ±1.
-        let s = if a >= 1.0 { 1.0 } else { -1.0 };
-        let x = s * (mu - s) / sigma;
-        let lp = ln_norm_cdf(x);
-        // Inverse Mills ratio φ(x)/Φ(x), stable in both tails.
-        let m = (ln_norm_pdf(x) - lp).exp();
-        (lp, s * m / sigma, -m * x)
-    } else {
-        let z = (a - mu) / sigma;
-        let lp = ln_norm_pdf(z) - log_std;
-        (lp, z / sigma, z * z - 1.0)
     }
 }
 
@@ -1623,7 +1573,7 @@ impl Adapter {
                     rb.push(returns[i]);
                 }
                 if m > 1 {
-                    normalise(&mut advb);
+                    normalise_advantages(&mut advb);
                 }
                 grads.fill(0.0);
                 let ls = self.log_std();
@@ -1750,16 +1700,6 @@ fn bc_loss_grad(mu: &[f32], target: &[f32], w: f32, delta: f32, d: &mut Vec<f32>
     loss / m as f64
 }
 
-fn normalise(x: &mut [f32]) {
-    let n = x.len() as f64;
-    let mean = x.iter().map(|&v| v as f64).sum::<f64>() / n;
-    let var = x.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0);
-    let inv = 1.0 / (var.sqrt() + 1e-8);
-    for v in x {
-        *v = ((*v as f64 - mean) * inv) as f32;
-    }
-}
-
 /// Offline adaptation in the in-process SITL core: K inner steps, each
 /// flying the step's sampler for `flight_steps_per_inner` env steps on
 /// episodes [`adapt_episode_base`]`(seed, k)..` of `scenario`; `on_step`
@@ -1837,40 +1777,6 @@ mod tests {
             disc_pretrain_steps: 20,
             ..AdaptConfig::default()
         }
-    }
-
-    #[test]
-    fn censored_likelihood_matches_finite_differences_and_known_values() {
-        assert!((ln_norm_cdf(0.0) - 0.5f64.ln()).abs() < 1e-7);
-        assert!((ln_norm_cdf(-1.0) - 0.158_655_253_931_457f64.ln()).abs() < 1e-6);
-        assert!((ln_norm_cdf(2.0) - 0.977_249_868_051_821f64.ln()).abs() < 1e-7);
-        // Far tail: ln Φ(−10) = −53.2312852…, no underflow.
-        assert!((ln_norm_cdf(-10.0) + 53.231_285_2).abs() < 1e-5);
-        for &(mu, ls, a) in &[
-            (0.3, -1.0, 0.1),
-            (0.9, -2.0, 1.0),
-            (-0.7, -0.5, -1.0),
-            (1.6, -3.0, 1.0),
-            (0.2, -1.5, -1.0),
-        ] {
-            let (_, gm, gs) = censored_log_prob(mu, ls, a);
-            let h = 1e-5;
-            let fm = (censored_log_prob(mu + h, ls, a).0 - censored_log_prob(mu - h, ls, a).0)
-                / (2.0 * h);
-            let fs = (censored_log_prob(mu, ls + h, a).0 - censored_log_prob(mu, ls - h, a).0)
-                / (2.0 * h);
-            assert!(
-                (fm - gm).abs() < 1e-4 * (1.0 + gm.abs()),
-                "{mu} {ls} {a}: {fm} vs {gm}"
-            );
-            assert!(
-                (fs - gs).abs() < 1e-4 * (1.0 + gs.abs()),
-                "{mu} {ls} {a}: {fs} vs {gs}"
-            );
-        }
-        // The clipped mass at the bound is a probability: Φ((μ−1)/σ) ≤ 1.
-        let (lp, _, _) = censored_log_prob(3.0, -1.0, 1.0);
-        assert!(lp <= 0.0 && lp > -1e-6);
     }
 
     #[test]
