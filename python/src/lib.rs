@@ -22,6 +22,7 @@ use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
 use metafly::experiments::figures::{self, Options, RunRecord};
+use metafly::experiments::recoverable::EvalLabels;
 use metafly::learn::demos::Demonstrator;
 use metafly::learn::eval::evaluate_demonstrator;
 use metafly::policy::{MlpPolicy, Policy, PolicyFile};
@@ -600,8 +601,12 @@ impl CorePolicy {
 
 /// `metafly eval --json`'s object, as JSON text: `policy` is a policy file
 /// path or `auto`, or `loaded` a loaded policy (then `policy` is its name).
+/// The recoverability label fields compare with `labels`, else with the
+/// scenario's file under `results_dir` when it exists; what the CLI would
+/// print as notes is under `_notes`.
 #[pyfunction]
-#[pyo3(signature = (policy, scenario, episodes, seed, loaded=None))]
+#[pyo3(signature = (policy, scenario, episodes, seed, loaded=None, labels=None, results_dir="docs/results"))]
+#[allow(clippy::too_many_arguments)]
 fn evaluate_json(
     py: Python<'_>,
     policy: &str,
@@ -609,6 +614,8 @@ fn evaluate_json(
     episodes: usize,
     seed: u64,
     loaded: Option<PyRef<'_, CorePolicy>>,
+    labels: Option<std::path::PathBuf>,
+    results_dir: &str,
 ) -> PyResult<String> {
     if episodes == 0 {
         return Err(PyValueError::new_err("episodes must be positive"));
@@ -635,8 +642,17 @@ fn evaluate_json(
         .filter(|o| o.failure.is_some())
         .map(|o| o.seed)
         .collect();
+    let marks = EvalLabels::for_outcomes(
+        labels.as_deref(),
+        Path::new(results_dir),
+        &scenario.name,
+        &outcomes,
+    )
+    .map_err(|e| PyValueError::new_err(e.to_string()))?;
     let mut v = serde_json::to_value(&s).map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
     v["failed_seeds"] = failed.into();
+    marks.add_json(&mut v);
+    v["_notes"] = marks.notes.clone().into();
     v["policy"] = policy.into();
     v["scenario"] = scenario.name.clone().into();
     Ok(v.to_string())

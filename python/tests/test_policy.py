@@ -66,19 +66,41 @@ def test_evaluate_equals_the_cli(metafly_bin: Path, root: Path, policy: str, sce
     want = _cli(metafly_bin, root, "--policy", policy, "--scenario", scenario, "--episodes", str(episodes), "--seed", str(seed))
     path = policy if policy == "auto" else str(root / policy)
     scen = scenario if "/" not in scenario else str(root / scenario)
-    got = metafly.evaluate(path, scenario=scen, episodes=episodes, seed=seed)
+    results = root / "docs" / "results"
+    got = metafly.evaluate(path, scenario=scen, episodes=episodes, seed=seed, results_dir=results)
     for key in ("policy", "scenario"):
         got.pop(key), want.pop(key)
-    # The recoverability labels are the CLI's own look-up of
-    # docs/results/recoverable_*.csv (docs/recoverability.md), not part of
-    # the evaluation itself.
-    for key in LABEL_KEYS:
-        want.pop(key, None)
+    # Both read docs/results/recoverable_<scenario>.csv: the CLI relative to
+    # the repository root it runs in, Python from the path given.
+    for d in (got, want):
+        if d["labels_file"] is not None:
+            d["labels_file"] = Path(d["labels_file"]).name
+    assert all(key in got for key in LABEL_KEYS)
     assert got == want
     if policy != "auto":
-        loaded = metafly.evaluate(Policy.load(path), scenario=scen, episodes=episodes, seed=seed)
+        loaded = metafly.evaluate(Policy.load(path), scenario=scen, episodes=episodes, seed=seed, results_dir=results)
         loaded.pop("policy"), loaded.pop("scenario")
+        loaded["labels_file"] = loaded["labels_file"] and Path(loaded["labels_file"]).name
         assert loaded == want
+
+
+def test_evaluate_reports_excess_failures_against_given_labels(root: Path, tmp_path: Path) -> None:
+    labels = root / "docs" / "results" / "recoverable_heavy.csv"
+    got = metafly.evaluate(str(root / "policies" / "meta.json"), scenario="heavy", episodes=200, seed=1000, labels=labels)
+    assert got["labels_file"] == str(labels)
+    assert got["labelled_episodes"] == 200
+    assert got["label_bugs"] == []
+    unsurvivable = len(got["unsurvivable_seeds"])
+    assert unsurvivable > 0
+    # failure rate = excess + the unsurvivable share when each of those fails.
+    failed = round(got["failure_rate"] * 200)
+    assert got["excess_failures"] == failed - unsurvivable
+    assert got["excess_failure_rate"] == pytest.approx(got["excess_failures"] / 200)
+    with pytest.warns(UserWarning, match="no recoverability labels"):
+        none = metafly.evaluate("auto", scenario="heavy", episodes=2, results_dir=tmp_path)
+    assert all(none[key] is None for key in LABEL_KEYS)
+    with pytest.raises(ValueError, match="labels scenario"):
+        metafly.evaluate("auto", scenario="windy", episodes=2, labels=labels)
 
 
 def test_bad_policy_files_raise_value_error(tmp_path: Path, root: Path) -> None:

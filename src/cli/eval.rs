@@ -51,7 +51,7 @@ pub fn run(a: EvalArgs) -> Result<ExitCode> {
     if a.json {
         let mut v = serde_json::to_value(&s)?;
         v["failed_seeds"] = failed.clone().into();
-        super::recoverable::add_excess_json(&mut v, &excess);
+        excess.add_json(&mut v);
         v["policy"] = a.policy.to_string().into();
         v["scenario"] = scenario.name.clone().into();
         println!("{v}");

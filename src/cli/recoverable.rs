@@ -12,7 +12,7 @@ use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 
 use metafly::experiments::recoverable::{
-    excess, label_episodes, labels_path, Certify, Excess, LabelSet, Proof, SearchConfig,
+    label_episodes, labels_path, Certify, EvalLabels, LabelSet, Proof, SearchConfig,
 };
 use metafly::learn::eval::EpisodeOutcome;
 use metafly::policy::{Policy, PolicyFile};
@@ -205,107 +205,27 @@ pub fn run(a: RecoverableArgs<'_>) -> Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
-/// The labels `metafly eval` measures against, and what they say.
-pub struct EvalExcess {
-    /// The labels file used, if any.
-    pub file: Option<PathBuf>,
-    /// The comparison (None without a labels file).
-    pub excess: Option<Excess>,
-}
-
 /// Reads the labels for `metafly eval` (`--labels`, else the scenario's
-/// default file when it exists) and compares the outcomes with them. A
-/// missing default file is a note on stderr, a missing or bad `--labels`
-/// file an error; label bugs are reported loudly on stderr.
+/// default file under docs/results when it exists), prints the library's
+/// notes on stderr.
 pub fn excess_for_eval(
     labels: Option<&Path>,
     scenario: &str,
     outcomes: &[EpisodeOutcome],
-) -> Result<EvalExcess> {
-    let default = labels_path(Path::new("docs/results"), scenario);
-    let file = match labels {
-        Some(p) => p.to_path_buf(),
-        None if default.exists() => default,
-        None => {
-            eprintln!(
-                "note: no recoverability labels for scenario {scenario} ({} missing; make them with \
-                 `metafly experiment recoverable --scenario {scenario}`): excess_failure_rate is null",
-                default.display()
-            );
-            return Ok(EvalExcess {
-                file: None,
-                excess: None,
-            });
-        }
-    };
-    let set = LabelSet::read(&file)?;
-    anyhow::ensure!(
-        set.scenario == scenario,
-        "{} labels scenario {:?}, not the evaluated {scenario:?}",
-        file.display(),
-        set.scenario
-    );
-    let pairs: Vec<(u64, bool)> = outcomes
-        .iter()
-        .map(|o| (o.seed, o.failure.is_some()))
-        .collect();
-    let e = excess(&pairs, &set);
-    if !e.unlabelled_seeds.is_empty() {
-        eprintln!(
-            "note: {} of {} evaluated seeds have no label in {} (excess_failure_rate covers the labelled {})",
-            e.unlabelled_seeds.len(),
-            outcomes.len(),
-            file.display(),
-            e.labelled_episodes
-        );
-    }
-    if !e.label_bugs.is_empty() {
-        eprintln!(
-            "LABEL BUG: {} labels seeds {:?} unsurvivable, but this evaluation survived them; \
-             the labels are wrong there (re-run the search with a larger budget or this policy as --certify)",
-            file.display(),
-            e.label_bugs
-        );
-    }
-    Ok(EvalExcess {
-        file: Some(file),
-        excess: Some(e),
-    })
-}
-
-/// Adds the excess keys to `metafly eval --json`'s object (null without labels).
-pub fn add_excess_json(v: &mut serde_json::Value, e: &EvalExcess) {
-    let null = serde_json::Value::Null;
-    v["labels_file"] = e
-        .file
-        .as_ref()
-        .map_or(null.clone(), |f| f.display().to_string().into());
-    match &e.excess {
-        Some(x) => {
-            v["excess_failure_rate"] = x.excess_failure_rate.map_or(null.clone(), Into::into);
-            v["excess_failures"] = x.excess_failures.into();
-            v["labelled_episodes"] = x.labelled_episodes.into();
-            v["survivable_episodes"] = x.survivable_episodes.into();
-            v["unsurvivable_seeds"] = x.unsurvivable_seeds.clone().into();
-            v["label_bugs"] = x.label_bugs.clone().into();
-        }
-        None => {
-            for k in [
-                "excess_failure_rate",
-                "excess_failures",
-                "labelled_episodes",
-                "survivable_episodes",
-                "unsurvivable_seeds",
-                "label_bugs",
-            ] {
-                v[k] = null.clone();
-            }
+) -> Result<EvalLabels> {
+    let l = EvalLabels::for_outcomes(labels, Path::new("docs/results"), scenario, outcomes)?;
+    for n in &l.notes {
+        if n.starts_with("LABEL BUG") {
+            eprintln!("{n}");
+        } else {
+            eprintln!("note: {n}");
         }
     }
+    Ok(l)
 }
 
 /// Prints the excess lines of `metafly eval`'s table.
-pub fn print_excess(e: &EvalExcess) {
+pub fn print_excess(e: &EvalLabels) {
     match (&e.file, &e.excess) {
         (Some(f), Some(x)) => {
             match x.excess_failure_rate {

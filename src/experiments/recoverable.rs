@@ -992,6 +992,133 @@ pub fn excess(episodes: &[(u64, bool)], labels: &LabelSet) -> Excess {
     e
 }
 
+/// What an evaluation measured against the recoverability labels:
+/// `metafly eval` and the Python `metafly.evaluate` report these fields.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EvalLabels {
+    /// The labels file used, if any.
+    pub file: Option<std::path::PathBuf>,
+    /// The comparison (None without a labels file).
+    pub excess: Option<Excess>,
+    /// What the caller should tell the user: a missing default file,
+    /// unlabelled seeds, label bugs (prefixed `LABEL BUG`).
+    pub notes: Vec<String>,
+}
+
+/// Why an evaluation's labels could not be used.
+#[derive(Debug, thiserror::Error)]
+pub enum EvalLabelsError {
+    /// The labels file is unreadable or malformed.
+    #[error(transparent)]
+    Labels(#[from] LabelsError),
+    /// The file labels another scenario.
+    #[error("{file} labels scenario {labelled:?}, not the evaluated {evaluated:?}")]
+    Scenario {
+        /// The labels file.
+        file: String,
+        /// Its scenario.
+        labelled: String,
+        /// The evaluated one.
+        evaluated: String,
+    },
+}
+
+/// The JSON keys [`EvalLabels::add_json`] sets (all null without labels).
+pub const EVAL_LABEL_KEYS: [&str; 7] = [
+    "labels_file",
+    "excess_failure_rate",
+    "excess_failures",
+    "labelled_episodes",
+    "survivable_episodes",
+    "unsurvivable_seeds",
+    "label_bugs",
+];
+
+impl EvalLabels {
+    /// Compares evaluated `outcomes` of `scenario` with the labels of
+    /// `labels`, else of the scenario's default file under `results_dir`
+    /// when it exists (no labels then: a note, not an error). A given file
+    /// that is missing, malformed or labels another scenario is an error.
+    pub fn for_outcomes(
+        labels: Option<&Path>,
+        results_dir: &Path,
+        scenario: &str,
+        outcomes: &[crate::learn::eval::EpisodeOutcome],
+    ) -> Result<EvalLabels, EvalLabelsError> {
+        let default = labels_path(results_dir, scenario);
+        let file = match labels {
+            Some(p) => p.to_path_buf(),
+            None if default.exists() => default,
+            None => {
+                return Ok(EvalLabels {
+                    file: None,
+                    excess: None,
+                    notes: vec![format!(
+                        "no recoverability labels for scenario {scenario} ({} missing; make them with \
+                         `metafly experiment recoverable --scenario {scenario}`): excess_failure_rate is null",
+                        default.display()
+                    )],
+                });
+            }
+        };
+        let set = LabelSet::read(&file)?;
+        if set.scenario != scenario {
+            return Err(EvalLabelsError::Scenario {
+                file: file.display().to_string(),
+                labelled: set.scenario,
+                evaluated: scenario.to_string(),
+            });
+        }
+        let pairs: Vec<(u64, bool)> = outcomes
+            .iter()
+            .map(|o| (o.seed, o.failure.is_some()))
+            .collect();
+        let e = excess(&pairs, &set);
+        let mut notes = Vec::new();
+        if !e.unlabelled_seeds.is_empty() {
+            notes.push(format!(
+                "{} of {} evaluated seeds have no label in {} (excess_failure_rate covers the labelled {})",
+                e.unlabelled_seeds.len(),
+                outcomes.len(),
+                file.display(),
+                e.labelled_episodes
+            ));
+        }
+        if !e.label_bugs.is_empty() {
+            notes.push(format!(
+                "LABEL BUG: {} labels seeds {:?} unsurvivable, but this evaluation survived them; \
+                 the labels are wrong there (re-run the search with a larger budget or this policy as --certify)",
+                file.display(),
+                e.label_bugs
+            ));
+        }
+        Ok(EvalLabels {
+            file: Some(file),
+            excess: Some(e),
+            notes,
+        })
+    }
+
+    /// Sets [`EVAL_LABEL_KEYS`] on an evaluation's JSON object.
+    pub fn add_json(&self, v: &mut serde_json::Value) {
+        let null = serde_json::Value::Null;
+        for k in EVAL_LABEL_KEYS {
+            v[k] = null.clone();
+        }
+        if let Some(f) = &self.file {
+            v["labels_file"] = f.display().to_string().into();
+        }
+        if let Some(x) = &self.excess {
+            v["excess_failure_rate"] = x.excess_failure_rate.map_or(null, Into::into);
+            v["excess_failures"] = x.excess_failures.into();
+            v["labelled_episodes"] = x.labelled_episodes.into();
+            v["survivable_episodes"] = x.survivable_episodes.into();
+            v["unsurvivable_seeds"] = x.unsurvivable_seeds.clone().into();
+            v["label_bugs"] = x.label_bugs.clone().into();
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import json
 import os
-from typing import Any, Union
+import warnings
+from typing import Any, Optional, Union
 
 import numpy as np
 
@@ -76,6 +77,8 @@ def evaluate(
     scenario: str = "default",
     episodes: int = 200,
     seed: int = 1000,
+    labels: Optional[PathLike] = None,
+    results_dir: PathLike = "docs/results",
 ) -> dict[str, Any]:
     """Deterministic evaluation of ``policy`` (a :class:`Policy`, a policy
     file path, or ``"auto"`` for the model-based AUTO controller) on
@@ -84,14 +87,26 @@ def evaluate(
     ``sitl/scenarios/default.toml``, the CLI's default). Returns the object ``metafly eval --json`` prints:
     ``episodes, mean_return, median_return, std_return, failure_rate,
     mean_length, arrival_rate, mean_final_distance_m, first_seed,
-    failed_seeds, policy, scenario``."""
+    failed_seeds, policy, scenario`` and the recoverability fields
+    ``labels_file, excess_failure_rate, excess_failures, labelled_episodes,
+    survivable_episodes, unsurvivable_seeds, label_bugs``
+    (docs/recoverability.md): measured against ``labels`` (a labels CSV),
+    else against ``results_dir/recoverable_<scenario>.csv`` when it exists,
+    else all null. What ``metafly eval`` prints as notes (no labels,
+    unlabelled seeds, a label bug) comes as a ``UserWarning``."""
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes <= 0:
         raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
     if seed < 0:
         raise ValueError(f"seed must be non-negative, got {seed}")
+    where = dict(
+        labels=None if labels is None else os.fspath(labels),
+        results_dir=os.fspath(results_dir),
+    )
     if isinstance(policy, Policy):
-        text = _metafly.evaluate_json(policy.path, scenario, episodes, seed, policy._core)
+        text = _metafly.evaluate_json(policy.path, scenario, episodes, seed, policy._core, **where)
     else:
-        text = _metafly.evaluate_json(os.fspath(policy), scenario, episodes, seed)
+        text = _metafly.evaluate_json(os.fspath(policy), scenario, episodes, seed, **where)
     result: dict[str, Any] = json.loads(text)
+    for note in result.pop("_notes"):
+        warnings.warn(note, UserWarning, stacklevel=2)
     return result
