@@ -6,3 +6,4 @@ pub mod link;
 pub mod nn;
 pub mod ppo;
 pub mod sim;
+pub mod soak;

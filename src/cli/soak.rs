@@ -30,7 +30,8 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 
-use metafly::companion::{Companion, CompanionConfig, Event};
+use metafly::bench::soak::{SoakMeter, Window};
+use metafly::companion::{Companion, CompanionConfig};
 use metafly::io::usage::Usage;
 use metafly::io::Note;
 use metafly::mav::proto::ARRIVAL_RADIUS_M;
@@ -39,9 +40,6 @@ use metafly::vehicle::{EndReason, VehicleConfig, VehicleEvent};
 
 use super::common::{Csv, RealtimeArgs};
 use super::fly::{runtime, stop_signal};
-
-/// The setpoint period at 60 Hz.
-const PERIOD: Duration = Duration::from_nanos(1_000_000_000 / 60);
 
 /// A length of time on the command line: `90`, `90s`, `15m`, `1h`.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -67,79 +65,6 @@ impl FromStr for DurationArg {
             return Err(format!("{s:?} is not a positive duration below 10^7 s"));
         }
         Ok(DurationArg(Duration::from_secs_f64(secs)))
-    }
-}
-
-/// A histogram of durations in 10 µs bins up to 100 ms (plus one overflow
-/// bin): constant memory however long the soak runs.
-#[derive(Clone, Debug)]
-pub struct Histogram {
-    bins: Vec<u64>,
-    count: u64,
-    max: Duration,
-}
-
-const BIN_US: u64 = 10;
-const BINS: usize = 10_000;
-
-impl Default for Histogram {
-    fn default() -> Self {
-        Histogram {
-            bins: vec![0; BINS + 1],
-            count: 0,
-            max: Duration::ZERO,
-        }
-    }
-}
-
-impl Histogram {
-    /// Adds one sample.
-    pub fn add(&mut self, d: Duration) {
-        let i = (d.as_micros() as u64 / BIN_US).min(BINS as u64) as usize;
-        self.bins[i] += 1;
-        self.count += 1;
-        self.max = self.max.max(d);
-    }
-
-    /// Samples added.
-    #[cfg_attr(not(test), allow(dead_code))]
-    pub fn count(&self) -> u64 {
-        self.count
-    }
-
-    /// Largest sample.
-    pub fn max(&self) -> Duration {
-        self.max
-    }
-
-    /// Nearest-rank percentile `p` in (0, 100], as the upper edge of its
-    /// bin (the exact maximum for the overflow bin); zero when empty.
-    pub fn percentile(&self, p: f64) -> Duration {
-        if self.count == 0 {
-            return Duration::ZERO;
-        }
-        let rank = ((p / 100.0) * self.count as f64).ceil().max(1.0) as u64;
-        let mut seen = 0;
-        for (i, &n) in self.bins.iter().enumerate() {
-            seen += n;
-            if seen >= rank {
-                return if i == BINS {
-                    self.max
-                } else {
-                    Duration::from_micros((i as u64 + 1) * BIN_US).min(self.max)
-                };
-            }
-        }
-        self.max
-    }
-
-    /// Adds every sample of `other`.
-    pub fn merge(&mut self, other: &Histogram) {
-        for (a, b) in self.bins.iter_mut().zip(&other.bins) {
-            *a += b;
-        }
-        self.count += other.count;
-        self.max = self.max.max(other.max);
     }
 }
 
@@ -198,16 +123,6 @@ fn realtime_thread(rt: RealtimeArgs, side: &str) {
             "warning: real time: SCHED_FIFO refused for the {side} thread ({e}); normal scheduling"
         ),
     }
-}
-
-/// Counters of one window (or the whole run).
-#[derive(Clone, Debug, Default)]
-struct Window {
-    jitter: Histogram,
-    setpoints: u64,
-    missed: u64,
-    failsafes: u64,
-    link_losses: u64,
 }
 
 fn ms(d: Duration) -> f64 {
@@ -272,8 +187,8 @@ pub fn run(plan: SoakPlan) -> Result<ExitCode> {
     let arrived = AtomicU64::new(0);
     // Set when the soak's time is up: the episode the stop cuts short is not judged.
     let stopping = AtomicBool::new(false);
-    let mut total = Window::default();
     let mut rss_rows: Vec<u64> = Vec::new();
+    let mut total = Window::default();
     let mut csv_err: Option<anyhow::Error> = None;
     let (port_tx, port_rx) = std::sync::mpsc::channel::<u16>();
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
@@ -328,11 +243,7 @@ pub fn run(plan: SoakPlan) -> Result<ExitCode> {
             r.block_on(async {
                 let (mut cd, port) = super::loopback::companion_side(companion, None).await?;
                 let _ = port_tx.send(port);
-                let mut win = Window::default();
-                let mut index = 0u64;
-                let mut window_end = started + plan.window;
-                let (mut seen_missed, mut seen_fs) = (0u64, 0u64);
-                let mut last_step: Option<Instant> = None;
+                let mut meter = SoakMeter::new(started, plan.window);
                 let stop = async {
                     stop_signal(Some(plan.duration), Rc::new(Cell::new(None))).await;
                     stopping.store(true, Ordering::Relaxed);
@@ -340,38 +251,17 @@ pub fn run(plan: SoakPlan) -> Result<ExitCode> {
                 let r = cd
                     .run(stop, |n, _| {
                         let now = Instant::now();
-                        match n {
-                            Note::Event(Event::Step(_)) => {
-                                win.setpoints += 1;
-                                if let Some(prev) = last_step {
-                                    win.jitter.add((now - prev).abs_diff(PERIOD));
-                                }
-                                last_step = Some(now);
-                            }
-                            Note::Event(Event::EpisodeStarted(_) | Event::EpisodeEnded(_)) => {
-                                last_step = None
-                            }
-                            Note::Event(Event::LinkLost) => {
-                                win.link_losses += 1;
-                                last_step = None;
-                            }
-                            _ => {}
+                        if let Note::Event(e) = &n {
+                            meter.on_event(now, e);
                         }
-                        if now < window_end {
+                        let m = missed.load(Ordering::Relaxed);
+                        let f = failsafes.load(Ordering::Relaxed);
+                        let Some((index, t, win)) = meter.poll_window(now, m, f) else {
                             return;
-                        }
-                        index += 1;
-                        let (m, f) = (
-                            missed.load(Ordering::Relaxed),
-                            failsafes.load(Ordering::Relaxed),
-                        );
-                        win.missed = m - seen_missed;
-                        win.failsafes = f - seen_fs;
-                        (seen_missed, seen_fs) = (m, f);
+                        };
                         let u = Usage::now();
                         let (rss, peak) = u.map_or((0, 0), |u| (u.rss_kib, u.peak_rss_kib));
                         rss_rows.push(rss);
-                        let t = now.duration_since(started).as_secs_f64();
                         let eps = episodes.load(Ordering::Relaxed);
                         println!(
                             "{:>6} {:>8.0} {:>9} {:>6.3} ms {:>6.3} ms {:>6.3} ms {:>6} {:>5} {:>5} {:>5} {:>8.2}",
@@ -404,19 +294,9 @@ pub fn run(plan: SoakPlan) -> Result<ExitCode> {
                         if let Err(e) = row {
                             csv_err.get_or_insert(e);
                         }
-                        total.jitter.merge(&win.jitter);
-                        total.setpoints += win.setpoints;
-                        total.missed += win.missed;
-                        total.failsafes += win.failsafes;
-                        total.link_losses += win.link_losses;
-                        win = Window::default();
-                        // Windows are counted from the start, so a late one
-                        // does not shift the ones after it.
-                        while window_end <= now {
-                            window_end += plan.window;
-                        }
                     })
                     .await;
+                total = meter.total;
                 r.map(|_| ()).map_err(anyhow::Error::from)
             })
         });
@@ -503,25 +383,5 @@ mod tests {
         for bad in ["", "h", "-1m", "0", "nan", "1d", "1e9h"] {
             assert!(d(bad).is_err(), "{bad}");
         }
-    }
-
-    #[test]
-    fn histogram_percentiles_are_nearest_rank_on_10_us_bins() {
-        let mut h = Histogram::default();
-        assert_eq!(h.percentile(50.0), Duration::ZERO);
-        for us in 1..=100u64 {
-            h.add(Duration::from_micros(us * 10 - 5));
-        }
-        assert_eq!(h.count(), 100);
-        assert_eq!(h.percentile(50.0), Duration::from_micros(500));
-        assert_eq!(h.percentile(99.0), Duration::from_micros(990));
-        assert_eq!(h.max(), Duration::from_micros(995));
-        assert_eq!(h.percentile(100.0), Duration::from_micros(995));
-        // Beyond 100 ms: the overflow bin answers with the maximum.
-        let mut o = Histogram::default();
-        o.add(Duration::from_secs(3));
-        h.merge(&o);
-        assert_eq!(h.count(), 101);
-        assert_eq!(h.percentile(100.0), Duration::from_secs(3));
     }
 }
