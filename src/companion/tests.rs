@@ -2,10 +2,16 @@
 //! messages are constructed directly.
 
 use super::*;
-use crate::frames::NedState;
+use crate::frames::{action_to_thrust, NedState};
+use crate::mav::proto::{CompanionMsg, Envelope, Mode, VehicleMsg};
+use crate::mav::LinkStats;
+use crate::policy::Policy;
+use crate::sim::obs::observe;
 use crate::sim::obs::FrameState;
+use crate::sim::{Action, Obs};
 use proptest::prelude::*;
 use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
 
 /// Constant hover (a = 0 → u = 0.5).
 struct Hover;
