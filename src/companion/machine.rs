@@ -11,6 +11,7 @@ use crate::sim::obs::observe;
 
 use super::config::{CompanionConfig, ConfigError, OnShutdown, Pilot};
 use super::events::{CompanionStats, DoneReason, Event, HandBack, Request, Status, Step};
+use super::timers::{next_tick, Timer, Timers};
 
 /// How often a disarm is repeated during shutdown.
 const DISARM_REPEAT: Duration = Duration::from_millis(200);
@@ -45,11 +46,10 @@ struct Newest {
     pacing_changed: bool,
 }
 
+/// A shutdown in progress; its grace and repeat deadlines are
+/// [`Timer::ShutdownGrace`] and [`Timer::ShutdownRepeat`].
 #[derive(Clone, Copy, Debug)]
 struct Shutdown {
-    deadline: Instant,
-    /// When the disarm (or AUTO) request is repeated.
-    next_repeat: Instant,
     /// Handing back to AUTO rather than disarming.
     hand_back: bool,
 }
@@ -60,8 +60,7 @@ pub struct Companion {
     policy: Box<dyn Policy>,
     tx: VecDeque<CompanionMsg>,
     events: VecDeque<Event>,
-    next_heartbeat: Option<Instant>,
-    next_status: Option<Instant>,
+    timers: Timers,
     vehicle_sysid: Option<u8>,
     heard: bool,
     armed: Option<bool>,
@@ -71,14 +70,12 @@ pub struct Companion {
     pending: Option<Pending>,
     newest: Option<Newest>,
     have_state: bool,
-    last_state_rx: Option<Instant>,
     stale: bool,
     position: Option<[f64; 2]>,
     servo: Option<[u16; 2]>,
     in_episode: bool,
     episodes_started: u32,
     episodes_done: u32,
-    next_retry: Option<Instant>,
     shutdown: Option<Shutdown>,
     done: Option<DoneReason>,
     stats: CompanionStats,
@@ -120,8 +117,7 @@ impl Companion {
             policy,
             tx: VecDeque::new(),
             events: VecDeque::new(),
-            next_heartbeat: None,
-            next_status: None,
+            timers: Timers::default(),
             heard: false,
             armed: None,
             mode: None,
@@ -130,14 +126,12 @@ impl Companion {
             pending: None,
             newest: None,
             have_state: false,
-            last_state_rx: None,
             stale: false,
             position: None,
             servo: None,
             in_episode: false,
             episodes_started: 0,
             episodes_done: 0,
-            next_retry: None,
             shutdown: None,
             done: None,
             stats: CompanionStats::default(),
@@ -200,7 +194,7 @@ impl Companion {
         if pilot != self.pilot {
             self.pilot = pilot;
             self.following = false;
-            self.next_retry = None;
+            self.timers.clear(Timer::Retry);
             if matches!(pilot, Pilot::Vehicle { .. }) {
                 self.trip = None;
             }
@@ -213,12 +207,12 @@ impl Companion {
     /// driver can run it once more (e.g. the next rollout of an adaptation).
     pub fn restart(&mut self, now: Instant, pilot: Pilot) {
         self.done = None;
-        self.shutdown = None;
+        self.stop_shutdown();
         self.trip = None;
         self.episodes_done = 0;
         self.pilot = pilot;
         self.following = false;
-        self.next_retry = None;
+        self.timers.clear(Timer::Retry);
         self.clock(now);
         self.drive(now);
     }
@@ -325,17 +319,25 @@ impl Companion {
     /// Runs the timers due at `now`.
     pub fn handle_timeout(&mut self, now: Instant) {
         self.clock(now);
-        if self.next_heartbeat.is_some_and(|t| now >= t) {
-            self.send(CompanionMsg::Heartbeat);
-            self.next_heartbeat = self
-                .next_heartbeat
-                .map(|t| next_tick(t, now, self.cfg.heartbeat_period));
-        }
-        if self.next_status.is_some_and(|t| now >= t) {
-            self.events.push_back(Event::Status(self.status()));
-            self.next_status = self
-                .next_status
-                .map(|t| next_tick(t, now, self.cfg.status_period));
+        for timer in self.timers.expired(now) {
+            let Some(due) = self.timers.get(timer) else {
+                continue;
+            };
+            match timer {
+                Timer::Heartbeat => {
+                    self.send(CompanionMsg::Heartbeat);
+                    let next = next_tick(due, now, self.cfg.heartbeat_period);
+                    self.timers.set(Timer::Heartbeat, next);
+                }
+                Timer::Status => {
+                    self.events.push_back(Event::Status(self.status()));
+                    let next = next_tick(due, now, self.cfg.status_period);
+                    self.timers.set(Timer::Status, next);
+                }
+                // Messages move these too, so drive() checks them after
+                // every input, not only here.
+                Timer::Stale | Timer::ShutdownGrace | Timer::ShutdownRepeat | Timer::Retry => {}
+            }
         }
         self.drive(now);
     }
@@ -364,11 +366,7 @@ impl Companion {
             }
             self.send_auto();
             self.events.push_back(Event::HandedBack(HandBack::Shutdown));
-            self.shutdown = Some(Shutdown {
-                deadline: now + self.cfg.shutdown_grace,
-                next_repeat: now + DISARM_REPEAT,
-                hand_back: true,
-            });
+            self.start_shutdown(now, true);
             return;
         }
         if !self.have_state {
@@ -383,11 +381,7 @@ impl Companion {
             self.finish(DoneReason::Shutdown { confirmed: true });
             return;
         }
-        self.shutdown = Some(Shutdown {
-            deadline: now + self.cfg.shutdown_grace,
-            next_repeat: now + DISARM_REPEAT,
-            hand_back: false,
-        });
+        self.start_shutdown(now, false);
     }
 
     /// The next message to send to the vehicle.
@@ -404,35 +398,37 @@ impl Companion {
     /// companion has been given a time. Always later than the last time
     /// given once that call has been made.
     pub fn poll_timeout(&self) -> Option<Instant> {
-        let mut t = [self.next_heartbeat, self.next_status]
-            .into_iter()
-            .flatten()
-            .min();
-        let mut add = |x: Option<Instant>| {
-            if let Some(x) = x {
-                t = Some(t.map_or(x, |t: Instant| t.min(x)));
-            }
-        };
-        if self.have_state && !self.stale {
-            add(self.last_state_rx.map(|r| r + self.cfg.stale_after));
+        let mut due = self.timers;
+        if !self.commanding() {
+            // The retry deadline outlives a lost link, so a restored link
+            // does not bring the next request early; but while no request
+            // may go out it must not wake the driver (it may be long past).
+            due.clear(Timer::Retry);
         }
-        if let Some(s) = self.shutdown {
-            if self.done.is_none() {
-                add(Some(s.deadline.min(s.next_repeat)));
-            }
-        } else if self.commanding() {
-            add(self.next_retry);
-        }
-        t
+        due.next_timeout()
     }
 
     // ---- internals ----
 
     fn clock(&mut self, now: Instant) {
-        if self.next_heartbeat.is_none() {
-            self.next_heartbeat = Some(now + self.cfg.heartbeat_period);
-            self.next_status = Some(now + self.cfg.status_period);
+        if self.timers.get(Timer::Heartbeat).is_none() {
+            self.timers
+                .set(Timer::Heartbeat, now + self.cfg.heartbeat_period);
+            self.timers.set(Timer::Status, now + self.cfg.status_period);
         }
+    }
+
+    fn start_shutdown(&mut self, now: Instant, hand_back: bool) {
+        self.shutdown = Some(Shutdown { hand_back });
+        self.timers
+            .set(Timer::ShutdownGrace, now + self.cfg.shutdown_grace);
+        self.timers.set(Timer::ShutdownRepeat, now + DISARM_REPEAT);
+    }
+
+    fn stop_shutdown(&mut self) {
+        self.shutdown = None;
+        self.timers.clear(Timer::ShutdownGrace);
+        self.timers.clear(Timer::ShutdownRepeat);
     }
 
     fn send(&mut self, msg: CompanionMsg) {
@@ -465,8 +461,8 @@ impl Companion {
     fn finish(&mut self, reason: DoneReason) {
         if self.done.is_none() {
             self.done = Some(reason);
-            self.shutdown = None;
-            self.next_retry = None;
+            self.stop_shutdown();
+            self.timers.clear(Timer::Retry);
             self.events.push_back(Event::Done(reason));
         }
     }
@@ -519,7 +515,7 @@ impl Companion {
                 custom_mode,
             });
             // React to the new situation now rather than at the next retry.
-            self.next_retry = None;
+            self.timers.clear(Timer::Retry);
             if self.cfg.lockstep && armed && mode == Some(Mode::Offboard) {
                 if let Some(n) = &mut self.newest {
                     n.pacing_changed = true;
@@ -710,7 +706,7 @@ impl Companion {
                 self.stats.envelope_trips += 1;
                 self.events
                     .push_back(Event::HandedBack(HandBack::Envelope(why)));
-                self.next_retry = None;
+                self.timers.clear(Timer::Retry);
                 false
             }
             Some(trip) => {
@@ -721,7 +717,7 @@ impl Companion {
                 if held && auto && env.check(state, box_m, 2.0).is_none() {
                     self.trip = None;
                     self.events.push_back(Event::ControlResumed);
-                    self.next_retry = None;
+                    self.timers.clear(Timer::Retry);
                 }
                 // This state is answered by AUTO either way; OFFBOARD is
                 // requested from the next one on.
@@ -732,7 +728,7 @@ impl Companion {
 
     /// The newest state was received at `now`.
     fn fresh(&mut self, now: Instant) {
-        self.last_state_rx = Some(now);
+        self.timers.set(Timer::Stale, now + self.cfg.stale_after);
         if self.stale {
             self.stale = false;
             self.events.push_back(Event::LinkRestored);
@@ -854,29 +850,26 @@ impl Companion {
 
     /// Staleness, shutdown repeats and the arm/mode sequence at `now`.
     fn drive(&mut self, now: Instant) {
-        if self.have_state && !self.stale {
-            if let Some(rx) = self.last_state_rx {
-                if now.saturating_duration_since(rx) >= self.cfg.stale_after {
-                    self.stale = true;
-                    self.policy_step = None;
-                    self.stats.link_losses += 1;
-                    self.events.push_back(Event::LinkLost);
-                }
-            }
+        // The stale timer runs exactly while the newest state is fresh.
+        if self.timers.is_expired(Timer::Stale, now) {
+            self.timers.clear(Timer::Stale);
+            self.stale = true;
+            self.policy_step = None;
+            self.stats.link_losses += 1;
+            self.events.push_back(Event::LinkLost);
         }
         if let Some(s) = self.shutdown {
-            if now >= s.deadline {
+            let repeat = self.timers.get(Timer::ShutdownRepeat);
+            if self.timers.is_expired(Timer::ShutdownGrace, now) {
                 self.finish(DoneReason::Shutdown { confirmed: false });
-            } else if now >= s.next_repeat {
+            } else if let Some(due) = repeat.filter(|&due| now >= due) {
                 if s.hand_back {
                     self.send_auto();
                 } else {
                     self.send_disarm();
                 }
-                self.shutdown = Some(Shutdown {
-                    next_repeat: next_tick(s.next_repeat, now, DISARM_REPEAT),
-                    ..s
-                });
+                self.timers
+                    .set(Timer::ShutdownRepeat, next_tick(due, now, DISARM_REPEAT));
             }
             return;
         }
@@ -895,10 +888,10 @@ impl Companion {
         let need_arm = want_arm && !armed && self.target().is_some();
         let need_mode = self.mode != Some(want_mode) && (want_arm || armed);
         if !need_arm && !need_mode {
-            self.next_retry = None;
+            self.timers.clear(Timer::Retry);
             return;
         }
-        if self.next_retry.is_some_and(|t| now < t) {
+        if self.timers.get(Timer::Retry).is_some_and(|t| now < t) {
             return;
         }
         let Some(sys) = self.vehicle_sysid else {
@@ -914,17 +907,6 @@ impl Companion {
             };
             self.request(what, CompanionMsg::set_mode(sys, want_mode));
         }
-        self.next_retry = Some(now + self.cfg.command_retry);
-    }
-}
-
-/// The tick after `due` for a timer of `period`, skipping missed ticks so a
-/// late call does not cause a burst.
-fn next_tick(due: Instant, now: Instant, period: Duration) -> Instant {
-    let next = due + period;
-    if next > now {
-        next
-    } else {
-        now + period
+        self.timers.set(Timer::Retry, now + self.cfg.command_retry);
     }
 }

@@ -74,6 +74,7 @@ pub mod machine;
 pub mod pairs;
 #[cfg(test)]
 mod tests;
+mod timers;
 
 pub use config::{CompanionConfig, ConfigError, EnvelopeTrip, OnShutdown, Pilot, SafetyEnvelope};
 pub use events::{CompanionStats, DoneReason, Event, HandBack, Request, Status, Step};
