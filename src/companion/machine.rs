@@ -15,6 +15,7 @@ use super::timers::{next_tick, Timer, Timers};
 
 /// How often a disarm is repeated during shutdown.
 const DISARM_REPEAT: Duration = Duration::from_millis(200);
+
 /// An envelope hand-back in force.
 #[derive(Clone, Copy, Debug)]
 struct Trip {
@@ -54,6 +55,69 @@ struct Shutdown {
     hand_back: bool,
 }
 
+/// What the vehicle has told about itself.
+#[derive(Clone, Debug, Default)]
+struct VehicleView {
+    /// System id: the configured one, else the first heard.
+    sysid: Option<u8>,
+    /// Anything has been heard from that system.
+    heard: bool,
+    /// Per the last heartbeat; `None` before the first.
+    armed: Option<bool>,
+    mode: Option<Mode>,
+    custom_mode: u32,
+    /// Its POSITION_TARGET_LOCAL_NED (x north, z down) \[m\].
+    target: Option<[f32; 2]>,
+}
+
+/// The vehicle's states as they arrive: assembly, order and freshness.
+#[derive(Clone, Debug, Default)]
+struct States {
+    pending: Option<Pending>,
+    newest: Option<Newest>,
+    /// A complete state has been received: until then nothing but
+    /// heartbeats may go out.
+    seen: bool,
+    /// The newest state is older than `stale_after`.
+    stale: bool,
+    /// The newest state's (x north, z down) \[m\].
+    position: Option<[f64; 2]>,
+    /// The last SERVO_OUTPUT_RAW servo1/servo2 \[µs\].
+    servo: Option<[u16; 2]>,
+}
+
+/// Episodes, as the vehicle's arming shows them.
+#[derive(Clone, Copy, Debug, Default)]
+struct Episodes {
+    /// Armed since the last disarm seen after the first state.
+    running: bool,
+    started: u32,
+    ended: u32,
+}
+
+/// Who flies, and whether the motors do what the policy says.
+#[derive(Clone, Copy, Debug)]
+struct Control {
+    pilot: Pilot,
+    /// An envelope hand-back in force.
+    trip: Option<Trip>,
+    /// The motors follow our setpoints: the last SERVO_OUTPUT_RAW showed the
+    /// thrust we sent for the state before it.
+    following: bool,
+}
+
+/// What was done on the last states, to tell whether the motors followed
+/// and whether the policy's history is still this flight's past.
+#[derive(Clone, Copy, Debug, Default)]
+struct History {
+    /// The last two complete states: time stamp and the thrust sent for it.
+    answered: [Option<(u32, Option<[f32; 2]>)>; 2],
+    /// `time_boot_ms` of the state the policy last acted on, while its
+    /// history is this flight's continuous past; `None` after anything that
+    /// breaks that (see [`HISTORY_GAP_MS`]).
+    policy_step: Option<u32>,
+}
+
 /// The companion state machine.
 pub struct Companion {
     cfg: CompanionConfig,
@@ -61,35 +125,14 @@ pub struct Companion {
     tx: VecDeque<CompanionMsg>,
     events: VecDeque<Event>,
     timers: Timers,
-    vehicle_sysid: Option<u8>,
-    heard: bool,
-    armed: Option<bool>,
-    mode: Option<Mode>,
-    custom_mode: u32,
-    vehicle_target: Option<[f32; 2]>,
-    pending: Option<Pending>,
-    newest: Option<Newest>,
-    have_state: bool,
-    stale: bool,
-    position: Option<[f64; 2]>,
-    servo: Option<[u16; 2]>,
-    in_episode: bool,
-    episodes_started: u32,
-    episodes_done: u32,
+    vehicle: VehicleView,
+    states: States,
+    episodes: Episodes,
+    control: Control,
+    history: History,
     shutdown: Option<Shutdown>,
     done: Option<DoneReason>,
     stats: CompanionStats,
-    pilot: Pilot,
-    trip: Option<Trip>,
-    /// The motors follow our setpoints: the last SERVO_OUTPUT_RAW showed the
-    /// thrust we sent for the state before it.
-    following: bool,
-    /// The last two complete states: time stamp and the thrust sent for it.
-    answered: [Option<(u32, Option<[f32; 2]>)>; 2],
-    /// `time_boot_ms` of the state the policy last acted on, while its
-    /// history is this flight's continuous past; `None` after anything that
-    /// breaks that (see [`HISTORY_GAP_MS`]).
-    policy_step: Option<u32>,
 }
 
 /// A state more than this after the one the policy last acted on \[ms\]
@@ -107,31 +150,23 @@ impl Companion {
     pub fn new(config: CompanionConfig, policy: Box<dyn Policy>) -> Result<Self, ConfigError> {
         config.validate()?;
         let mut c = Companion {
-            vehicle_sysid: config.vehicle_sysid,
-            pilot: config.pilot,
-            trip: None,
-            following: false,
-            answered: [None, None],
-            policy_step: None,
+            vehicle: VehicleView {
+                sysid: config.vehicle_sysid,
+                ..VehicleView::default()
+            },
+            control: Control {
+                pilot: config.pilot,
+                trip: None,
+                following: false,
+            },
+            history: History::default(),
             cfg: config,
             policy,
             tx: VecDeque::new(),
             events: VecDeque::new(),
             timers: Timers::default(),
-            heard: false,
-            armed: None,
-            mode: None,
-            custom_mode: 0,
-            vehicle_target: None,
-            pending: None,
-            newest: None,
-            have_state: false,
-            stale: false,
-            position: None,
-            servo: None,
-            in_episode: false,
-            episodes_started: 0,
-            episodes_done: 0,
+            states: States::default(),
+            episodes: Episodes::default(),
             shutdown: None,
             done: None,
             stats: CompanionStats::default(),
@@ -152,17 +187,17 @@ impl Companion {
 
     /// The vehicle's system id, once known.
     pub fn vehicle_sysid(&self) -> Option<u8> {
-        self.vehicle_sysid
+        self.vehicle.sysid
     }
 
     /// Whether anything has been heard from the vehicle system.
     pub fn heard_vehicle(&self) -> bool {
-        self.heard
+        self.vehicle.heard
     }
 
     /// Whether a state has been received.
     pub fn has_state(&self) -> bool {
-        self.have_state
+        self.states.seen
     }
 
     /// Why the companion is done, once it is.
@@ -172,13 +207,13 @@ impl Companion {
 
     /// Who flies now.
     pub fn pilot(&self) -> Pilot {
-        self.pilot
+        self.control.pilot
     }
 
     /// True while the policy flies: [`Pilot::Policy`] and no envelope
     /// hand-back in force.
     pub fn policy_flies(&self) -> bool {
-        self.pilot == Pilot::Policy && self.trip.is_none()
+        self.control.pilot == Pilot::Policy && self.control.trip.is_none()
     }
 
     /// Replaces the policy (e.g. after an adaptation step, between rollouts).
@@ -191,12 +226,12 @@ impl Companion {
     /// the policy requests OFFBOARD (and arming) at once.
     pub fn set_pilot(&mut self, now: Instant, pilot: Pilot) {
         self.clock(now);
-        if pilot != self.pilot {
-            self.pilot = pilot;
-            self.following = false;
+        if pilot != self.control.pilot {
+            self.control.pilot = pilot;
+            self.control.following = false;
             self.timers.clear(Timer::Retry);
             if matches!(pilot, Pilot::Vehicle { .. }) {
-                self.trip = None;
+                self.control.trip = None;
             }
         }
         self.drive(now);
@@ -208,10 +243,10 @@ impl Companion {
     pub fn restart(&mut self, now: Instant, pilot: Pilot) {
         self.done = None;
         self.stop_shutdown();
-        self.trip = None;
-        self.episodes_done = 0;
-        self.pilot = pilot;
-        self.following = false;
+        self.control.trip = None;
+        self.episodes.ended = 0;
+        self.control.pilot = pilot;
+        self.control.following = false;
         self.timers.clear(Timer::Retry);
         self.clock(now);
         self.drive(now);
@@ -219,26 +254,26 @@ impl Companion {
 
     /// The last SERVO_OUTPUT_RAW servo1/servo2 \[µs\], if any.
     pub fn servo_output(&self) -> Option<[u16; 2]> {
-        self.servo
+        self.states.servo
     }
 
     /// The current status snapshot.
     pub fn status(&self) -> Status {
         let target = self.target();
-        let target_distance = match (self.position, target) {
+        let target_distance = match (self.states.position, target) {
             (Some([x, z]), Some([tx, tz])) => Some((x - f64::from(tx)).hypot(z - f64::from(tz))),
             _ => None,
         };
         Status {
             vehicle: self.vehicle_sysid(),
-            armed: self.armed,
-            mode: self.mode,
-            custom_mode: self.custom_mode,
-            position: self.position,
+            armed: self.vehicle.armed,
+            mode: self.vehicle.mode,
+            custom_mode: self.vehicle.custom_mode,
+            position: self.states.position,
             target,
             target_distance,
-            stale: self.stale,
-            episodes_done: self.episodes_done,
+            stale: self.states.stale,
+            episodes_done: self.episodes.ended,
             episodes: self.cfg.episodes,
             stats: self.stats,
         }
@@ -287,7 +322,7 @@ impl Companion {
                 time_usec,
                 servo_raw,
             } => {
-                self.servo = Some(servo_raw);
+                self.states.servo = Some(servo_raw);
                 self.on_servo(time_usec, servo_raw);
                 if self.cfg.step_events {
                     self.events.push_back(Event::Servo {
@@ -355,12 +390,13 @@ impl Companion {
         }
         if self.cfg.on_shutdown == OnShutdown::HandBack {
             // No setpoint from here on.
-            self.pilot = Pilot::Vehicle { arm: false };
-            self.following = false;
-            let in_offboard = self.armed == Some(true) && self.mode != Some(Mode::Auto);
-            if !self.have_state || !in_offboard {
+            self.control.pilot = Pilot::Vehicle { arm: false };
+            self.control.following = false;
+            let in_offboard =
+                self.vehicle.armed == Some(true) && self.vehicle.mode != Some(Mode::Auto);
+            if !self.states.seen || !in_offboard {
                 self.finish(DoneReason::Shutdown {
-                    confirmed: self.have_state && self.armed.is_some(),
+                    confirmed: self.states.seen && self.vehicle.armed.is_some(),
                 });
                 return;
             }
@@ -369,15 +405,15 @@ impl Companion {
             self.start_shutdown(now, true);
             return;
         }
-        if !self.have_state {
+        if !self.states.seen {
             // Nothing may be commanded before the first state.
             self.finish(DoneReason::Shutdown {
-                confirmed: self.armed == Some(false),
+                confirmed: self.vehicle.armed == Some(false),
             });
             return;
         }
         self.send_disarm();
-        if self.armed == Some(false) {
+        if self.vehicle.armed == Some(false) {
             self.finish(DoneReason::Shutdown { confirmed: true });
             return;
         }
@@ -447,13 +483,13 @@ impl Companion {
     }
 
     fn send_disarm(&mut self) {
-        if let Some(sys) = self.vehicle_sysid {
+        if let Some(sys) = self.vehicle.sysid {
             self.request(Request::Disarm, CompanionMsg::arm(sys, false));
         }
     }
 
     fn send_auto(&mut self) {
-        if let Some(sys) = self.vehicle_sysid {
+        if let Some(sys) = self.vehicle.sysid {
             self.request(Request::Auto, CompanionMsg::set_mode(sys, Mode::Auto));
         }
     }
@@ -468,16 +504,16 @@ impl Companion {
     }
 
     fn accept_sender(&mut self, env: &Envelope<VehicleMsg>) -> bool {
-        match self.vehicle_sysid {
+        match self.vehicle.sysid {
             Some(s) if s != env.sysid => return false,
             Some(_) => {}
-            None => self.vehicle_sysid = Some(env.sysid),
+            None => self.vehicle.sysid = Some(env.sysid),
         }
         if self.cfg.vehicle_compid.is_some_and(|c| c != env.compid) {
             return false;
         }
-        if !self.heard {
-            self.heard = true;
+        if !self.vehicle.heard {
+            self.vehicle.heard = true;
             self.events.push_back(Event::VehicleFound {
                 sysid: env.sysid,
                 compid: env.compid,
@@ -488,27 +524,28 @@ impl Companion {
 
     /// The target flown to: the configured one, else the vehicle's.
     fn target(&self) -> Option<[f32; 2]> {
-        self.cfg.target.or(self.vehicle_target)
+        self.cfg.target.or(self.vehicle.target)
     }
 
     /// Active: past the first state, not done, not shutting down.
     fn active(&self) -> bool {
-        self.have_state && self.done.is_none() && self.shutdown.is_none()
+        self.states.seen && self.done.is_none() && self.shutdown.is_none()
     }
 
     /// Arm/mode requests may go out now.
     fn commanding(&self) -> bool {
-        self.active() && !self.stale && self.episodes_done < self.cfg.episodes
+        self.active() && !self.states.stale && self.episodes.ended < self.cfg.episodes
     }
 
     fn on_heartbeat(&mut self, armed: bool, mode: Option<Mode>, custom_mode: u32) {
-        let changed =
-            self.armed != Some(armed) || self.mode != mode || self.custom_mode != custom_mode;
-        self.armed = Some(armed);
-        self.mode = mode;
-        self.custom_mode = custom_mode;
+        let changed = self.vehicle.armed != Some(armed)
+            || self.vehicle.mode != mode
+            || self.vehicle.custom_mode != custom_mode;
+        self.vehicle.armed = Some(armed);
+        self.vehicle.mode = mode;
+        self.vehicle.custom_mode = custom_mode;
         if changed {
-            self.policy_step = None;
+            self.history.policy_step = None;
             self.events.push_back(Event::VehicleMode {
                 armed,
                 mode,
@@ -517,12 +554,12 @@ impl Companion {
             // React to the new situation now rather than at the next retry.
             self.timers.clear(Timer::Retry);
             if self.cfg.lockstep && armed && mode == Some(Mode::Offboard) {
-                if let Some(n) = &mut self.newest {
+                if let Some(n) = &mut self.states.newest {
                     n.pacing_changed = true;
                 }
             }
         }
-        if self.have_state {
+        if self.states.seen {
             self.track_episode(armed);
         }
         if let Some(s) = self.shutdown {
@@ -531,36 +568,36 @@ impl Companion {
             }
         }
         if changed && mode != Some(Mode::Offboard) {
-            self.following = false;
+            self.control.following = false;
         }
     }
 
     fn track_episode(&mut self, armed: bool) {
-        if armed != self.in_episode {
+        if armed != self.episodes.running {
             // A new flight: the envelope and the policy's history start afresh.
-            self.trip = None;
-            self.following = false;
-            self.policy_step = None;
+            self.control.trip = None;
+            self.control.following = false;
+            self.history.policy_step = None;
         }
-        if armed && !self.in_episode {
-            self.in_episode = true;
-            self.episodes_started += 1;
+        if armed && !self.episodes.running {
+            self.episodes.running = true;
+            self.episodes.started += 1;
             self.events
-                .push_back(Event::EpisodeStarted(self.episodes_started));
-        } else if !armed && self.in_episode {
-            self.in_episode = false;
-            self.episodes_done += 1;
+                .push_back(Event::EpisodeStarted(self.episodes.started));
+        } else if !armed && self.episodes.running {
+            self.episodes.running = false;
+            self.episodes.ended += 1;
             self.events
-                .push_back(Event::EpisodeEnded(self.episodes_done));
-            if self.episodes_done >= self.cfg.episodes && self.shutdown.is_none() {
-                self.finish(DoneReason::Episodes(self.episodes_done));
+                .push_back(Event::EpisodeEnded(self.episodes.ended));
+            if self.episodes.ended >= self.cfg.episodes && self.shutdown.is_none() {
+                self.finish(DoneReason::Episodes(self.episodes.ended));
             }
         }
     }
 
     fn on_target(&mut self, target: [f32; 2]) {
-        if self.vehicle_target != Some(target) {
-            self.vehicle_target = Some(target);
+        if self.vehicle.target != Some(target) {
+            self.vehicle.target = Some(target);
             self.events.push_back(Event::TargetChanged {
                 x: target[0],
                 z: target[1],
@@ -574,7 +611,7 @@ impl Companion {
     }
 
     fn send_target(&mut self, [x, z]: [f32; 2]) {
-        if let Some(sys) = self.vehicle_sysid {
+        if let Some(sys) = self.vehicle.sysid {
             self.request(
                 Request::Target,
                 CompanionMsg::SetTarget {
@@ -595,8 +632,8 @@ impl Companion {
         pos: Option<(f32, f32, f32, f32)>,
     ) {
         let active = self.active();
-        let reassembling = self.pending.is_some_and(|p| p.time_boot_ms == t);
-        if let Some(n) = &mut self.newest {
+        let reassembling = self.states.pending.is_some_and(|p| p.time_boot_ms == t);
+        if let Some(n) = &mut self.states.newest {
             if t < n.time_boot_ms {
                 self.stats.reordered += 1;
                 return;
@@ -620,7 +657,7 @@ impl Companion {
                 // before a target was known): assemble it afresh below.
             }
         }
-        match &mut self.pending {
+        match &mut self.states.pending {
             Some(p) if t < p.time_boot_ms => {
                 self.stats.reordered += 1;
                 return;
@@ -647,9 +684,9 @@ impl Companion {
                 });
             }
         }
-        if let Some(p) = self.pending {
+        if let Some(p) = self.states.pending {
             if let (Some(a), Some(q)) = (p.attitude, p.position) {
-                self.pending = None;
+                self.states.pending = None;
                 self.on_state(now, t, p.first_rx, a, q);
             }
         }
@@ -658,51 +695,51 @@ impl Companion {
     /// SERVO_OUTPUT_RAW of the state stamped `time_usec`: the thrust applied
     /// during the step before it, i.e. our answer to the state before.
     fn on_servo(&mut self, time_usec: u32, raw: [u16; 2]) {
-        let [prev, cur] = self.answered;
+        let [prev, cur] = self.history.answered;
         let Some((t, _)) = cur else {
             return;
         };
         if t.wrapping_mul(1000) != time_usec {
             return;
         }
-        self.following = match prev {
+        self.control.following = match prev {
             Some((_, Some(u))) => raw == [thrust_to_pwm(u[0]), thrust_to_pwm(u[1])],
             _ => false,
         };
-        if !self.following {
+        if !self.control.following {
             // The motors did not fly our last setpoint (the motor-off fall
             // after a throw, AUTO): the step is not in the policy's past.
-            self.policy_step = None;
+            self.history.policy_step = None;
         }
     }
 
     fn note_answer(&mut self, t: u32, thrust: Option<[f32; 2]>) {
-        if self.answered[1].is_some_and(|(t1, _)| t1 == t) {
-            self.answered[1] = Some((t, thrust));
+        if self.history.answered[1].is_some_and(|(t1, _)| t1 == t) {
+            self.history.answered[1] = Some((t, thrust));
         } else {
-            self.answered = [self.answered[1], Some((t, thrust))];
+            self.history.answered = [self.history.answered[1], Some((t, thrust))];
         }
     }
 
     /// Trips or lifts the envelope for `state`; true while the policy flies.
     fn envelope(&mut self, now: Instant, state: &NedState) -> bool {
-        if self.pilot != Pilot::Policy {
+        if self.control.pilot != Pilot::Policy {
             return false;
         }
         let Some(env) = self.cfg.envelope else {
             return true;
         };
         let box_m = self.cfg.box_size_px.map(|v| v / PX_PER_M);
-        match self.trip {
+        match self.control.trip {
             None => {
-                if !(self.following && self.in_episode) {
+                if !(self.control.following && self.episodes.running) {
                     return true;
                 }
                 let Some(why) = env.check(state, box_m, 1.0) else {
                     return true;
                 };
-                self.trip = Some(Trip { at: now });
-                self.following = false;
+                self.control.trip = Some(Trip { at: now });
+                self.control.following = false;
                 self.stats.envelope_trips += 1;
                 self.events
                     .push_back(Event::HandedBack(HandBack::Envelope(why)));
@@ -713,9 +750,10 @@ impl Companion {
                 let held = env
                     .resume_after
                     .is_some_and(|d| now.saturating_duration_since(trip.at) >= d);
-                let auto = self.armed == Some(true) && self.mode == Some(Mode::Auto);
+                let auto =
+                    self.vehicle.armed == Some(true) && self.vehicle.mode == Some(Mode::Auto);
                 if held && auto && env.check(state, box_m, 2.0).is_none() {
-                    self.trip = None;
+                    self.control.trip = None;
                     self.events.push_back(Event::ControlResumed);
                     self.timers.clear(Timer::Retry);
                 }
@@ -729,8 +767,8 @@ impl Companion {
     /// The newest state was received at `now`.
     fn fresh(&mut self, now: Instant) {
         self.timers.set(Timer::Stale, now + self.cfg.stale_after);
-        if self.stale {
-            self.stale = false;
+        if self.states.stale {
+            self.states.stale = false;
             self.events.push_back(Event::LinkRestored);
         }
     }
@@ -744,7 +782,7 @@ impl Companion {
         pos: (f32, f32, f32, f32),
     ) {
         self.stats.states += 1;
-        self.newest = Some(Newest {
+        self.states.newest = Some(Newest {
             time_boot_ms: t,
             at: now,
             setpoint: None,
@@ -758,16 +796,16 @@ impl Companion {
             vz: f64::from(pos.3),
             pitch_rate: f64::from(att.1),
         };
-        self.position = Some([state.x, state.z]);
+        self.states.position = Some([state.x, state.z]);
         self.fresh(now);
-        if !self.have_state {
-            self.have_state = true;
+        if !self.states.seen {
+            self.states.seen = true;
             self.events.push_back(Event::FirstState { time_boot_ms: t });
-            if self.armed == Some(true) {
+            if self.vehicle.armed == Some(true) {
                 self.track_episode(true);
             }
             if let Some(want) = self.cfg.target {
-                if self.vehicle_target != Some(want) {
+                if self.vehicle.target != Some(want) {
                     self.send_target(want);
                 }
             }
@@ -796,7 +834,7 @@ impl Companion {
             self.cfg.box_size_px,
         );
         if !self.envelope(now, &state) {
-            self.policy_step = None;
+            self.history.policy_step = None;
             if self.cfg.step_events {
                 self.events.push_back(Event::Step(Box::new(Step {
                     time_boot_ms: t,
@@ -811,13 +849,14 @@ impl Companion {
             return;
         }
         let continuous = self
+            .history
             .policy_step
             .is_some_and(|p| t > p && t - p <= HISTORY_GAP_MS);
         if !continuous {
             self.policy.reset();
             self.stats.history_resets += 1;
         }
-        self.policy_step = Some(t);
+        self.history.policy_step = Some(t);
         let action = self.policy.act(&obs);
         if !action.iter().all(|a| a.is_finite()) {
             self.stats.nonfinite_actions += 1;
@@ -827,12 +866,12 @@ impl Companion {
         let setpoint = CompanionMsg::ActuatorControls {
             time_usec: u64::from(t) * 1000,
             thrust_setpoint,
-            armed: self.armed == Some(true),
+            armed: self.vehicle.armed == Some(true),
             lockstep: self.cfg.lockstep,
         };
         self.send(setpoint.clone());
         self.note_answer(t, Some(thrust_setpoint));
-        if let Some(n) = &mut self.newest {
+        if let Some(n) = &mut self.states.newest {
             n.setpoint = Some(setpoint);
         }
         if self.cfg.step_events {
@@ -853,8 +892,8 @@ impl Companion {
         // The stale timer runs exactly while the newest state is fresh.
         if self.timers.is_expired(Timer::Stale, now) {
             self.timers.clear(Timer::Stale);
-            self.stale = true;
-            self.policy_step = None;
+            self.states.stale = true;
+            self.history.policy_step = None;
             self.stats.link_losses += 1;
             self.events.push_back(Event::LinkLost);
         }
@@ -876,8 +915,8 @@ impl Companion {
         if !self.commanding() {
             return;
         }
-        let armed = self.armed == Some(true);
-        let (want_arm, want_mode) = match (self.pilot, self.trip) {
+        let armed = self.vehicle.armed == Some(true);
+        let (want_arm, want_mode) = match (self.control.pilot, self.control.trip) {
             (Pilot::Policy, None) => (true, Mode::Offboard),
             // Handed back: AUTO holds the vehicle; never arm it for AUTO.
             (Pilot::Policy, Some(_)) => (false, Mode::Auto),
@@ -886,7 +925,7 @@ impl Companion {
         // Arming before a target is known would start an episode whose
         // first states cannot be observed (no target, no observation).
         let need_arm = want_arm && !armed && self.target().is_some();
-        let need_mode = self.mode != Some(want_mode) && (want_arm || armed);
+        let need_mode = self.vehicle.mode != Some(want_mode) && (want_arm || armed);
         if !need_arm && !need_mode {
             self.timers.clear(Timer::Retry);
             return;
@@ -894,7 +933,7 @@ impl Companion {
         if self.timers.get(Timer::Retry).is_some_and(|t| now < t) {
             return;
         }
-        let Some(sys) = self.vehicle_sysid else {
+        let Some(sys) = self.vehicle.sysid else {
             return;
         };
         if need_arm {
