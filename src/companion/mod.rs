@@ -56,6 +56,7 @@
 //!   [`SafetyEnvelope::resume_after`] and the vehicle is well inside.
 //! * [`pairs`]: pairs each answered or observed state with the
 //!   SERVO_OUTPUT_RAW of the state after it (what the motors did meanwhile),
+//!   for recorders and on-site adaptation.
 //!
 //! # Layout
 //!
