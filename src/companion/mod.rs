@@ -67,6 +67,9 @@
 //! | [`machine`] | [`Companion`]: the state machine, `handle_*` and `poll_*` with an explicit `now` |
 //! | `timers.rs` | the table of the machine's deadlines behind [`Companion::poll_timeout`] |
 //! | [`pairs`] | [`pairs::Pairer`]: states paired with the servo output that followed them |
+//! | [`record`] | [`record::Recorder`]: demonstration pairs from an AUTO flight's events (`metafly record`) |
+//! | [`score`] | [`score::Scorer`]: whole evaluation episodes scored from the events (`metafly adapt`) |
+//! | `test_events.rs` | event fixtures for the unit tests of these consumers |
 //! | `tests.rs` | the machine against a scripted vehicle over virtual time |
 
 pub mod config;
