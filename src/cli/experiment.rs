@@ -40,7 +40,7 @@ pub struct ExperimentArgs {
     #[arg(long, default_value_t = 200)]
     pub episodes: usize,
     /// recoverable: seed of the first episode; episode i uses seed + i (as `metafly eval --seed`).
-    #[arg(long, default_value_t = 1000)]
+    #[arg(long, default_value_t = metafly::learn::seeds::EVALUATION_SEED)]
     pub seed: u64,
     /// recoverable: a policy file whose survivals also prove an episode survivable (repeatable).
     #[arg(long)]

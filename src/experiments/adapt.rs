@@ -39,6 +39,7 @@ use crate::learn::gail::{Discriminator, ExpertData, Gail, GailConfig, GailError}
 use crate::learn::meta::{demo_seed_base, fly_demos_by};
 use crate::learn::ppo::{Ppo, PpoConfig};
 use crate::learn::reptile::ReptileConfig;
+use crate::learn::seeds;
 use crate::policy::{MlpPolicy, Policy, PolicyFile, PolicyFileError};
 use crate::sim::env::{python_draws, Env};
 use crate::sim::scenario::{Scenario, ScenarioError};
@@ -88,13 +89,13 @@ pub const FLIGHT_STEPS_PER_INNER: usize = 720;
 /// Validation flights of the keep-the-better choice.
 pub const CHOOSE_EPISODES: usize = 10;
 /// First evaluation episode seed.
-pub const EVAL_SEED: u64 = 1000;
+pub const EVAL_SEED: u64 = seeds::EVALUATION_SEED;
 /// First validation seed of the keep-the-better choice.
-pub const CHOOSE_SEED: u64 = 7000;
+pub const CHOOSE_SEED: u64 = seeds::CHOOSE_SEED;
 /// First episode seed of the validation block on which the adaptation
 /// defaults were chosen ([`validate`]), disjoint from the evaluation
 /// episodes, so the reported figures are not a selection.
-pub const VALIDATION_SEED: u64 = 5000;
+pub const VALIDATION_SEED: u64 = seeds::VALIDATION_SEED;
 
 /// `episodes` AUTO demonstrations on `scenario` from episode seed `first`
 /// (the pilot reset per episode, as the SITL's AUTO starts each flight).
@@ -648,7 +649,7 @@ fn summarise(rows: &[Row], scenarios: &[&str], quick: bool, report: &mut Report)
         rule.push_str("---|");
     }
     report.lines.push(
-        "Return as % of AUTO's on evaluation episodes 1000.. (mean [95 % CI] over seeds; failures in parentheses):".into(),
+        format!("Return as % of AUTO's on evaluation episodes {EVAL_SEED}.. (mean [95 % CI] over seeds; failures in parentheses):"),
     );
     report.lines.push(head);
     report.lines.push(rule);

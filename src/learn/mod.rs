@@ -12,6 +12,8 @@
 //! * [`meta`]: tasks of a scenario's distribution (dynamics + target
 //!   sub-zone), flying a policy to record demonstrations, the expert pool.
 //! * [`reptile`]: Reptile (Algorithm 1) and Reptile + GAIL (Algorithm 2).
+//! * [`seeds`]: every block of episode seeds (training, validation,
+//!   evaluation, …) and the rule that they never overlap.
 
 pub mod adapt;
 pub mod demos;
@@ -22,3 +24,4 @@ pub mod meta;
 pub mod overlay;
 pub mod ppo;
 pub mod reptile;
+pub mod seeds;

@@ -304,7 +304,7 @@ pub struct Adapted {
 /// of `train ppo` (2⁴⁰ + …) and far from evaluation seeds; 2¹⁶ episodes per
 /// task before two tasks' seeds could meet (wrapping).
 pub fn task_episode_base(seed: u64, m: u64) -> u64 {
-    (1u64 << 41).wrapping_add(seed << 36).wrapping_add(m << 16)
+    crate::learn::seeds::task_episode_base(seed, m)
 }
 
 /// The Reptile meta-learner: meta-parameters, meta-normaliser and, with
