@@ -13,13 +13,13 @@
 //! | [`control`] | model-based controllers on the true dynamics: the SITL's AUTO mode, a second expert |
 //! | [`nn`] | MLPs with exact hand-written gradients, Gaussian policy head, Adam |
 //! | [`policy`] | the [`policy::Policy`] trait, the policy's history of recent steps (the one builder of history inputs, [`policy::history`]), the versioned policy file (`metafly-policy/1`, and `/2` with a history) with its frozen normaliser |
-//! | [`learn`] | rollouts, PPO, GAIL, Reptile, distillation of the AUTO controller, on-site adaptation (sans-IO: callers fly the sampler), demonstrations, evaluation |
+//! | [`learn`] | rollouts, PPO, GAIL, Reptile, distillation of the AUTO controller, on-site adaptation (sans-IO: callers fly the sampler), demonstrations, evaluation, the one training driver of every learner (`learn::run`: curves, checkpoint selection, final evaluation) and the episode-seed blocks (`learn::seeds`) |
 //! | [`mav`] | the planar protocol types, MAVLink message mapping (the only code naming generated MAVLink types), tlog, link statistics, MAVLink 2 signing |
 //! | [`companion`] | the sans-IO companion state machine (`handle_message(now, ..)`, `handle_timeout(now)`, `poll_transmit()`): who flies (policy in OFFBOARD or the vehicle in AUTO), safety envelope, state/servo pairing for recording |
 //! | [`vehicle`] | the SITL vehicle state machine: modes, arming, AUTO controller, lockstep, episodes |
 //! | [`io`] | tokio drivers: UDP/TCP/serial links, timers, shutdown; SCHED_FIFO and locked memory for `--realtime` |
 //! | [`bench`](mod@bench) | `metafly bench` measurements |
-//! | [`experiments`] | the paper's experiments (Fig. 9–14, Table 3) as functions writing CSV and PNG, the run driver of the four learners, the shipped meta-policy's recipe (`experiments::meta_recipe`) and its evaluation on changed dynamics (`experiments::generalise`), and the recoverability labels (`experiments::recoverable`: which throws any action sequence survives, the search that decides it, the labels CSV, the excess failure rate) |
+//! | [`experiments`] | the paper's experiments (Fig. 9–14, Table 3) as functions writing CSV and PNG, the shipped meta-policy's recipe (`experiments::meta_recipe`) and its evaluation on changed dynamics (`experiments::generalise`), and the recoverability labels (`experiments::recoverable`: which throws any action sequence survives, the search that decides it, the labels CSV, the excess failure rate) |
 //!
 //! Data flow in flight:
 //!

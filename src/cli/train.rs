@@ -8,11 +8,15 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand, ValueEnum};
 
-use metafly::learn::eval::{evaluate, EpisodeOutcome, EvalSummary};
-use metafly::learn::ppo::{Ppo, PpoConfig};
+use metafly::learn::eval::EvalSummary;
+use metafly::learn::ppo::PpoConfig;
+use metafly::learn::run::{
+    self as driver, CurvePoint, EvalSpec, FinalEval, Learner, Outcome, Progress, RunError, RunSpec,
+    SelectWhen, Selection, Start, Stats,
+};
+use metafly::learn::seeds;
 use metafly::policy::PolicyFile;
 use metafly::sim::scenario::Scenario;
-use metafly::sim::vec_env::VecEnv;
 
 use super::bench::scenario_arg;
 use super::common::{
@@ -115,7 +119,7 @@ pub struct PpoArgs {
     pub select_every: u64,
     /// First validation seed of checkpoint selection (keep it apart from
     /// the evaluation seeds 1000..).
-    #[arg(long, default_value_t = 5000)]
+    #[arg(long, default_value_t = seeds::VALIDATION_SEED)]
     pub select_seed: u64,
     /// Validation episodes per checkpoint.
     #[arg(long, default_value_t = 400)]
@@ -125,12 +129,6 @@ pub struct PpoArgs {
     pub select_after: u64,
 }
 
-/// First episode seed of training runs: far above any evaluation seed, so
-/// training never sees the episodes it is judged on.
-pub fn training_seed_base(seed: u64) -> u64 {
-    (1u64 << 40) + (seed << 24)
-}
-
 /// `base` with the keys present in the TOML `text` replaced; unknown keys
 /// are refused (by `PpoConfig`'s `deny_unknown_fields`: optional keys that
 /// are unset in the base are absent from its table, yet valid).
@@ -138,119 +136,77 @@ pub fn overlay_config(base: &PpoConfig, text: &str) -> Result<PpoConfig> {
     overlay(base, text)
 }
 
-/// Checkpoint selection shared by the trainers: each scored checkpoint is
-/// evaluated deterministically on the validation episodes, and the best
-/// (fewest failures, then highest mean return) is kept.
-struct Selector<'a> {
-    scenario: &'a Scenario,
-    seed: u64,
-    episodes: usize,
-    threads: usize,
-    /// (failures, mean return, file) of the best so far.
-    best: Option<(usize, f64, PolicyFile)>,
+/// `file` with this process's command line and code revision and the
+/// run's wall time in its provenance (the library takes no clock and no
+/// argv).
+fn stamp(mut file: PolicyFile, wall: f64) -> PolicyFile {
+    let p = provenance(file.provenance.seed, file.provenance.env_steps, wall, None);
+    file.provenance.command_line = p.command_line;
+    file.provenance.code_revision = p.code_revision;
+    file.provenance.wall_time_s = wall;
+    file
 }
 
-impl<'a> Selector<'a> {
-    fn new(scenario: &'a Scenario, seed: u64, episodes: usize, threads: usize) -> Self {
-        Selector {
-            scenario,
-            seed,
-            episodes,
-            threads,
-            best: None,
-        }
+/// The selection line on stderr, if a checkpoint was chosen.
+fn say_selected(outcome: &Outcome, select: Option<&Selection>) {
+    if let (Some(c), Some(s)) = (&outcome.trained.selected, select) {
+        eprintln!(
+            "selected the checkpoint at {} env steps: {} failures in {} validation episodes from seed {}, mean return {:.1}",
+            c.env_steps,
+            (c.validation.failure_rate * c.validation.episodes as f64).round(),
+            c.validation.episodes,
+            s.first_seed,
+            c.validation.mean_return
+        );
     }
+}
 
-    /// Scores `file`; returns its (mean return, failure rate) as CSV fields.
-    fn score(&mut self, file: PolicyFile) -> (String, String) {
-        let v = evaluate_parallel(&file, self.scenario, self.seed, self.episodes, self.threads);
-        let fails = (v.failure_rate * v.episodes as f64).round() as usize;
-        let better = self
-            .best
-            .as_ref()
-            .is_none_or(|(f, m, _)| fails < *f || (fails == *f && v.mean_return > *m));
-        if better {
-            self.best = Some((fails, v.mean_return, file));
+/// Runs `spec` with a progress bar, `row` writing the curve (it says
+/// whether the bar gets a message), then stamps and writes the file.
+/// Returns the outcome and the wall time of training.
+fn drive(
+    spec: &RunSpec,
+    out: &std::path::Path,
+    row: &mut dyn FnMut(&Progress, f64) -> Result<Option<String>>,
+) -> Result<(Outcome, f64)> {
+    spec.validate()?;
+    let bar = steps_bar(spec.steps);
+    let t0 = Instant::now();
+    let mut io_err = None;
+    let mut wall = 0.0;
+    let outcome = driver::run(spec, &mut |p| {
+        let t = t0.elapsed().as_secs_f64();
+        match row(p, t) {
+            Ok(Some(m)) => bar.set_message(m),
+            Ok(None) => {}
+            Err(e) => {
+                io_err.get_or_insert(e);
+            }
         }
+        bar.set_position(p.point.env_steps.min(spec.steps));
+        if p.last {
+            wall = t0.elapsed().as_secs_f64();
+        }
+    });
+    if let Some(e) = io_err {
+        return Err(e);
+    }
+    let mut outcome = outcome?;
+    bar.finish_and_clear();
+    say_selected(&outcome, spec.select.as_ref());
+    outcome.file = stamp(outcome.file, wall);
+    save_policy(&outcome.file, out)?;
+    Ok((outcome, wall))
+}
+
+/// The validation fields of a curve row (empty when nothing was scored).
+fn val_fields(v: Option<&EvalSummary>) -> (String, String) {
+    v.map_or((String::new(), String::new()), |v| {
         (
             format!("{:.3}", v.mean_return),
             format!("{:.4}", v.failure_rate),
         )
-    }
-
-    /// The selected checkpoint (said on stderr), if any was scored.
-    fn take(self) -> Option<PolicyFile> {
-        let (fails, mean, file) = self.best?;
-        eprintln!(
-            "selected the checkpoint at {} env steps: {fails} failures in {} validation episodes from seed {}, mean return {mean:.1}",
-            file.provenance.env_steps, self.episodes, self.seed
-        );
-        Some(file)
-    }
-}
-
-/// The end of every trainer: the final deterministic evaluation on seeds
-/// 1000.. into the provenance (with the run's steps and wall time, and the
-/// chosen checkpoint's steps when selection chose an earlier one), then
-/// the atomic write.
-#[allow(clippy::too_many_arguments)]
-fn finish_file(
-    mut file: PolicyFile,
-    seed: u64,
-    run_steps: u64,
-    wall: f64,
-    scenario: &Scenario,
-    eval_episodes: usize,
-    threads: usize,
-    out: &std::path::Path,
-) -> Result<Option<EvalSummary>> {
-    let steps_at = file.provenance.env_steps;
-    let eval = (eval_episodes > 0)
-        .then(|| evaluate_parallel(&file, scenario, 1000, eval_episodes, threads));
-    file.provenance = provenance(seed, run_steps, wall, eval.as_ref());
-    if steps_at != run_steps {
-        if let Some(e) = file.provenance.evaluation.as_mut() {
-            e.insert("selected_at_env_steps".into(), steps_at.into());
-        }
-    }
-    save_policy(&file, out)?;
-    Ok(eval)
-}
-
-/// [`evaluate`] split over `threads` scoped threads (episode seeds and
-/// results are those of the sequential call).
-pub fn evaluate_parallel(
-    file: &PolicyFile,
-    scenario: &Scenario,
-    seed: u64,
-    episodes: usize,
-    threads: usize,
-) -> EvalSummary {
-    let threads = threads.clamp(1, episodes.max(1));
-    let chunk = episodes.div_ceil(threads);
-    let outcomes: Vec<EpisodeOutcome> = std::thread::scope(|s| {
-        let handles: Vec<_> = (0..threads)
-            .map(|k| {
-                let start = k * chunk;
-                let n = chunk.min(episodes.saturating_sub(start));
-                let mut p = file.policy();
-                s.spawn(move || {
-                    evaluate(
-                        &mut p,
-                        |x| scenario.episode_params(x),
-                        seed + start as u64,
-                        n,
-                    )
-                    .1
-                })
-            })
-            .collect();
-        handles
-            .into_iter()
-            .flat_map(|h| h.join().expect("evaluation thread"))
-            .collect()
-    });
-    EvalSummary::from_outcomes(&outcomes)
+    })
 }
 
 pub fn run(cmd: TrainCommand) -> Result<ExitCode> {
@@ -278,41 +234,12 @@ fn meta(a: MetaRecipeArgs) -> Result<ExitCode> {
         eprintln!("[{:7.1} s] {l}", t0.elapsed().as_secs_f64())
     })?;
     let wall = t0.elapsed().as_secs_f64();
-    let default = Scenario::shipped("default")?;
-    let file = |n: &metafly::experiments::meta_recipe::Net| {
-        PolicyFile::with_history(
-            n.model.clone(),
-            n.params.clone(),
-            n.normaliser.clone(),
-            n.history,
-            provenance(a.seed, n.env_steps, wall, None),
-        )
-    };
+    let files = t.files(a.seed, a.eval_episodes, a.threads)?;
     if let Some(p) = &a.student_out {
-        let steps = t.student.env_steps;
-        finish_file(
-            file(&t.student)?,
-            a.seed,
-            steps,
-            wall,
-            &default,
-            0,
-            a.threads,
-            p,
-        )?;
+        save_policy(&stamp(files.student, wall), p)?;
         eprintln!("wrote the stage-1 student {}", p.display());
     }
-    let steps = t.student.env_steps + t.meta.env_steps;
-    let eval = finish_file(
-        file(&t.meta)?,
-        a.seed,
-        steps,
-        wall,
-        &default,
-        a.eval_episodes,
-        a.threads,
-        &a.out,
-    )?;
+    save_policy(&stamp(files.meta, wall), &a.out)?;
     eprintln!(
         "meta: {} distillation + {} Reptile + GAIL env steps ({} demonstrated pairs, AUTO mean {:.0}) in {wall:.1} s; wrote {}",
         t.student.env_steps,
@@ -321,20 +248,34 @@ fn meta(a: MetaRecipeArgs) -> Result<ExitCode> {
         t.pool.1,
         a.out.display()
     );
-    if let Some(e) = &eval {
+    if let Some(e) = &files.evaluation {
         print_final_eval("default", e);
     }
     Ok(ExitCode::SUCCESS)
 }
 
+/// The training scenario and the `--mix` curriculum.
+fn scenarios(main: &str, mix: &[String]) -> Result<(Scenario, Vec<Scenario>)> {
+    let scenario = scenario_arg(main).context("loading the scenario")?;
+    let mix = mix
+        .iter()
+        .map(|m| scenario_arg(m).with_context(|| format!("loading the --mix scenario {m}")))
+        .collect::<Result<_>>()?;
+    Ok((scenario, mix))
+}
+
+fn eval_scenario_of(arg: &Option<String>, train: &Scenario) -> Result<Scenario> {
+    match arg {
+        Some(s) => scenario_arg(s).context("loading the evaluation scenario"),
+        None => Ok(train.clone()),
+    }
+}
+
 fn ppo(a: PpoArgs) -> Result<ExitCode> {
     anyhow::ensure!(a.steps > 0, "--steps must be positive");
     anyhow::ensure!(a.threads > 0, "--threads must be positive");
-    let scenario = scenario_arg(&a.scenario).context("loading the scenario")?;
-    let eval_scenario = match &a.eval_scenario {
-        Some(s) => scenario_arg(s).context("loading the evaluation scenario")?,
-        None => scenario.clone(),
-    };
+    let (scenario, mix) = scenarios(&a.scenario, &a.mix)?;
+    let eval_scenario = eval_scenario_of(&a.eval_scenario, &scenario)?;
     let mut cfg = match a.schedule {
         Schedule::Sb3 => PpoConfig::sb3(),
         Schedule::Fast => PpoConfig::fast(),
@@ -347,34 +288,29 @@ fn ppo(a: PpoArgs) -> Result<ExitCode> {
     }
     cfg.threads = a.threads;
     cfg.validate().map_err(anyhow::Error::msg)?;
-    let mut ppo = match &a.init {
-        None => Ppo::new(cfg.clone(), a.seed, a.steps),
-        Some(p) => {
-            let f = PolicyFile::load(p)?;
-            anyhow::ensure!(
-                f.model().critic.is_some(),
-                "{}: has no critic to continue PPO with",
-                p.display()
-            );
-            // The file's layout wins over the schedule's default of 0; a
-            // configuration that asks for another length is a mistake.
-            anyhow::ensure!(
-                cfg.history == 0 || cfg.history == f.history().len,
-                "{}: reads a history of {} steps but the configuration asks for {}",
-                p.display(),
-                f.history().len,
-                cfg.history
-            );
-            cfg.history = f.history().len;
-            Ppo::from_parts(
-                cfg.clone(),
-                f.model().clone(),
-                f.params().to_vec(),
-                f.normaliser().clone(),
-                a.seed,
-                a.steps,
-            )
-        }
+    // The file's layout wins over the schedule's default of 0; a
+    // configuration that asks for another length is a mistake.
+    cfg.history = history_of_init(&a.init, cfg.history)?;
+    let spec = RunSpec {
+        init: load_init(&a.init, "PPO")?,
+        learner: Learner::Ppo { cfg, scenario, mix },
+        seed: a.seed,
+        steps: a.steps,
+        threads: a.threads,
+        curve_eval: None,
+        select: (a.select_every > 0).then(|| Selection {
+            scenario: eval_scenario.clone(),
+            first_seed: a.select_seed,
+            episodes: a.select_episodes,
+            when: SelectWhen::Spaced {
+                every: a.select_every,
+                after: a.select_after,
+            },
+        }),
+        final_eval: FinalEval {
+            scenario: eval_scenario.clone(),
+            episodes: a.eval_episodes,
+        },
     };
     let curve_path = a
         .curve
@@ -386,54 +322,18 @@ fn ppo(a: PpoArgs) -> Result<ExitCode> {
          std0,std1,approx_kl,clip_fraction,value_loss,grad_norm,learning_rate,\
          val_mean_return,val_failure_rate",
     )?;
-    let mut venvs = vec![VecEnv::new(
-        scenario.clone(),
-        cfg.n_envs,
-        training_seed_base(a.seed),
-        cfg.threads,
-    )];
-    for (k, m) in a.mix.iter().enumerate() {
-        let sc = scenario_arg(m).with_context(|| format!("loading the --mix scenario {m}"))?;
-        // 2^20 episode seeds per scenario, inside this seed's 2^24 block.
-        let base = training_seed_base(a.seed) + ((k as u64 + 1) << 20);
-        venvs.push(VecEnv::new(sc, cfg.n_envs, base, cfg.threads));
-    }
-    anyhow::ensure!(venvs.len() <= 16, "at most 15 --mix scenarios");
-    let bar = steps_bar(a.steps);
-    let t0 = Instant::now();
-    let snapshot = |ppo: &Ppo, wall: f64| {
-        PolicyFile::with_history(
-            ppo.model.clone(),
-            ppo.params.clone(),
-            ppo.normaliser.clone(),
-            ppo.cfg.history_spec(),
-            provenance(a.seed, ppo.env_steps, wall, None),
-        )
-    };
-    let mut selector = Selector::new(
-        &eval_scenario,
-        a.select_seed,
-        a.select_episodes,
-        cfg.threads,
-    );
-    let mut next_select = a.select_every.max(a.select_after);
-    while ppo.env_steps < a.steps {
-        let k = ppo.iteration % venvs.len();
-        ppo.use_stream(k);
-        let s = ppo.iterate(&mut venvs[k]);
-        let last = ppo.env_steps >= a.steps;
-        let mut val = (String::new(), String::new());
-        if a.select_every > 0 && (ppo.env_steps >= next_select || last) {
-            next_select = ppo.env_steps + a.select_every;
-            val = selector.score(snapshot(&ppo, t0.elapsed().as_secs_f64())?);
-        }
+    let (outcome, wall) = drive(&spec, &a.out, &mut |p, t| {
+        let Stats::Ppo(s) = p.stats else {
+            return Ok(None);
+        };
+        let val = val_fields(p.validation);
         curve.row(&[
             s.env_steps.to_string(),
             s.episodes.to_string(),
             format!("{:.3}", s.mean_return),
             format!("{:.2}", s.mean_length),
             format!("{:.4}", s.failure_rate),
-            format!("{:.3}", t0.elapsed().as_secs_f64()),
+            format!("{t:.3}"),
             format!("{:.4}", s.std[0]),
             format!("{:.4}", s.std[1]),
             format!("{:.5}", s.approx_kl),
@@ -444,41 +344,22 @@ fn ppo(a: PpoArgs) -> Result<ExitCode> {
             val.0,
             val.1,
         ])?;
-        bar.set_position(s.env_steps.min(a.steps));
-        if s.iter_episodes > 0 {
-            bar.set_message(format!(
+        Ok((s.iter_episodes > 0).then(|| {
+            format!(
                 "return {:.0} fail {:.0}%",
                 s.mean_return,
                 100.0 * s.failure_rate
-            ));
-        }
-    }
-    let wall = t0.elapsed().as_secs_f64();
-    bar.finish_and_clear();
-    drop(venvs);
-    let file = match selector.take() {
-        Some(f) => f,
-        None => snapshot(&ppo, wall)?,
-    };
-    let eval = finish_file(
-        file,
-        a.seed,
-        ppo.env_steps,
-        wall,
-        &eval_scenario,
-        a.eval_episodes,
-        cfg.threads,
-        &a.out,
-    )?;
+            )
+        }))
+    })?;
+    let steps = outcome.trained.env_steps;
     eprintln!(
-        "trained {} env steps in {:.1} s ({:.0} steps/s); wrote {} and {}",
-        ppo.env_steps,
-        wall,
-        ppo.env_steps as f64 / wall,
+        "trained {steps} env steps in {wall:.1} s ({:.0} steps/s); wrote {} and {}",
+        steps as f64 / wall,
         a.out.display(),
         curve_path.display()
     );
-    if let Some(e) = &eval {
+    if let Some(e) = &outcome.evaluation {
         print_final_eval(&eval_scenario.name, e);
     }
     Ok(ExitCode::SUCCESS)
@@ -528,7 +409,7 @@ pub struct DistillArgs {
     #[arg(long, default_value_t = 4)]
     pub select_every: usize,
     /// First validation seed of checkpoint selection (keep it apart from 1000..).
-    #[arg(long, default_value_t = 5000)]
+    #[arg(long, default_value_t = seeds::VALIDATION_SEED)]
     pub select_seed: u64,
     /// Validation episodes per checkpoint.
     #[arg(long, default_value_t = 400)]
@@ -550,15 +431,12 @@ pub struct DistillArgs {
 }
 
 fn distill(a: DistillArgs) -> Result<ExitCode> {
-    use metafly::learn::distill::{DistillConfig, Distiller};
+    use metafly::learn::distill::DistillConfig;
     anyhow::ensure!(a.steps > 0, "--steps must be positive");
     anyhow::ensure!(a.threads > 0, "--threads must be positive");
     let Teacher::Auto = a.teacher;
-    let scenario = scenario_arg(&a.scenario).context("loading the scenario")?;
-    let eval_scenario = match &a.eval_scenario {
-        Some(s) => scenario_arg(s).context("loading the evaluation scenario")?,
-        None => scenario.clone(),
-    };
+    let (scenario, mix) = scenarios(&a.scenario, &a.mix)?;
+    let eval_scenario = eval_scenario_of(&a.eval_scenario, &scenario)?;
     let cfg: DistillConfig = read_overlay(DistillConfig::default(), &a.config)?;
     cfg.validate()?;
     // Labelling runs on the rayon pool; size it to --threads (the first
@@ -566,20 +444,37 @@ fn distill(a: DistillArgs) -> Result<ExitCode> {
     let _ = rayon::ThreadPoolBuilder::new()
         .num_threads(a.threads)
         .build_global();
-    let mut learner = match &a.init {
-        None => Distiller::new(cfg.clone(), a.seed, a.steps)?,
+    let init = match &a.init {
+        None => None,
         Some(p) => {
             let f = PolicyFile::load(p)?;
-            Distiller::from_parts(
-                cfg.clone(),
-                f.model().clone(),
-                f.params().to_vec(),
-                f.normaliser().clone(),
-                a.seed,
-                a.steps,
-            )
-            .with_context(|| format!("{}: cannot distil into it", p.display()))?
+            Some(Start {
+                model: f.model().clone(),
+                params: f.params().to_vec(),
+                normaliser: f.normaliser().clone(),
+            })
         }
+    };
+    let spec = RunSpec {
+        learner: Learner::Distill { cfg, scenario, mix },
+        init,
+        seed: a.seed,
+        steps: a.steps,
+        threads: a.threads,
+        curve_eval: None,
+        select: (a.select_every > 0).then(|| Selection {
+            scenario: eval_scenario.clone(),
+            first_seed: a.select_seed,
+            episodes: a.select_episodes,
+            when: SelectWhen::Iterations {
+                every: a.select_every,
+                after: a.select_after,
+            },
+        }),
+        final_eval: FinalEval {
+            scenario: eval_scenario.clone(),
+            episodes: a.eval_episodes,
+        },
     };
     let curve_path = a
         .curve
@@ -591,53 +486,18 @@ fn distill(a: DistillArgs) -> Result<ExitCode> {
          round,beta,dataset,recovery_fraction,disagreement,bc_loss,value_loss,learning_rate,\
          val_mean_return,val_failure_rate",
     )?;
-    // Physics is cheap next to labelling: one env thread, the rest of the
-    // cores label on the rayon pool.
-    let mut venvs = vec![VecEnv::new(
-        scenario.clone(),
-        cfg.n_envs,
-        training_seed_base(a.seed),
-        1,
-    )];
-    for (k, m) in a.mix.iter().enumerate() {
-        let sc = scenario_arg(m).with_context(|| format!("loading the --mix scenario {m}"))?;
-        // 2^20 episode seeds per scenario, inside this seed's 2^24 block.
-        let base = training_seed_base(a.seed) + ((k as u64 + 1) << 20);
-        venvs.push(VecEnv::new(sc, cfg.n_envs, base, 1));
-    }
-    anyhow::ensure!(venvs.len() <= 16, "at most 15 --mix scenarios");
-    for v in &venvs {
-        learner.attach(v);
-    }
-    let bar = steps_bar(a.steps);
-    let t0 = Instant::now();
-    let snapshot = |l: &Distiller, wall: f64| {
-        PolicyFile::with_history(
-            l.model.clone(),
-            l.params.clone(),
-            l.normaliser.clone(),
-            l.cfg.history_spec(),
-            provenance(a.seed, l.env_steps, wall, None),
-        )
-    };
-    let mut selector = Selector::new(&eval_scenario, a.select_seed, a.select_episodes, a.threads);
-    while learner.env_steps < a.steps {
-        let s = learner.round(&mut venvs);
-        let last = learner.env_steps >= a.steps;
-        let mut val = (String::new(), String::new());
-        if a.select_every > 0
-            && s.round > a.select_after
-            && (s.round.is_multiple_of(a.select_every) || last)
-        {
-            val = selector.score(snapshot(&learner, t0.elapsed().as_secs_f64())?);
-        }
+    let (outcome, wall) = drive(&spec, &a.out, &mut |p, t| {
+        let Stats::Distill(s) = p.stats else {
+            return Ok(None);
+        };
+        let val = val_fields(p.validation);
         curve.row(&[
             s.env_steps.to_string(),
             s.episodes.to_string(),
             format!("{:.3}", s.mean_return),
             format!("{:.2}", s.mean_length),
             format!("{:.4}", s.failure_rate),
-            format!("{:.3}", t0.elapsed().as_secs_f64()),
+            format!("{t:.3}"),
             s.round.to_string(),
             format!("{:.4}", s.beta),
             s.dataset.to_string(),
@@ -649,44 +509,33 @@ fn distill(a: DistillArgs) -> Result<ExitCode> {
             val.0.clone(),
             val.1.clone(),
         ])?;
-        bar.set_position(s.env_steps.min(a.steps));
-        bar.set_message(format!(
+        Ok(Some(format!(
             "round {} β {:.2} fail {:.1}% | val {} fail {}",
             s.round,
             s.beta,
             100.0 * s.failure_rate,
             val.0,
             val.1
-        ));
-    }
-    let wall = t0.elapsed().as_secs_f64();
-    bar.finish_and_clear();
-    drop(venvs);
-    let file = match selector.take() {
-        Some(f) => f,
-        None => snapshot(&learner, wall)?,
-    };
-    let eval = finish_file(
-        file,
-        a.seed,
-        learner.env_steps,
-        wall,
-        &eval_scenario,
-        a.eval_episodes,
-        a.threads,
-        &a.out,
-    )?;
+        )))
+    })
+    .map_err(|e| match (e.downcast_ref::<RunError>(), &a.init) {
+        (Some(RunError::DistillInit(d)), Some(p)) => {
+            anyhow::Error::msg(d.clone()).context(format!("{}: cannot distil into it", p.display()))
+        }
+        _ => e,
+    })?;
+    let t = &outcome.trained;
     eprintln!(
         "distilled {} env steps ({} labelled samples, {} rounds) in {:.1} s ({:.0} steps/s); wrote {} and {}",
-        learner.env_steps,
-        learner.data.len(),
-        learner.round,
+        t.env_steps,
+        t.labelled,
+        t.iterations,
         wall,
-        learner.env_steps as f64 / wall,
+        t.env_steps as f64 / wall,
         a.out.display(),
         curve_path.display()
     );
-    if let Some(e) = &eval {
+    if let Some(e) = &outcome.evaluation {
         print_final_eval(&eval_scenario.name, e);
     }
     Ok(ExitCode::SUCCESS)
@@ -740,7 +589,7 @@ pub struct RunArgs {
     pub select_every: u64,
     /// First validation seed of checkpoint selection (keep it apart from the
     /// evaluation seeds 1000..).
-    #[arg(long, default_value_t = 5000)]
+    #[arg(long, default_value_t = seeds::VALIDATION_SEED)]
     pub select_seed: u64,
     /// Validation episodes per checkpoint.
     #[arg(long, default_value_t = 400)]
@@ -851,15 +700,16 @@ pub struct GailRunConfig {
     pub gail: metafly::learn::gail::GailConfig,
 }
 
-fn load_init(path: &Option<PathBuf>) -> Result<Option<metafly::experiments::runs::Start>> {
+/// The `--init` file's networks; `what` continues them (a critic is needed).
+fn load_init(path: &Option<PathBuf>, what: &str) -> Result<Option<Start>> {
     let Some(p) = path else { return Ok(None) };
     let f = PolicyFile::load(p)?;
     anyhow::ensure!(
         f.model().critic.is_some(),
-        "{}: has no critic to continue training with",
+        "{}: has no critic to continue {what} with",
         p.display()
     );
-    Ok(Some(metafly::experiments::runs::Start {
+    Ok(Some(Start {
         model: f.model().clone(),
         params: f.params().to_vec(),
         normaliser: f.normaliser().clone(),
@@ -909,7 +759,6 @@ fn apply_meta_args(cfg: &mut metafly::learn::reptile::ReptileConfig, m: &MetaArg
 }
 
 fn gail(a: GailArgs) -> Result<ExitCode> {
-    use metafly::experiments::runs::Learner;
     use metafly::learn::gail::{ExpertData, GailConfig};
     use metafly::learn::meta::{demo_seed_base, fly_demos_by};
     let scenario = scenario_arg(&a.run.scenario).context("loading the scenario")?;
@@ -965,7 +814,6 @@ fn gail(a: GailArgs) -> Result<ExitCode> {
 }
 
 fn reptile(a: ReptileArgs) -> Result<ExitCode> {
-    use metafly::experiments::runs::Learner;
     use metafly::learn::meta::TaskDistribution;
     use metafly::learn::reptile::ReptileConfig;
     let scenario = scenario_arg(&a.run.scenario).context("loading the scenario")?;
@@ -978,7 +826,6 @@ fn reptile(a: ReptileArgs) -> Result<ExitCode> {
 }
 
 fn reptile_gail(a: ReptileGailArgs) -> Result<ExitCode> {
-    use metafly::experiments::runs::Learner;
     use metafly::learn::meta::{ExpertPool, TaskDistribution};
     use metafly::learn::reptile::ReptileConfig;
     let scenario = scenario_arg(&a.run.scenario).context("loading the scenario")?;
@@ -1028,27 +875,32 @@ fn reptile_gail(a: ReptileGailArgs) -> Result<ExitCode> {
     run_learner(&a.run, Learner::ReptileGail { cfg, pool }, scenario)
 }
 
-/// The loop shared by the three commands: curve, progress bar, policy file
-/// with provenance and a final deterministic evaluation.
-fn run_learner(
-    a: &RunArgs,
-    learner: metafly::experiments::runs::Learner,
-    scenario: metafly::sim::scenario::Scenario,
-) -> Result<ExitCode> {
-    use metafly::experiments::runs::{train_selecting, CurvePoint, EvalSpec, CURVE_EVAL_SEED};
-    anyhow::ensure!(a.steps > 0, "--steps must be positive");
-    anyhow::ensure!(a.threads > 0, "--threads must be positive");
-    anyhow::ensure!(
-        a.select_every == 0 || a.select_episodes > 0,
-        "--select-episodes must be positive with --select-every"
-    );
-    anyhow::ensure!(
-        a.select_every == 0
-            || a.select_seed >= 1200
-            || a.select_seed + (a.select_episodes as u64) <= 1000,
-        "--select-seed: validation episodes must not overlap the evaluation seeds 1000..1199"
-    );
-    let init = load_init(&a.init)?;
+/// The driver behind gail, reptile and reptile-gail: curve, progress bar,
+/// policy file with provenance and a final deterministic evaluation.
+fn run_learner(a: &RunArgs, learner: Learner, scenario: Scenario) -> Result<ExitCode> {
+    let spec = RunSpec {
+        init: load_init(&a.init, "training")?,
+        seed: a.seed,
+        steps: a.steps,
+        threads: a.threads,
+        curve_eval: (a.curve_eval_episodes > 0).then(|| EvalSpec {
+            scenario: scenario.clone(),
+            first_seed: seeds::CURVE_EVAL_SEED,
+            episodes: a.curve_eval_episodes,
+            every_steps: a.curve_eval_every.max(1),
+        }),
+        select: (a.select_every > 0).then(|| Selection {
+            scenario: scenario.clone(),
+            first_seed: a.select_seed,
+            episodes: a.select_episodes,
+            when: SelectWhen::Multiples(a.select_every),
+        }),
+        final_eval: FinalEval {
+            scenario: scenario.clone(),
+            episodes: a.eval_episodes,
+        },
+        learner,
+    };
     let curve_path = a
         .curve
         .clone()
@@ -1057,99 +909,38 @@ fn run_learner(
         &curve_path,
         &format!("{},wall_time_s", CurvePoint::CSV_HEADER),
     )?;
-    let eval = (a.curve_eval_episodes > 0).then(|| EvalSpec {
-        scenario: scenario.clone(),
-        first_seed: CURVE_EVAL_SEED,
-        episodes: a.curve_eval_episodes,
-        every_steps: a.curve_eval_every.max(1),
-    });
-    let select = (a.select_every > 0).then(|| EvalSpec {
-        scenario: scenario.clone(),
-        first_seed: a.select_seed,
-        episodes: a.select_episodes,
-        every_steps: a.select_every,
-    });
-    let bar = steps_bar(a.steps);
-    let t0 = Instant::now();
-    let mut io_err = None;
     let mut last_eval = f64::NAN;
-    let trained = train_selecting(
-        &learner,
-        init,
-        a.seed,
-        a.steps,
-        a.threads,
-        eval.as_ref(),
-        select.as_ref(),
-        &mut |p| {
-            let mut row = p.csv_row();
-            row.push(format!("{:.3}", t0.elapsed().as_secs_f64()));
-            if let Err(e) = curve.row(&row) {
-                io_err.get_or_insert(e);
-            }
-            if p.eval_return.is_finite() {
-                last_eval = p.eval_return;
-            }
-            bar.set_position(p.env_steps.min(a.steps));
-            bar.set_message(format!(
-                "train {:.0} fail {:.0}% | eval {:.0}",
-                p.train_return,
-                100.0 * p.train_failure,
-                last_eval
-            ));
-        },
-    )?;
-    if let Some(e) = io_err {
-        return Err(e);
-    }
-    let wall = t0.elapsed().as_secs_f64();
-    bar.finish_and_clear();
-    let (params, normaliser, steps_at) = match &trained.selected {
-        Some(c) => {
-            eprintln!(
-                "selected the checkpoint at {} env steps: {} failures in {} validation episodes from seed {}, mean return {:.1}",
-                c.env_steps,
-                (c.validation.failure_rate * c.validation.episodes as f64).round(),
-                c.validation.episodes,
-                a.select_seed,
-                c.validation.mean_return
-            );
-            (&c.params, &c.normaliser, c.env_steps)
+    let (outcome, wall) = drive(&spec, &a.out, &mut |p, t| {
+        let mut row = p.point.csv_row();
+        row.push(format!("{t:.3}"));
+        curve.row(&row)?;
+        if p.point.eval_return.is_finite() {
+            last_eval = p.point.eval_return;
         }
-        None => (&trained.params, &trained.normaliser, trained.env_steps),
-    };
-    let file = PolicyFile::with_history(
-        trained.model.clone(),
-        params.clone(),
-        normaliser.clone(),
-        metafly::experiments::runs::model_history(&trained.model),
-        provenance(a.seed, steps_at, wall, None),
-    )?;
-    let eval = finish_file(
-        file,
-        a.seed,
-        trained.env_steps,
-        wall,
-        &scenario,
-        a.eval_episodes,
-        a.threads,
-        &a.out,
-    )?;
+        Ok(Some(format!(
+            "train {:.0} fail {:.0}% | eval {:.0}",
+            p.point.train_return,
+            100.0 * p.point.train_failure,
+            last_eval
+        )))
+    })?;
+    let t = &outcome.trained;
     eprintln!(
         "{}: trained {} env steps ({} episodes) in {:.1} s ({:.0} steps/s); wrote {} and {}",
-        learner.name(),
-        trained.env_steps,
-        trained.episodes,
+        spec.learner.name(),
+        t.env_steps,
+        t.episodes,
         wall,
-        trained.env_steps as f64 / wall,
+        t.env_steps as f64 / wall,
         a.out.display(),
         curve_path.display()
     );
-    if let Some(e) = &eval {
+    if let Some(e) = &outcome.evaluation {
         print_final_eval(&scenario.name, e);
     }
     Ok(ExitCode::SUCCESS)
 }
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -15,13 +15,14 @@
 use std::path::{Path, PathBuf};
 
 use super::plot::{self, line_plot, quiver_plot, Series};
-use super::runs::{train, CurvePoint, EvalSpec, Learner, RunError, CURVE_EVAL_SEED};
 use super::stats::{arrow_coherence, band, linspace, mean_ci, moving_average, pca, project};
 use crate::learn::demos::Demonstrator;
 use crate::learn::gail::{ExpertData, GailConfig, GailError};
 use crate::learn::meta::{fly_demos, ExpertPool, TaskDistribution};
 use crate::learn::ppo::PpoConfig;
 use crate::learn::reptile::ReptileConfig;
+use crate::learn::run::{train, CurvePoint, EvalSpec, Learner, RunError};
+use crate::learn::seeds::CURVE_EVAL_SEED;
 use crate::policy::history::HistorySpec;
 use crate::policy::{MlpPolicy, PolicyFile, PolicyFileError, Provenance};
 use crate::sim::scenario::Scenario;
@@ -197,6 +198,7 @@ fn expert(o: &Options, log: &mut dyn FnMut(&str)) -> Result<(MlpPolicy, String),
     let learner = Learner::Ppo {
         cfg: PpoConfig::fast(),
         scenario: scenario(),
+        mix: Vec::new(),
     };
     let t = train(&learner, None, 1, steps, o.threads, None, &mut |_| {})?;
     let path = trained;
@@ -668,6 +670,7 @@ fn fig11_plan(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Plan, Experiment
             Learner::Ppo {
                 cfg: PpoConfig::fast(),
                 scenario: scenario(),
+                mix: Vec::new(),
             },
         ),
         (
@@ -1099,7 +1102,7 @@ fn fig9(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Report, ExperimentErro
             states.len()
         ));
     }
-    r.lines.insert(0, "| policy | mean return (default, seeds 5000..) | states | local arrow coherence (1 = parallel) |".into());
+    r.lines.insert(0, format!("| policy | mean return (default, seeds {CURVE_EVAL_SEED}..) | states | local arrow coherence (1 = parallel) |"));
     r.lines.insert(1, "| --- | --- | --- | --- |".into());
     r.lines.push(format!(
         "PCA of both policies' states together: PC 1 and PC 2 explain {:.0}% and {:.0}% of the variance",

@@ -24,18 +24,22 @@ use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
 
-use super::runs::{train, training_seed_base, Learner, RunError, Start};
 use crate::learn::demos::Demonstrator;
-use crate::learn::distill::{DistillConfig, DistillError, Distiller};
+use crate::learn::distill::{DistillConfig, DistillError};
+use crate::learn::eval::EvalSummary;
 use crate::learn::gail::GailError;
 use crate::learn::meta::{ExpertPool, TaskDistribution};
 use crate::learn::overlay::overlay_table;
 use crate::learn::reptile::ReptileConfig;
+use crate::learn::run::{
+    finish, model_history, policy_file, train, FinalEval, Learner, RunError, Start,
+};
 use crate::nn::ActorCritic;
+use crate::policy::file::PolicyFileError;
 use crate::policy::history::HistorySpec;
 use crate::policy::normaliser::Normaliser;
+use crate::policy::PolicyFile;
 use crate::sim::scenario::{Scenario, ScenarioError};
-use crate::sim::vec_env::VecEnv;
 
 /// The recipe file's schema; paths are relative to the file's folder.
 #[derive(Clone, Debug, Deserialize)]
@@ -206,6 +210,78 @@ pub struct MetaTrained {
     pub pool: (usize, f64),
 }
 
+/// The two files `metafly train meta` writes, before the caller stamps
+/// the command line, code revision and wall time into their provenance.
+#[derive(Clone, Debug)]
+pub struct MetaFiles {
+    /// The distilled student (no final evaluation).
+    pub student: PolicyFile,
+    /// The meta-policy, with the final evaluation on the default scenario.
+    pub meta: PolicyFile,
+    /// That evaluation, if any episodes were asked for.
+    pub evaluation: Option<EvalSummary>,
+}
+
+impl Net {
+    fn file(&self, seed: u64) -> Result<PolicyFile, PolicyFileError> {
+        let f = policy_file(
+            &self.model,
+            &self.params,
+            &self.normaliser,
+            seed,
+            self.env_steps,
+        )?;
+        debug_assert_eq!(f.history(), self.history);
+        Ok(f)
+    }
+}
+
+impl MetaTrained {
+    /// The student's and the meta-policy's files for training seed `seed`,
+    /// the meta-policy evaluated deterministically on `eval_episodes`
+    /// reporting episodes of the default scenario (`threads` threads). Its
+    /// provenance counts both stages' env steps, and records its own
+    /// stage's as `selected_at_env_steps`, as it always has.
+    pub fn files(
+        &self,
+        seed: u64,
+        eval_episodes: usize,
+        threads: usize,
+    ) -> Result<MetaFiles, RecipeError> {
+        let default = Scenario::shipped("default").map_err(|source| RecipeError::Scenario {
+            path: PathBuf::from("default"),
+            source,
+        })?;
+        let none = FinalEval {
+            scenario: default.clone(),
+            episodes: 0,
+        };
+        let file = |n: &Net| n.file(seed).map_err(RunError::from);
+        let (student, _) = finish(
+            file(&self.student)?,
+            seed,
+            self.student.env_steps,
+            &none,
+            threads,
+        );
+        let (meta, evaluation) = finish(
+            file(&self.meta)?,
+            seed,
+            self.student.env_steps + self.meta.env_steps,
+            &FinalEval {
+                scenario: default,
+                episodes: eval_episodes,
+            },
+            threads,
+        );
+        Ok(MetaFiles {
+            student,
+            meta,
+            evaluation,
+        })
+    }
+}
+
 /// Trains `recipe` with `seed`: distillation, then Reptile + GAIL from the
 /// student. `log` hears one line per stage.
 pub fn train_meta(
@@ -214,41 +290,30 @@ pub fn train_meta(
     threads: usize,
     log: &mut dyn FnMut(&str),
 ) -> Result<MetaTrained, RecipeError> {
-    let cfg = &recipe.distill;
-    let mut d = Distiller::new(cfg.clone(), seed, recipe.distill_steps)?;
-    // Physics is cheap next to labelling: one env thread per stream (the
-    // labelling runs on the rayon pool).
-    let mut venvs = vec![VecEnv::new(
-        recipe.tasks.clone(),
-        cfg.n_envs,
-        training_seed_base(seed),
-        1,
-    )];
-    if let Some(s) = &recipe.starts {
-        // 2^20 episode seeds per stream, inside this seed's 2^24 block.
-        venvs.push(VecEnv::new(
-            s.clone(),
-            cfg.n_envs,
-            training_seed_base(seed) + (1 << 20),
-            1,
-        ));
-    }
-    for v in &venvs {
-        d.attach(v);
-    }
-    while d.env_steps < recipe.distill_steps {
-        d.round(&mut venvs);
-    }
-    drop(venvs);
+    let stage1 = Learner::Distill {
+        cfg: recipe.distill.clone(),
+        scenario: recipe.tasks.clone(),
+        // A second stream of the same tasks with short episodes.
+        mix: recipe.starts.iter().cloned().collect(),
+    };
+    let d = train(
+        &stage1,
+        None,
+        seed,
+        recipe.distill_steps,
+        threads,
+        None,
+        &mut |_| {},
+    )?;
     log(&format!(
         "seed {seed}: distilled {} env steps ({} rounds)",
-        d.env_steps, d.round
+        d.env_steps, d.iterations
     ));
     let student = Net {
-        model: d.model.clone(),
-        params: d.params.clone(),
-        normaliser: d.normaliser.clone(),
-        history: cfg.history_spec(),
+        history: model_history(&d.model),
+        model: d.model,
+        params: d.params,
+        normaliser: d.normaliser,
         env_steps: d.env_steps,
     };
     let dist = TaskDistribution::new(recipe.tasks.clone(), recipe.reptile.zone_fraction);

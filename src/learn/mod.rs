@@ -12,6 +12,9 @@
 //! * [`meta`]: tasks of a scenario's distribution (dynamics + target
 //!   sub-zone), flying a policy to record demonstrations, the expert pool.
 //! * [`reptile`]: Reptile (Algorithm 1) and Reptile + GAIL (Algorithm 2).
+//! * [`run`]: the one training driver of every learner (curves, checkpoint
+//!   selection, parallel and final evaluation), behind `metafly train …`
+//!   and the experiments.
 //! * [`seeds`]: every block of episode seeds (training, validation,
 //!   evaluation, …) and the rule that they never overlap.
 
@@ -24,4 +27,5 @@ pub mod meta;
 pub mod overlay;
 pub mod ppo;
 pub mod reptile;
+pub mod run;
 pub mod seeds;
