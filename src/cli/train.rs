@@ -8,7 +8,6 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand, ValueEnum};
 
-use metafly::learn::eval::EvalSummary;
 use metafly::learn::ppo::PpoConfig;
 use metafly::learn::run::{
     self as driver, CurvePoint, EvalSpec, FinalEval, Learner, Outcome, Progress, RunError, RunSpec,
@@ -199,16 +198,6 @@ fn drive(
     Ok((outcome, wall))
 }
 
-/// The validation fields of a curve row (empty when nothing was scored).
-fn val_fields(v: Option<&EvalSummary>) -> (String, String) {
-    v.map_or((String::new(), String::new()), |v| {
-        (
-            format!("{:.3}", v.mean_return),
-            format!("{:.4}", v.failure_rate),
-        )
-    })
-}
-
 pub fn run(cmd: TrainCommand) -> Result<ExitCode> {
     match cmd {
         TrainCommand::Ppo(a) => ppo(*a),
@@ -316,34 +305,12 @@ fn ppo(a: PpoArgs) -> Result<ExitCode> {
         .curve
         .clone()
         .unwrap_or_else(|| default_curve_path(&a.out));
-    let mut curve = Csv::create(
-        &curve_path,
-        "env_steps,episodes,mean_return,mean_length,failure_rate,wall_time_s,\
-         std0,std1,approx_kl,clip_fraction,value_loss,grad_norm,learning_rate,\
-         val_mean_return,val_failure_rate",
-    )?;
+    let mut curve = Csv::create(&curve_path, driver::PPO_CURVE_HEADER)?;
     let (outcome, wall) = drive(&spec, &a.out, &mut |p, t| {
         let Stats::Ppo(s) = p.stats else {
             return Ok(None);
         };
-        let val = val_fields(p.validation);
-        curve.row(&[
-            s.env_steps.to_string(),
-            s.episodes.to_string(),
-            format!("{:.3}", s.mean_return),
-            format!("{:.2}", s.mean_length),
-            format!("{:.4}", s.failure_rate),
-            format!("{t:.3}"),
-            format!("{:.4}", s.std[0]),
-            format!("{:.4}", s.std[1]),
-            format!("{:.5}", s.approx_kl),
-            format!("{:.4}", s.clip_fraction),
-            format!("{:.4}", s.value_loss),
-            format!("{:.4}", s.grad_norm),
-            format!("{:.3e}", s.learning_rate),
-            val.0,
-            val.1,
-        ])?;
+        curve.row(&driver::ppo_curve_row(s, t, p.validation))?;
         Ok((s.iter_episodes > 0).then(|| {
             format!(
                 "return {:.0} fail {:.0}%",
@@ -446,14 +413,7 @@ fn distill(a: DistillArgs) -> Result<ExitCode> {
         .build_global();
     let init = match &a.init {
         None => None,
-        Some(p) => {
-            let f = PolicyFile::load(p)?;
-            Some(Start {
-                model: f.model().clone(),
-                params: f.params().to_vec(),
-                normaliser: f.normaliser().clone(),
-            })
-        }
+        Some(p) => Some(Start::of_file(&PolicyFile::load(p)?)),
     };
     let spec = RunSpec {
         learner: Learner::Distill { cfg, scenario, mix },
@@ -480,42 +440,18 @@ fn distill(a: DistillArgs) -> Result<ExitCode> {
         .curve
         .clone()
         .unwrap_or_else(|| default_curve_path(&a.out));
-    let mut curve = Csv::create(
-        &curve_path,
-        "env_steps,episodes,mean_return,mean_length,failure_rate,wall_time_s,\
-         round,beta,dataset,recovery_fraction,disagreement,bc_loss,value_loss,learning_rate,\
-         val_mean_return,val_failure_rate",
-    )?;
+    let mut curve = Csv::create(&curve_path, driver::DISTILL_CURVE_HEADER)?;
     let (outcome, wall) = drive(&spec, &a.out, &mut |p, t| {
         let Stats::Distill(s) = p.stats else {
             return Ok(None);
         };
-        let val = val_fields(p.validation);
-        curve.row(&[
-            s.env_steps.to_string(),
-            s.episodes.to_string(),
-            format!("{:.3}", s.mean_return),
-            format!("{:.2}", s.mean_length),
-            format!("{:.4}", s.failure_rate),
-            format!("{t:.3}"),
-            s.round.to_string(),
-            format!("{:.4}", s.beta),
-            s.dataset.to_string(),
-            format!("{:.4}", s.recovery_fraction),
-            format!("{:.4}", s.disagreement),
-            format!("{:.5}", s.bc_loss),
-            format!("{:.5}", s.value_loss),
-            format!("{:.3e}", s.learning_rate),
-            val.0.clone(),
-            val.1.clone(),
-        ])?;
+        curve.row(&driver::distill_curve_row(s, t, p.validation))?;
+        let [val_mean, val_fail] = driver::validation_fields(p.validation);
         Ok(Some(format!(
-            "round {} β {:.2} fail {:.1}% | val {} fail {}",
+            "round {} β {:.2} fail {:.1}% | val {val_mean} fail {val_fail}",
             s.round,
             s.beta,
             100.0 * s.failure_rate,
-            val.0,
-            val.1
         )))
     })
     .map_err(|e| match (e.downcast_ref::<RunError>(), &a.init) {
@@ -692,14 +628,6 @@ fn read_overlay<T: serde::Serialize + serde::de::DeserializeOwned>(
     }
 }
 
-/// GAIL's two tables: the generator's PPO and the discriminator's.
-#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct GailRunConfig {
-    pub ppo: PpoConfig,
-    pub gail: metafly::learn::gail::GailConfig,
-}
-
 /// The `--init` file's networks; `what` continues them (a critic is needed).
 fn load_init(path: &Option<PathBuf>, what: &str) -> Result<Option<Start>> {
     let Some(p) = path else { return Ok(None) };
@@ -709,11 +637,7 @@ fn load_init(path: &Option<PathBuf>, what: &str) -> Result<Option<Start>> {
         "{}: has no critic to continue {what} with",
         p.display()
     );
-    Ok(Some(Start {
-        model: f.model().clone(),
-        params: f.params().to_vec(),
-        normaliser: f.normaliser().clone(),
-    }))
+    Ok(Some(Start::of_file(&f)))
 }
 
 /// The history length a learner trains with: the `--init` file's, which a
@@ -760,10 +684,10 @@ fn apply_meta_args(cfg: &mut metafly::learn::reptile::ReptileConfig, m: &MetaArg
 
 fn gail(a: GailArgs) -> Result<ExitCode> {
     use metafly::learn::gail::{ExpertData, GailConfig};
-    use metafly::learn::meta::{demo_seed_base, fly_demos_by};
+    use metafly::learn::meta::fly_demos_by;
     let scenario = scenario_arg(&a.run.scenario).context("loading the scenario")?;
     let mut cfg = read_overlay(
-        GailRunConfig {
+        driver::GailRunConfig {
             ppo: PpoConfig::fast(),
             gail: GailConfig::default(),
         },
@@ -781,7 +705,7 @@ fn gail(a: GailArgs) -> Result<ExitCode> {
         }
         (None, Some(p)) => {
             let mut pol = p.load()?;
-            let first = demo_seed_base(a.run.seed);
+            let first = seeds::demo_base(a.run.seed);
             let (mut pairs, out) = fly_demos_by(
                 &mut pol.demonstrator(),
                 &scenario,

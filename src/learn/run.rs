@@ -130,6 +130,17 @@ pub struct Start {
     pub normaliser: Normaliser,
 }
 
+impl Start {
+    /// The networks and normaliser of a policy file.
+    pub fn of_file(f: &PolicyFile) -> Start {
+        Start {
+            model: f.model().clone(),
+            params: f.params().to_vec(),
+            normaliser: f.normaliser().clone(),
+        }
+    }
+}
+
 /// The periodic deterministic evaluation of the current policy.
 #[derive(Clone, Debug)]
 pub struct EvalSpec {
@@ -314,6 +325,86 @@ pub struct Progress<'a> {
     pub validation: Option<&'a EvalSummary>,
     /// The last iteration of training (the final evaluation follows).
     pub last: bool,
+}
+
+/// The columns of `train ppo`'s curve ([`ppo_curve_row`]).
+pub const PPO_CURVE_HEADER: &str =
+    "env_steps,episodes,mean_return,mean_length,failure_rate,wall_time_s,\
+     std0,std1,approx_kl,clip_fraction,value_loss,grad_norm,learning_rate,\
+     val_mean_return,val_failure_rate";
+
+/// The columns of `train distill`'s curve ([`distill_curve_row`]).
+pub const DISTILL_CURVE_HEADER: &str =
+    "env_steps,episodes,mean_return,mean_length,failure_rate,wall_time_s,\
+     round,beta,dataset,recovery_fraction,disagreement,bc_loss,value_loss,learning_rate,\
+     val_mean_return,val_failure_rate";
+
+/// A checkpoint's validation figures as curve fields (empty when none
+/// was scored at this point).
+pub fn validation_fields(v: Option<&EvalSummary>) -> [String; 2] {
+    v.map_or([String::new(), String::new()], |v| {
+        [
+            format!("{:.3}", v.mean_return),
+            format!("{:.4}", v.failure_rate),
+        ]
+    })
+}
+
+/// A PPO iteration as a row of [`PPO_CURVE_HEADER`], `wall` seconds in.
+pub fn ppo_curve_row(s: &IterStats, wall: f64, v: Option<&EvalSummary>) -> Vec<String> {
+    let [val_mean, val_fail] = validation_fields(v);
+    vec![
+        s.env_steps.to_string(),
+        s.episodes.to_string(),
+        format!("{:.3}", s.mean_return),
+        format!("{:.2}", s.mean_length),
+        format!("{:.4}", s.failure_rate),
+        format!("{wall:.3}"),
+        format!("{:.4}", s.std[0]),
+        format!("{:.4}", s.std[1]),
+        format!("{:.5}", s.approx_kl),
+        format!("{:.4}", s.clip_fraction),
+        format!("{:.4}", s.value_loss),
+        format!("{:.4}", s.grad_norm),
+        format!("{:.3e}", s.learning_rate),
+        val_mean,
+        val_fail,
+    ]
+}
+
+/// A distillation round as a row of [`DISTILL_CURVE_HEADER`], `wall`
+/// seconds in.
+pub fn distill_curve_row(s: &RoundStats, wall: f64, v: Option<&EvalSummary>) -> Vec<String> {
+    let [val_mean, val_fail] = validation_fields(v);
+    vec![
+        s.env_steps.to_string(),
+        s.episodes.to_string(),
+        format!("{:.3}", s.mean_return),
+        format!("{:.2}", s.mean_length),
+        format!("{:.4}", s.failure_rate),
+        format!("{wall:.3}"),
+        s.round.to_string(),
+        format!("{:.4}", s.beta),
+        s.dataset.to_string(),
+        format!("{:.4}", s.recovery_fraction),
+        format!("{:.4}", s.disagreement),
+        format!("{:.5}", s.bc_loss),
+        format!("{:.5}", s.value_loss),
+        format!("{:.3e}", s.learning_rate),
+        val_mean,
+        val_fail,
+    ]
+}
+
+/// GAIL's two configuration tables (`train gail --config`): the
+/// generator's PPO and the discriminator's.
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GailRunConfig {
+    /// The generator's PPO.
+    pub ppo: PpoConfig,
+    /// The discriminator and reward.
+    pub gail: GailConfig,
 }
 
 /// A finished run.
@@ -1230,9 +1321,10 @@ mod tests {
         .unwrap();
         let make = || policy_of(&t.model, &t.params, &t.normaliser);
         let sc = Scenario::default();
-        let seq = evaluate(&mut make(), |s| sc.episode_params(s), 1000, 7).0;
+        let first = seeds::EVALUATION_SEED;
+        let seq = evaluate(&mut make(), |s| sc.episode_params(s), first, 7).0;
         for threads in [1, 2, 3, 9] {
-            assert_eq!(evaluate_parallel(&make, &sc, 1000, 7, threads), seq);
+            assert_eq!(evaluate_parallel(&make, &sc, first, 7, threads), seq);
         }
     }
 
