@@ -1148,7 +1148,7 @@ mod tests {
             round_steps: 60,
             ..tiny_cfg()
         };
-        let mut v = venv(&cfg, 1 << 40);
+        let mut v = venv(&cfg, crate::learn::seeds::training_base(0));
         let mut d = Distiller::new(cfg.clone(), 2, 100_000).unwrap();
         d.attach(&v);
         let s0 = d.round(std::slice::from_mut(&mut v));
@@ -1184,7 +1184,7 @@ mod tests {
             ..tiny_cfg()
         };
         let total = 8 * cfg.round_len() as u64;
-        let mut v = venv(&cfg, 1 << 40);
+        let mut v = venv(&cfg, crate::learn::seeds::training_base(0));
         let mut d = Distiller::new(cfg.clone(), 3, total).unwrap();
         d.attach(&v);
         let p = TaskParams::default();

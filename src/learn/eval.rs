@@ -169,6 +169,7 @@ pub fn evaluate_demonstrator(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::learn::seeds::EVALUATION_SEED;
     use crate::sim::{Action, Obs};
 
     struct Hover;
@@ -183,7 +184,7 @@ mod tests {
         // Constant hover thrust cannot recover from the throw and drifts out:
         // the reference measured a mean return of 267.6 and length 51.3 over
         // seeds 1000-1199.
-        let (s, out) = evaluate(&mut Hover, |_| TaskParams::default(), 1000, 200);
+        let (s, out) = evaluate(&mut Hover, |_| TaskParams::default(), EVALUATION_SEED, 200);
         assert_eq!(s.episodes, 200);
         assert!((s.mean_return - 267.6).abs() < 0.1, "{s:?}");
         assert!((s.mean_length - 51.3).abs() < 0.1, "{s:?}");

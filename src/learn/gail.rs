@@ -1267,7 +1267,7 @@ mod tests {
             threads: 1,
             ..PpoConfig::fast()
         };
-        let mut venv = VecEnv::new(sc.clone(), 2, 1 << 40, 1);
+        let mut venv = VecEnv::new(sc.clone(), 2, crate::learn::seeds::training_base(0), 1);
         let ppo = Ppo::new(cfg, 3, 0);
         let (pairs, _) = crate::learn::meta::fly_demos_by(
             &mut crate::learn::demos::Demonstrator::Auto,
