@@ -102,8 +102,9 @@ pub const SCHEMAS: [&str; 2] = ["drone2d-reference-trajectory/1", "drone2d-exper
 /// Errors reading a reference file.
 #[derive(Debug, thiserror::Error)]
 pub enum ReferenceError {
-    /// The file could not be opened or read.
-    #[error("{path}: {source}")]
+    /// The file could not be opened or read; `source` says why (not repeated
+    /// in the message, so a printed chain names it once).
+    #[error("{path}")]
     Io {
         /// File path.
         path: String,
@@ -518,6 +519,23 @@ pub fn read_to_string(mut r: impl Read) -> std::io::Result<String> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The chain as `metafly` prints it (`error: {:#}`) names the OS error
+    /// once.
+    #[test]
+    fn a_missing_file_prints_its_cause_once() {
+        let dir = tempfile::tempdir().unwrap();
+        let missing = dir.path().join("missing.jsonl");
+        let cause = std::fs::File::open(&missing).unwrap_err().to_string();
+        let e = read_file(&missing).unwrap_err();
+        assert!(matches!(e, ReferenceError::Io { .. }), "{e}");
+        let chain = format!(
+            "{:#}",
+            anyhow::Error::new(e).context("reading the reference file")
+        );
+        assert_eq!(chain.matches(&cause).count(), 1, "{chain}");
+        assert!(chain.contains("missing.jsonl"), "{chain}");
+    }
 
     fn fixture(name: &str) -> Vec<RecordedEpisode> {
         let p = Path::new(env!("CARGO_MANIFEST_DIR"))
