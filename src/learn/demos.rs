@@ -138,8 +138,9 @@ impl Demos {
 /// content errors, the line and field.
 #[derive(Debug, thiserror::Error)]
 pub enum DemoError {
-    /// I/O failure.
-    #[error("{path}: {source}")]
+    /// I/O failure; `source` says why (not repeated in the message, so a
+    /// printed chain names it once).
+    #[error("{path}")]
     Io {
         /// File.
         path: String,
@@ -564,6 +565,20 @@ pub fn temp_path(path: &Path) -> PathBuf {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The chain as `metafly` prints it (`error: {:#}`) names the OS error
+    /// once.
+    #[test]
+    fn a_missing_file_prints_its_cause_once() {
+        let dir = tempfile::tempdir().unwrap();
+        let missing = dir.path().join("missing.jsonl");
+        let cause = std::fs::File::open(&missing).unwrap_err().to_string();
+        let e = read(&missing).unwrap_err();
+        assert!(matches!(e, DemoError::Io { .. }), "{e}");
+        let chain = format!("{:#}", anyhow::Error::new(e).context("--demos"));
+        assert_eq!(chain.matches(&cause).count(), 1, "{chain}");
+        assert!(chain.contains("missing.jsonl"), "{chain}");
+    }
 
     fn pair(e: u32, t: u32) -> DemoPair {
         DemoPair {
