@@ -85,8 +85,9 @@ pub enum ExperimentError {
     /// No experiment of that name.
     #[error("unknown experiment {0:?} (known: fig9, fig11, fig12, table3, fig13, fig14)")]
     Unknown(String),
-    /// Writing an output failed.
-    #[error("writing {path}: {source}")]
+    /// Writing an output failed; `source` says why (not repeated in the
+    /// message, so a printed chain names it once).
+    #[error("writing {path}")]
     Io {
         /// The file.
         path: String,
@@ -1117,6 +1118,30 @@ fn fig9(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Report, ExperimentErro
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The chain as `metafly` prints it (`error: {:#}`) names the OS error
+    /// once.
+    #[test]
+    fn an_unwritable_output_prints_its_cause_once() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("a-file");
+        std::fs::write(&file, "").unwrap();
+        let out_dir = file.join("results");
+        let cause = std::fs::create_dir_all(&out_dir).unwrap_err().to_string();
+        let o = Options {
+            quick: true,
+            seeds: None,
+            out_dir,
+            expert: dir.path().join("expert.json"),
+            policy: None,
+            threads: 1,
+        };
+        let e = run("fig9", &o, &mut |_| {}).unwrap_err();
+        assert!(matches!(e, ExperimentError::Io { .. }), "{e}");
+        let chain = format!("{:#}", anyhow::Error::new(e));
+        assert_eq!(chain.matches(&cause).count(), 1, "{chain}");
+        assert!(chain.contains("a-file/results"), "{chain}");
+    }
 
     #[test]
     fn run_records_round_trip_bit_for_bit() {
