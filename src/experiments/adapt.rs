@@ -47,8 +47,9 @@ use crate::sim::vec_env::VecEnv;
 /// Why the experiment could not run.
 #[derive(Debug, thiserror::Error)]
 pub enum AdaptExperimentError {
-    /// Writing an output failed.
-    #[error("writing {path}: {source}")]
+    /// Writing an output failed; `source` says why (not repeated in the
+    /// message, so a printed chain names it once).
+    #[error("writing {path}")]
     Io {
         /// The file.
         path: String,
@@ -782,4 +783,33 @@ fn alternatives_table(
     report.files.push(path);
     report.lines.extend(table);
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The chain as `metafly` prints it (`error: {:#}`) names the OS error
+    /// once.
+    #[test]
+    fn an_unwritable_output_prints_its_cause_once() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("a-file");
+        std::fs::write(&file, "").unwrap();
+        let out_dir = file.join("results");
+        let cause = std::fs::create_dir_all(&out_dir).unwrap_err().to_string();
+        let o = Options {
+            quick: true,
+            seeds: None,
+            out_dir,
+            expert: dir.path().join("expert.json"),
+            policy: None,
+            threads: 1,
+        };
+        let e = run(&o, &mut |_| {}).unwrap_err();
+        assert!(matches!(e, AdaptExperimentError::Io { .. }), "{e}");
+        let chain = format!("{:#}", anyhow::Error::new(e));
+        assert_eq!(chain.matches(&cause).count(), 1, "{chain}");
+        assert!(chain.contains("a-file/results"), "{chain}");
+    }
 }
