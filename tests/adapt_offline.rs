@@ -3,14 +3,15 @@
 //! must improve its return (the experiment's own check), and write its
 //! table, CSV and plot.
 
-mod common;
+use crate::helpers::{self, exclusive};
 
 #[test]
 fn quick_adapt_experiment_improves_the_return_on_a_shifted_scenario() {
-    let dir = common::tempdir();
+    let _machine = exclusive();
+    let dir = helpers::tempdir();
     let out = dir.path().join("results");
-    let o = common::metafly()
-        .current_dir(common::root())
+    let o = helpers::metafly()
+        .current_dir(helpers::root())
         .args(["experiment", "adapt", "--quick", "--out"])
         .arg(&out)
         .args([
@@ -35,7 +36,7 @@ fn quick_adapt_experiment_improves_the_return_on_a_shifted_scenario() {
     assert!(stdout.contains("| meta + adaptation | 5 |"), "{stdout}");
     let png = std::fs::read(out.join("adapt.png")).unwrap();
     assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
-    let csv = common::read(&out.join("adapt.csv"));
+    let csv = helpers::read(&out.join("adapt.csv"));
     assert!(csv.starts_with("scenario,method,seed,k,"), "{csv}");
     // 2 seeds × (unadapted, K = 1, 3, 5, keep-the-better, 2 baselines) + AUTO + PPO expert.
     assert_eq!(csv.lines().count(), 1 + 2 + 2 * 7, "{csv}");
@@ -48,9 +49,9 @@ fn quick_adapt_experiment_improves_the_return_on_a_shifted_scenario() {
 
 #[test]
 fn adapt_experiment_refuses_a_missing_policy_file() {
-    let dir = common::tempdir();
-    let o = common::metafly()
-        .current_dir(common::root())
+    let dir = helpers::tempdir();
+    let o = helpers::metafly()
+        .current_dir(helpers::root())
         .args(["experiment", "adapt", "--quick", "--out"])
         .arg(dir.path())
         .arg("--policy")
@@ -64,8 +65,9 @@ fn adapt_experiment_refuses_a_missing_policy_file() {
 
 #[test]
 fn bench_adapt_runs_and_reports_the_budget() {
-    let o = common::metafly()
-        .current_dir(common::root())
+    let _machine = exclusive();
+    let o = helpers::metafly()
+        .current_dir(helpers::root())
         .args(["bench", "adapt", "--repeats", "1", "--scenario", "windy"])
         .output()
         .expect("running metafly");

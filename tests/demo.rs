@@ -2,12 +2,11 @@
 //! loopback UDP fly the shipped policy; the summary, the .tlog (read back
 //! with pymavlink's `mavutil`) and the PNG plot are checked.
 
-mod fly_support;
-
-use fly_support::*;
+use crate::helpers::*;
 
 #[test]
 fn demo_fast_flies_and_writes_the_summary_tlog_and_plot() {
+    let _machine = shared();
     let dir = tempdir();
     let out = metafly()
         .current_dir(root())
@@ -79,6 +78,7 @@ print(json.dumps(counts))
 /// which also showed as a false "link lost" at every episode start.
 #[test]
 fn lockstep_episodes_start_without_a_pause_or_a_link_loss() {
+    let _machine = exclusive();
     use metafly::mav::codec::Decoder;
     use metafly::mav::proto::{CompanionMsg, Mode, VehicleMsg, COMPANION_COMPID};
     use metafly::mav::tlog::TlogReader;
@@ -143,6 +143,7 @@ fn lockstep_episodes_start_without_a_pause_or_a_link_loss() {
 /// directory without `policies/` (as after `cargo install --path .`).
 #[test]
 fn demo_flies_from_any_directory_with_the_built_in_policy() {
+    let _machine = shared();
     let dir = tempdir();
     let out = metafly()
         .current_dir(dir.path())

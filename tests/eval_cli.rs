@@ -3,9 +3,7 @@
 //! model-based expert scored on the same episodes, and clear refusals of
 //! bad files and flags.
 
-mod common;
-
-use common::{metafly, root};
+use crate::helpers::{self, metafly, root, shared};
 
 fn eval_json(args: &[&str]) -> serde_json::Value {
     let out = metafly()
@@ -24,6 +22,7 @@ fn eval_json(args: &[&str]) -> serde_json::Value {
 
 #[test]
 fn eval_reports_the_named_keys_for_files_and_for_auto() {
+    let _machine = shared();
     for policy in ["policies/expert.json", "policies/meta.json", "auto"] {
         let v = eval_json(&["--policy", policy, "--episodes", "12", "--seed", "1000"]);
         for key in [
@@ -55,7 +54,8 @@ fn eval_reports_the_named_keys_for_files_and_for_auto() {
 
 #[test]
 fn auto_demos_are_written_and_read_back() {
-    let dir = common::tempdir();
+    let _machine = shared();
+    let dir = helpers::tempdir();
     let out = dir.path().join("auto.jsonl");
     let st = metafly()
         .current_dir(root())
@@ -88,7 +88,7 @@ fn auto_demos_are_written_and_read_back() {
 
 #[test]
 fn bad_policy_files_and_flags_are_refused_clearly() {
-    let dir = common::tempdir();
+    let dir = helpers::tempdir();
     let corrupt = dir.path().join("corrupt.json");
     std::fs::write(
         &corrupt,
@@ -133,7 +133,7 @@ fn bad_policy_files_and_flags_are_refused_clearly() {
 /// the file it is about.
 #[test]
 fn error_chains_print_each_cause_once() {
-    let dir = common::tempdir();
+    let dir = helpers::tempdir();
     let bad = dir.path().join("bad.json");
     std::fs::write(&bad, b"{bad").unwrap();
     let policy = root().join("policies/expert.json");

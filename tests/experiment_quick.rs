@@ -1,14 +1,15 @@
 //! Runs one `--quick` experiment through the real binary: Fig. 9/10 (PCA of
 //! visited states), with no expert file so that it also trains its own.
 
-mod common;
+use crate::helpers::{self, exclusive};
 
 #[test]
 fn quick_fig9_writes_its_figures_and_passes_its_check() {
-    let dir = common::tempdir();
+    let _machine = exclusive();
+    let dir = helpers::tempdir();
     let out = dir.path().join("results");
     let missing = dir.path().join("absent.json");
-    let o = common::metafly()
+    let o = helpers::metafly()
         .args(["experiment", "fig9", "--quick", "--out"])
         .arg(&out)
         .arg("--expert")

@@ -8,20 +8,17 @@
 //! (memory growing with the traffic) or a receive path that falls behind
 //! (latency growing over the flood) fails it.
 
-mod fly_support;
-
 use std::collections::HashMap;
 use std::net::UdpSocket;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant, SystemTime};
 
-use fly_support::*;
+use crate::helpers::*;
 use metafly::mav::codec::{Decoder, Encoder, Version};
 use metafly::mav::proto::{CompanionMsg, Mode, VehicleMsg, COMPANION_COMPID};
 use metafly::mav::tlog::{unix_micros, TlogReader};
 
-const LONG: Duration = Duration::from_secs(60);
 const RATE_PER_MS: u64 = 10;
 const FLOOD: Duration = Duration::from_secs(5);
 
@@ -94,21 +91,18 @@ fn percentile(v: &mut [u64], p: f64) -> u64 {
 
 #[test]
 fn ten_thousand_messages_a_second_leave_latency_and_memory_flat() {
+    let _machine = exclusive();
     let dir = tempdir();
     let tlog = dir.path().join("fly.tlog");
     let port = free_udp_port();
-    let mut sitl = Proc::spawn(
-        "metafly sitl",
-        metafly().args([
-            "sitl",
-            "--connect",
-            &format!("udpout:127.0.0.1:{port}"),
-            "--seed",
-            "1000",
-            "--duration",
-            "16",
-        ]),
-    );
+    let mut sitl = sitl(&[
+        "--connect",
+        &format!("udpout:127.0.0.1:{port}"),
+        "--seed",
+        "1000",
+        "--duration",
+        "16",
+    ]);
     let mut fly = fly(&[
         "--connect",
         &format!("udpin:127.0.0.1:{port}"),

@@ -4,26 +4,14 @@
 //! falls back to AUTO and the pair recovers; a corrupt policy file or a
 //! silent vehicle give clear errors.
 
-mod fly_support;
-
 use std::net::{SocketAddr, UdpSocket};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use fly_support::*;
+use crate::helpers::*;
 use metafly::mav::codec::{Decoder, Encoder, Version};
 use metafly::mav::proto::{CompanionMsg, Mode, VehicleMsg, CMD_DO_SET_MODE};
-
-const LONG: Duration = Duration::from_secs(60);
-
-fn wait_for(p: &Proc, text: &str) {
-    let end = Instant::now() + LONG;
-    while !p.stderr().contains(text) {
-        assert!(Instant::now() < end, "no {text:?} in:\n{}", p.stderr());
-        std::thread::sleep(Duration::from_millis(10));
-    }
-}
 
 fn frame(enc: &mut Encoder, msg: &VehicleMsg) -> Vec<u8> {
     let mut b = Vec::new();
@@ -102,6 +90,7 @@ fn hostile_round(k: u32) -> Vec<Vec<u8>> {
 
 #[test]
 fn hostile_traffic_is_counted_and_never_applied() {
+    let _machine = exclusive();
     let port = free_udp_port();
     let mut sim = python_sim(&[
         "--connect",
@@ -116,7 +105,7 @@ fn hostile_traffic_is_counted_and_never_applied() {
         "5",
     ]);
     let mut fly = fly(&["--connect", &format!("udpin:127.0.0.1:{port}"), "--json"]);
-    wait_for(&fly, "first state");
+    fly.wait_for_stderr("first state", LONG);
     let inj = UdpSocket::bind("127.0.0.1:0").unwrap();
     let mut rounds = 0u32;
     while fly.child.try_wait().unwrap().is_none() && rounds < 2000 {
@@ -263,6 +252,7 @@ impl Drop for Relay {
 
 #[test]
 fn link_loss_stops_setpoints_the_vehicle_falls_back_and_the_pair_recovers() {
+    let _machine = exclusive();
     let fly_port = free_udp_port();
     let relay = Relay::new(fly_port);
     let mut sim = python_sim(&[
@@ -280,7 +270,7 @@ fn link_loss_stops_setpoints_the_vehicle_falls_back_and_the_pair_recovers() {
         &format!("udpin:127.0.0.1:{fly_port}"),
         "--json",
     ]);
-    wait_for(&fly, "vehicle: OFFBOARD ARMED");
+    fly.wait_for_stderr("vehicle: OFFBOARD ARMED", LONG);
     std::thread::sleep(Duration::from_secs(1));
     let cut = Instant::now();
     relay.down.store(true, Ordering::Relaxed);
@@ -430,6 +420,7 @@ fn never_hearing_a_vehicle_exits_non_zero_with_a_message() {
 
 #[test]
 fn hearing_only_another_system_is_not_hearing_the_vehicle() {
+    let _machine = shared();
     let port = free_udp_port();
     let mut fly = fly(&[
         "--connect",

@@ -3,16 +3,13 @@
 //! time reach their targets; the .tlog reads back with pymavlink's
 //! `mavutil`; Ctrl-C stops cleanly with a disarm.
 
-mod fly_support;
-
 use std::time::Duration;
 
-use fly_support::*;
-
-const LONG: Duration = Duration::from_secs(60);
+use crate::helpers::*;
 
 #[test]
 fn lockstep_over_udp_reaches_the_targets() {
+    let _machine = shared();
     let port = free_udp_port();
     let p = port.to_string();
     let mut sim = python_sim(&[
@@ -51,6 +48,7 @@ fn lockstep_over_udp_reaches_the_targets() {
 
 #[test]
 fn real_time_over_udp_reaches_the_target() {
+    let _machine = exclusive();
     let port = free_udp_port();
     let mut sim = python_sim(&[
         "--connect",
@@ -87,6 +85,7 @@ fn real_time_over_udp_reaches_the_target() {
 
 #[test]
 fn the_tlog_reads_back_with_pymavlink() {
+    let _machine = shared();
     let dir = tempdir();
     let tlog = dir.path().join("fly.tlog");
     let port = free_udp_port();
@@ -169,6 +168,7 @@ print(json.dumps({"counts": counts, "monotonic": monotonic, "first": first_t, "l
 
 #[test]
 fn ctrl_c_disarms_flushes_the_tlog_and_exits_130() {
+    let _machine = exclusive();
     let dir = tempdir();
     let tlog = dir.path().join("int.tlog");
     let port = free_udp_port();
@@ -243,6 +243,7 @@ print(disarm, confirmed)
 /// holds every target.
 #[test]
 fn the_shipped_history_meta_policy_reaches_the_python_vehicles_targets() {
+    let _machine = shared();
     let p = free_udp_port();
     let mut sim = python_sim(&[
         "--connect",

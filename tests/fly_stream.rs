@@ -3,14 +3,10 @@
 //! `sitl/pymavlink_sim.py` through a bridge that carries the stream's frames
 //! to the Python vehicle's UDP and back.
 
-mod fly_support;
-
 use std::net::{TcpListener, TcpStream};
 use std::time::{Duration, Instant};
 
-use fly_support::*;
-
-const LONG: Duration = Duration::from_secs(60);
+use crate::helpers::*;
 
 fn lockstep_sim(port: u16, seed: &str) -> Proc {
     python_sim(&[
@@ -41,6 +37,7 @@ fn finish(mut fly: Proc, mut sim: Proc) -> serde_json::Value {
 
 #[test]
 fn tcpout_flies_to_the_target() {
+    let _machine = exclusive();
     let listener = TcpListener::bind("127.0.0.1:0").unwrap();
     let tcp_port = listener.local_addr().unwrap().port();
     // The runtime connects (and retries) before the bridge accepts.
@@ -67,6 +64,7 @@ fn tcpout_flies_to_the_target() {
 
 #[test]
 fn tcpin_flies_to_the_target() {
+    let _machine = exclusive();
     let tcp_port = {
         let l = TcpListener::bind("127.0.0.1:0").unwrap();
         l.local_addr().unwrap().port()
@@ -107,6 +105,7 @@ fn tcpin_flies_to_the_target() {
 #[cfg(unix)]
 #[test]
 fn serial_over_a_pseudo_terminal_flies_to_the_target() {
+    let _machine = exclusive();
     let (mut master, slave) = serialport::TTYPort::pair().expect("a pseudo-terminal pair");
     let path = serialport::SerialPort::name(&slave).expect("the slave's device path");
     serialport::SerialPort::set_timeout(&mut master, Duration::from_millis(50)).unwrap();

@@ -8,9 +8,6 @@
 //! The number of inputs each property tries is its `cases` (see
 //! docs/reliability.md for the totals).
 
-use std::io::Read;
-use std::path::PathBuf;
-
 use proptest::prelude::*;
 use proptest::test_runner::{Config, RngSeed};
 
@@ -22,9 +19,7 @@ use metafly::policy::PolicyFile;
 use metafly::sim::reference;
 use metafly::sim::scenario::Scenario;
 
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
+use crate::helpers::{fixture, read_gz, root, shared};
 
 /// `cases` inputs from a fixed seed; `METAFLY_FUZZ_SCALE=N` multiplies the
 /// cases and `METAFLY_FUZZ_SEED=S` shifts the seeds, for longer runs by hand.
@@ -253,6 +248,7 @@ proptest! {
         muts in proptest::collection::vec(mutation(), 0..6),
         verify in any::<bool>(),
     ) {
+        let _machine = shared();
         let (valid, _) = frames(&vehicle_msgs(), &picks, false);
         stream_property::<VehicleMsg>(&apply(valid, &muts), verify);
     }
@@ -264,6 +260,7 @@ proptest! {
         muts in proptest::collection::vec(mutation(), 0..6),
         verify in any::<bool>(),
     ) {
+        let _machine = shared();
         let (valid, _) = frames(&companion_msgs(), &picks, false);
         stream_property::<CompanionMsg>(&apply(valid, &muts), verify);
     }
@@ -274,6 +271,7 @@ proptest! {
         mut bytes in proptest::collection::vec(any::<u8>(), 0..400),
         markers in proptest::collection::vec(any::<usize>(), 0..20),
     ) {
+        let _machine = shared();
         let n = bytes.len().max(1);
         for (i, m) in markers.iter().enumerate() {
             if !bytes.is_empty() {
@@ -297,6 +295,7 @@ proptest! {
             1..8),
         verify in any::<bool>(),
     ) {
+        let _machine = shared();
         let mut d = Decoder::<VehicleMsg>::new();
         if verify {
             d.set_verifier(Some(Verifier::new(key())));
@@ -322,6 +321,7 @@ proptest! {
         flips in proptest::collection::vec((any::<usize>(), 0u8..8), 1..4),
         unsigned_too in any::<bool>(),
     ) {
+        let _machine = shared();
         let msgs = vehicle_msgs();
         let (mut bytes, _) = frames(&msgs, &picks, !unsigned_too);
         let n = bytes.len();
@@ -339,15 +339,6 @@ proptest! {
 
 // ------------------------------------------------------------------ files
 
-fn read_gz(path: &std::path::Path) -> String {
-    let f = std::fs::File::open(path).unwrap();
-    let mut s = String::new();
-    flate2::read::GzDecoder::new(f)
-        .read_to_string(&mut s)
-        .unwrap();
-    s
-}
-
 fn policy_text() -> Vec<u8> {
     std::fs::read(root().join("policies/expert.json")).unwrap()
 }
@@ -359,6 +350,7 @@ proptest! {
     /// loaded one has passed every refusal (shapes, finite numbers).
     #[test]
     fn policy_files(muts in proptest::collection::vec(mutation(), 1..5)) {
+        let _machine = shared();
         let bytes = apply(policy_text(), &muts);
         match PolicyFile::from_json(&bytes) {
             Ok(p) => {
@@ -372,6 +364,7 @@ proptest! {
     /// yields episode parameters.
     #[test]
     fn scenario_files(which in 0usize..6, muts in proptest::collection::vec(mutation(), 1..5), seed in any::<u64>()) {
+        let _machine = shared();
         let names = ["default", "heavy", "laggy", "randomized", "weak-rear-motor", "windy"];
         let text = std::fs::read(root().join("sitl/scenarios").join(format!("{}.toml", names[which]))).unwrap();
         let bytes = apply(text, &muts);
@@ -387,6 +380,7 @@ proptest! {
     /// Reference files: a mutated recorded episode line parses or fails.
     #[test]
     fn reference_lines(muts in proptest::collection::vec(mutation(), 1..5)) {
+        let _machine = shared();
         let text = reference_line();
         let bytes = apply(text.into_bytes(), &muts);
         let s = String::from_utf8_lossy(&bytes);
@@ -397,7 +391,7 @@ proptest! {
 
 fn reference_line() -> String {
     thread_local! {
-        static LINE: String = read_gz(&root().join("tests/fixtures/trajectories.jsonl.gz"))
+        static LINE: String = read_gz(&fixture("trajectories.jsonl.gz"))
             .lines()
             .next()
             .unwrap()
@@ -435,6 +429,7 @@ proptest! {
     /// read from disk: parsed or refused with an error.
     #[test]
     fn demo_files(muts in proptest::collection::vec(mutation(), 1..5), reference_form in any::<bool>()) {
+        let _machine = shared();
         let base = if reference_form { reference_line().into_bytes() } else { demos_file() };
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("fuzz.jsonl");
@@ -448,6 +443,7 @@ proptest! {
 
 #[test]
 fn the_unmutated_inputs_are_accepted() {
+    let _machine = shared();
     // The properties mutate real, valid inputs: check they are valid.
     assert!(PolicyFile::from_json(&policy_text()).is_ok());
     reference::parse_episode(&reference_line(), "ref", 1).unwrap();

@@ -1,14 +1,13 @@
 //! Runs the Python vehicle's own self-test (`sitl/test_pymavlink_sim.py`,
 //! about 25 s) so CI covers it; its last line is `N passed, M failed`.
 
-mod fly_support;
-
 use std::process::Command;
 
-use fly_support::*;
+use crate::helpers::*;
 
 #[test]
 fn the_python_vehicle_self_test_passes() {
+    let _machine = exclusive();
     let out = Command::new(python())
         .arg(root().join("sitl/test_pymavlink_sim.py"))
         .current_dir(root())

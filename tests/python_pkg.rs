@@ -11,46 +11,38 @@
 //! the lock of the main one. pytest's "no tests collected" (exit 5) fails
 //! like any other failure.
 
-mod common;
-
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use common::{root, run};
+use crate::helpers::{exclusive, root, run, set_up_once};
 
-/// The venv's python, with the pinned requirements installed (serialised
-/// across processes with a lock directory; redone when the requirements
-/// file changes).
+/// The venv's python, with the pinned requirements installed (set up under
+/// a lock directory; redone when the requirements file changes).
 fn venv_python() -> PathBuf {
     let venv = root().join(".venv-python");
     let py = venv.join("bin/python");
     let reqs = root().join("python/requirements-test.txt");
     let want = std::fs::read(&reqs).expect("python/requirements-test.txt");
     let stamp = venv.join(".metafly-ready");
-    let ready = || std::fs::read(&stamp).is_ok_and(|s| s == want);
-    let lock = root().join(".venv-python.lock");
-    while std::fs::create_dir(&lock).is_err() {
-        std::thread::sleep(std::time::Duration::from_millis(200));
-    }
-    let result = (|| {
-        if !ready() {
+    set_up_once(
+        &root().join(".venv-python.lock"),
+        || std::fs::read(&stamp).is_ok_and(|s| s == want),
+        || {
             if !py.exists() {
                 run(Command::new("python3").args(["-m", "venv"]).arg(&venv))?;
             }
             run(Command::new(&py)
                 .args(["-m", "pip", "install", "-q", "-r"])
                 .arg(&reqs))?;
-            std::fs::write(&stamp, &want).map_err(|e| e.to_string())?;
-        }
-        Ok::<(), String>(())
-    })();
-    let _ = std::fs::remove_dir(&lock);
-    if let Err(e) = result {
+            std::fs::write(&stamp, &want).map_err(|e| e.to_string())
+        },
+    )
+    .unwrap_or_else(|e| {
         panic!(
             "could not set up the Python test venv in {}: {e}",
             venv.display()
-        );
-    }
+        )
+    });
     py
 }
 
@@ -83,6 +75,7 @@ fn install_package(py: &Path) {
 
 #[test]
 fn the_python_package_test_suite_passes() {
+    let _machine = exclusive();
     let py = venv_python();
     install_package(&py);
     let out = Command::new(&py)

@@ -3,12 +3,10 @@
 //! match what AUTO commanded (the vehicle's own .tlog), adaptation in
 //! lockstep on a shifted scenario, the refusals, a lost link and Ctrl-C.
 
-mod fly_support;
-
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use fly_support::*;
+use crate::helpers::*;
 use metafly::frames::{pwm_to_thrust, thrust_to_action};
 use metafly::learn::demos::{self, DemoHeader, DemoWriter};
 use metafly::mav::codec::Decoder;
@@ -17,25 +15,9 @@ use metafly::mav::tlog::TlogReader;
 use metafly::policy::PolicyFile;
 use metafly::sim::scenario::Scenario;
 
+/// Longer than the helpers' [`crate::helpers::LONG`]: adaptation flies for
+/// tens of seconds.
 const LONG: Duration = Duration::from_secs(90);
-
-fn sitl(args: &[&str]) -> Proc {
-    let mut cmd = metafly();
-    cmd.arg("sitl").args(args);
-    Proc::spawn("metafly sitl", &mut cmd)
-}
-
-fn record(args: &[&str]) -> Proc {
-    let mut cmd = metafly();
-    cmd.arg("record").args(args);
-    Proc::spawn("metafly record", &mut cmd)
-}
-
-fn adapt(args: &[&str]) -> Proc {
-    let mut cmd = metafly();
-    cmd.arg("adapt").args(args);
-    Proc::spawn("metafly adapt", &mut cmd)
-}
 
 fn meta_policy() -> PathBuf {
     root().join("policies/meta-default.json")
@@ -92,6 +74,7 @@ fn files_in(dir: &Path) -> Vec<String> {
 
 #[test]
 fn record_against_the_sitl_round_trips_and_matches_what_auto_commanded() {
+    let _machine = exclusive();
     let dir = tempdir();
     let out = dir.path().join("demos.jsonl");
     let tlog = dir.path().join("sitl.tlog");
@@ -160,6 +143,7 @@ fn record_against_the_sitl_round_trips_and_matches_what_auto_commanded() {
 
 #[test]
 fn record_against_the_pymavlink_vehicle_uses_its_own_auto() {
+    let _machine = exclusive();
     let dir = tempdir();
     let out = dir.path().join("py.jsonl");
     let port = free_udp_port();
@@ -204,6 +188,7 @@ fn record_against_the_pymavlink_vehicle_uses_its_own_auto() {
 
 #[test]
 fn adapt_in_lockstep_in_the_wind_improves_the_return() {
+    let _machine = exclusive();
     let dir = tempdir();
     let demos = auto_demos(dir.path(), "windy", 4, 77_000);
     let out = dir.path().join("adapted.json");
@@ -261,6 +246,7 @@ fn adapt_in_lockstep_in_the_wind_improves_the_return() {
 
 #[test]
 fn adapt_against_the_pymavlink_vehicle_end_to_end() {
+    let _machine = shared();
     let dir = tempdir();
     let demos = auto_demos(dir.path(), "default", 2, 78_000);
     let out = dir.path().join("py-adapted.json");
@@ -439,21 +425,9 @@ fn long_adapt(port: u16, policy: &Path, demos: &Path, out: &Path) -> Proc {
     ])
 }
 
-/// Waits until `p`'s stderr shows `what`.
-fn wait_for(p: &Proc, what: &str, timeout: Duration) {
-    let end = std::time::Instant::now() + timeout;
-    while !p.stderr().contains(what) {
-        assert!(
-            std::time::Instant::now() < end,
-            "no {what:?} within {timeout:?}: {}",
-            p.stderr()
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    }
-}
-
 #[test]
 fn a_lost_link_or_ctrl_c_keeps_the_input_and_writes_nothing() {
+    let _machine = exclusive();
     let dir = tempdir();
     let demos = auto_demos(dir.path(), "heavy", 1, 79_000);
     let policy = dir.path().join("meta.json");
@@ -470,7 +444,7 @@ fn a_lost_link_or_ctrl_c_keeps_the_input_and_writes_nothing() {
             "--scenario",
             "heavy",
         ]);
-        wait_for(&ad, "step 2:", LONG);
+        ad.wait_for_stderr("step 2:", LONG);
         let code = if how == "SIGINT" {
             ad.signal("INT");
             ad.wait(LONG).code()
@@ -495,6 +469,7 @@ fn a_lost_link_or_ctrl_c_keeps_the_input_and_writes_nothing() {
 
 #[test]
 fn record_interrupted_writes_what_it_has_and_a_lost_link_writes_nothing() {
+    let _machine = exclusive();
     let dir = tempdir();
     for how in ["SIGINT", "kill the vehicle"] {
         let out = dir.path().join("r.jsonl");
@@ -510,7 +485,7 @@ fn record_interrupted_writes_what_it_has_and_a_lost_link_writes_nothing() {
             "1.5",
         ]);
         let mut sim = sitl(&["--connect", &format!("udpout:127.0.0.1:{port}")]);
-        wait_for(&rec, "vehicle: AUTO ARMED", LONG);
+        rec.wait_for_stderr("vehicle: AUTO ARMED", LONG);
         std::thread::sleep(Duration::from_millis(1500));
         if how == "SIGINT" {
             rec.signal("INT");

@@ -3,9 +3,7 @@
 //! --json` reads it for `excess_failure_rate`, and bad labels files are
 //! refused naming the file.
 
-mod common;
-
-use common::{metafly, root};
+use crate::helpers::{self, metafly, root, shared};
 
 fn run(args: &[&str], dir: &std::path::Path) -> std::process::Output {
     metafly().current_dir(dir).args(args).output().unwrap()
@@ -22,7 +20,8 @@ fn ok(out: &std::process::Output) -> String {
 
 #[test]
 fn labels_are_written_and_eval_reports_the_excess() {
-    let dir = common::tempdir();
+    let _machine = shared();
+    let dir = helpers::tempdir();
     let out_dir = dir.path().join("results");
     // Seeds 1038–1040 of default: 1038 and 1040 AUTO survives, 1039 is a
     // throw no search has saved; a small budget keeps this quick.
@@ -119,7 +118,7 @@ fn labels_are_written_and_eval_reports_the_excess() {
 
 #[test]
 fn eval_without_labels_says_so_and_bad_labels_are_refused() {
-    let dir = common::tempdir();
+    let dir = helpers::tempdir();
     // No docs/results here: the excess keys are null and stderr says why.
     let out = run(
         &[

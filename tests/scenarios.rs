@@ -3,16 +3,25 @@
 //! and `VecEnv`, auto-resets included) performs no heap allocation.
 //!
 //! The allocation count comes from a counting global allocator, which sees
-//! every thread of this test binary; the binary holds this one test, so no
-//! other test allocates while the counter is armed.
+//! every thread of the process. The other integration tests share this
+//! binary and run in parallel, so the test runs itself again in a child
+//! process of the binary that runs this one test alone (`--exact`, one
+//! thread): no other test allocates while the counter is armed. Unarmed
+//! (the parent and every other test), the allocator only passes through.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::path::Path;
+use std::process::Command;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
 use metafly::sim::scenario::Scenario;
 use metafly::sim::vec_env::VecEnv;
 use metafly::sim::Action;
+
+use crate::helpers::shared;
+
+/// Set in the child process that does the counting.
+const CHILD: &str = "METAFLY_ALLOCATION_COUNT_CHILD";
 
 struct Counting;
 
@@ -63,6 +72,28 @@ fn action_table(n: usize) -> Vec<Action> {
 
 #[test]
 fn shipped_scenarios_load_and_step_without_allocating() {
+    if std::env::var_os(CHILD).is_none() {
+        let _machine = shared();
+        let module = module_path!().split_once("::").map_or("", |m| m.1);
+        let name = format!("{module}::shipped_scenarios_load_and_step_without_allocating");
+        let out = Command::new(std::env::current_exe().unwrap())
+            .args([&name, "--exact", "--test-threads=1", "--nocapture"])
+            .env(CHILD, "1")
+            .output()
+            .unwrap();
+        let all = format!(
+            "{}{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
+        assert!(out.status.success(), "{name} in a child process:\n{all}");
+        // It ran (a filter that matches nothing passes too).
+        assert!(
+            all.contains("1 passed"),
+            "{name} in a child process:\n{all}"
+        );
+        return;
+    }
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("sitl/scenarios");
     let mut scenarios = Vec::new();
     for entry in std::fs::read_dir(&dir).expect("sitl/scenarios exists") {

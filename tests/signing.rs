@@ -5,13 +5,9 @@
 //! unsigned companion; the persisted timestamp only moves forward), and
 //! `record` / `adapt` signing against pymavlink.
 
-mod fly_support;
-
 use std::time::Duration;
 
-use fly_support::*;
-
-const LONG: Duration = Duration::from_secs(60);
+use crate::helpers::*;
 
 fn key_file(dir: &tempfile::TempDir, name: &str, fill: u8) -> String {
     let p = dir.path().join(name);
@@ -22,6 +18,7 @@ fn key_file(dir: &tempfile::TempDir, name: &str, fill: u8) -> String {
 
 #[test]
 fn the_same_passphrase_flies_against_pymavlink_signing() {
+    let _machine = shared();
     let port = free_udp_port();
     let pass = "metafly signing interop";
     let mut sim = python_sim(&[
@@ -69,6 +66,7 @@ fn the_same_passphrase_flies_against_pymavlink_signing() {
 
 #[test]
 fn metafly_refuses_a_pymavlink_vehicle_with_another_key() {
+    let _machine = exclusive();
     let dir = tempdir();
     let ours = key_file(&dir, "ours", 1);
     let theirs = key_file(&dir, "theirs", 2);
@@ -98,6 +96,7 @@ fn metafly_refuses_a_pymavlink_vehicle_with_another_key() {
 
 #[test]
 fn pymavlink_refuses_metafly_with_another_key() {
+    let _machine = exclusive();
     let dir = tempdir();
     let ours = key_file(&dir, "ours", 1);
     let theirs = key_file(&dir, "theirs", 2);
@@ -140,22 +139,19 @@ fn pymavlink_refuses_metafly_with_another_key() {
 
 #[test]
 fn a_signing_sitl_refuses_an_unsigned_companion() {
+    let _machine = shared();
     let dir = tempdir();
     let key = key_file(&dir, "key", 7);
     let port = free_udp_port();
-    let mut sitl = Proc::spawn(
-        "metafly sitl",
-        metafly().args([
-            "sitl",
-            "--lockstep",
-            "--connect",
-            &format!("udpout:127.0.0.1:{port}"),
-            "--duration",
-            "6",
-            "--sign-key",
-            &key,
-        ]),
-    );
+    let mut sitl = sitl(&[
+        "--lockstep",
+        "--connect",
+        &format!("udpout:127.0.0.1:{port}"),
+        "--duration",
+        "6",
+        "--sign-key",
+        &key,
+    ]);
     let mut fly = fly(&[
         "--connect",
         &format!("udpin:127.0.0.1:{port}"),
@@ -190,6 +186,7 @@ fn a_signing_sitl_refuses_an_unsigned_companion() {
 
 #[test]
 fn signed_fly_against_signed_sitl_and_the_timestamp_file_moves_forward() {
+    let _machine = shared();
     let dir = tempdir();
     let key = key_file(&dir, "key", 9);
     let ts = dir.path().join("fly.timestamp");
@@ -198,21 +195,17 @@ fn signed_fly_against_signed_sitl_and_the_timestamp_file_moves_forward() {
     let ahead: u64 = 1 << 46;
     std::fs::write(&ts, format!("{ahead}\n")).unwrap();
     let port = free_udp_port();
-    let mut sitl = Proc::spawn(
-        "metafly sitl",
-        metafly().args([
-            "sitl",
-            "--lockstep",
-            "--episodes",
-            "1",
-            "--seed",
-            "1000",
-            "--connect",
-            &format!("udpout:127.0.0.1:{port}"),
-            "--sign-key",
-            &key,
-        ]),
-    );
+    let mut sitl = sitl(&[
+        "--lockstep",
+        "--episodes",
+        "1",
+        "--seed",
+        "1000",
+        "--connect",
+        &format!("udpout:127.0.0.1:{port}"),
+        "--sign-key",
+        &key,
+    ]);
     let mut fly = fly(&[
         "--connect",
         &format!("udpin:127.0.0.1:{port}"),
@@ -246,25 +239,24 @@ fn signed_fly_against_signed_sitl_and_the_timestamp_file_moves_forward() {
 
 #[test]
 fn record_and_adapt_sign_against_pymavlink_signing() {
+    let _machine = exclusive();
     let dir = tempdir();
     let pass = "metafly record and adapt";
     // record: the vehicle's AUTO flies, every frame both ways signed.
     let out = dir.path().join("signed.jsonl");
     let port = free_udp_port();
-    let mut rec = {
-        let mut cmd = metafly();
-        cmd.args(["record", "--connect", &format!("udpin:127.0.0.1:{port}")])
-            .args([
-                "--out",
-                out.to_str().unwrap(),
-                "--pairs",
-                "120",
-                "--json",
-                "-q",
-            ])
-            .args(["--sign-passphrase", pass]);
-        Proc::spawn("metafly record", &mut cmd)
-    };
+    let mut rec = record(&[
+        "--connect",
+        &format!("udpin:127.0.0.1:{port}"),
+        "--out",
+        out.to_str().unwrap(),
+        "--pairs",
+        "120",
+        "--json",
+        "-q",
+        "--sign-passphrase",
+        pass,
+    ]);
     let mut sim = python_sim(&[
         "--connect",
         &format!("udpout:127.0.0.1:{port}"),
@@ -294,19 +286,24 @@ fn record_and_adapt_sign_against_pymavlink_signing() {
         "--sign-passphrase",
         pass,
     ]);
-    let mut ad = {
-        let mut cmd = metafly();
-        cmd.args(["adapt", "--connect", &format!("udpin:127.0.0.1:{port}")])
-            .args(["--lockstep", "--steps", "1", "--timeout", "3", "-q"])
-            .args([
-                "--policy",
-                root().join("policies/meta.json").to_str().unwrap(),
-            ])
-            .args(["--demos", out.to_str().unwrap()])
-            .args(["--out", adapted.to_str().unwrap()])
-            .args(["--sign-passphrase", "another passphrase"]);
-        Proc::spawn("metafly adapt", &mut cmd)
-    };
+    let mut ad = adapt(&[
+        "--connect",
+        &format!("udpin:127.0.0.1:{port}"),
+        "--lockstep",
+        "--steps",
+        "1",
+        "--timeout",
+        "3",
+        "-q",
+        "--policy",
+        root().join("policies/meta.json").to_str().unwrap(),
+        "--demos",
+        out.to_str().unwrap(),
+        "--out",
+        adapted.to_str().unwrap(),
+        "--sign-passphrase",
+        "another passphrase",
+    ]);
     let status = ad.wait(LONG);
     let err = ad.stderr();
     assert!(!status.success(), "{err}");

@@ -1,21 +1,12 @@
 //! Runs the real `metafly sim verify` binary on the shipped reference files
 //! and on corrupted copies.
 
-use std::path::{Path, PathBuf};
-use std::process::Command;
+use std::path::Path;
 
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_metafly"))
-}
-
-fn fixture(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/fixtures")
-        .join(name)
-}
+use crate::helpers::{fixture, metafly, read_gz, root};
 
 fn verify(path: &Path) -> (bool, String, String) {
-    let out = bin()
+    let out = metafly()
         .args(["sim", "verify", "--reference"])
         .arg(path)
         .output()
@@ -41,7 +32,7 @@ fn verifies_both_reference_files() {
 #[test]
 fn verifies_the_shared_originals_when_present() {
     // A developer checkout has ../shared; a user's clone does not.
-    let shared = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/reference/drone2d");
+    let shared = root().join("../shared/reference/drone2d");
     for name in ["trajectories.jsonl", "expert_demos.jsonl"] {
         let p = shared.join(name);
         if p.exists() {
@@ -51,18 +42,9 @@ fn verifies_the_shared_originals_when_present() {
     }
 }
 
-fn gunzip(name: &str) -> String {
-    use std::io::Read;
-    let mut s = String::new();
-    flate2::read::GzDecoder::new(std::fs::File::open(fixture(name)).unwrap())
-        .read_to_string(&mut s)
-        .unwrap();
-    s
-}
-
 #[test]
 fn a_perturbed_file_fails_verification() {
-    let text = gunzip("trajectories.jsonl.gz");
+    let text = read_gz(&fixture("trajectories.jsonl.gz"));
     let first = text.lines().next().unwrap();
     // Move the recorded reward of step 0 (seed 0) by 1e-6, ten times the bound.
     let bad = first.replacen("4.4287491391451175", "4.4287501391451175", 1);
@@ -81,7 +63,7 @@ fn a_perturbed_file_fails_verification() {
 #[test]
 fn malformed_and_missing_files_get_clear_errors() {
     let dir = tempfile::tempdir().unwrap();
-    let text = gunzip("expert_demos.jsonl.gz");
+    let text = read_gz(&fixture("expert_demos.jsonl.gz"));
     let first = text.lines().next().unwrap();
     let p = dir.path().join("truncated.jsonl");
     std::fs::write(&p, format!("{first}\n{}", &first[..1000])).unwrap();

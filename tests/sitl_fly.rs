@@ -3,23 +3,13 @@
 //! pymavlink companion `sitl/py_companion.py`; its .tlog read back with
 //! pymavlink's `mavutil`.
 
-mod fly_support;
-
 use std::process::Command;
-use std::time::Duration;
 
-use fly_support::*;
-
-const LONG: Duration = Duration::from_secs(60);
-
-fn sitl(args: &[&str]) -> Proc {
-    let mut cmd = metafly();
-    cmd.arg("sitl").args(args);
-    Proc::spawn("metafly sitl", &mut cmd)
-}
+use crate::helpers::*;
 
 #[test]
 fn fly_reaches_the_sitl_targets_in_lockstep() {
+    let _machine = shared();
     let dir = tempdir();
     let tlog = dir.path().join("sitl.tlog");
     let port = free_udp_port();
@@ -90,6 +80,7 @@ print(json.dumps(counts))
 
 #[test]
 fn the_pymavlink_companion_flies_the_sitl() {
+    let _machine = shared();
     let port = free_udp_port();
     let mut sitl = sitl(&[
         "--connect",
@@ -148,6 +139,7 @@ fn bad_sitl_arguments_are_refused_before_anything_runs() {
 /// seeds 1003 and 1004 `metafly eval` has it arrive within 0.08 m.
 #[test]
 fn a_history_policy_flies_the_sitl_in_lockstep() {
+    let _machine = shared();
     let policy = fixture("history-h8.json");
     let port = free_udp_port();
     let mut fly = fly_policy(

@@ -5,12 +5,11 @@
 //! jitter and missed-tick figures are printed, not asserted (they measure
 //! the machine's scheduler as much as the program).
 
-mod fly_support;
-
-use fly_support::*;
+use crate::helpers::*;
 
 #[test]
 fn a_short_soak_reports_windows_and_keeps_memory_flat() {
+    let _machine = exclusive();
     let dir = tempdir();
     let out = metafly()
         .current_dir(root())
@@ -77,6 +76,7 @@ fn a_short_soak_reports_windows_and_keeps_memory_flat() {
 /// under SCHED_FIFO, or says on stderr that the system refused.
 #[test]
 fn the_soak_runs_each_side_on_its_own_thread_and_realtime_sets_fifo() {
+    let _machine = exclusive();
     use std::process::Stdio;
     use std::time::{Duration, Instant};
     let dir = tempdir();

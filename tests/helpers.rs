@@ -1,27 +1,164 @@
-//! Helpers of the runtime integration tests: child processes that are
-//! killed when a test fails, waiting with a deadline, the Python vehicle,
-//! the shipped policy, and byte bridges from a MAVLink stream (TCP, a
-//! pseudo-terminal) to the Python vehicle's UDP.
+//! Shared helpers of the integration tests, which all build into one test
+//! binary (`tests/main.rs`): the real `metafly` binary, fixtures, the pinned
+//! pymavlink virtual environment, child processes that are killed when a
+//! test fails, waiting with a deadline, the Python vehicle, the shipped
+//! policy, and byte bridges from a MAVLink stream (TCP, a pseudo-terminal)
+//! to the Python vehicle's UDP.
+//!
+//! # One process, tests in parallel: [`exclusive`] and [`shared`]
+//!
+//! Each test file used to be a binary of its own, and cargo runs test
+//! binaries one after the other, so a test only ever ran beside tests of
+//! its own file. In the one binary every integration test may run beside
+//! any other (libtest's threads, one per core), and some of them must not
+//! share the machine with just anything: real-time flights whose
+//! assertions or deadlines depend on the scheduler (latency under a flood,
+//! the soak, a link loss, Ctrl-C, real-time record and signing refusals,
+//! the lockstep start-up figure, the stream transports), and tests that
+//! keep every core busy (building and testing the Python package, the
+//! quick experiments and adaptation).
+//!
+//! A lock in the process orders them (a lock rather than a second
+//! binary or `--test-threads=1`: the quick tests still run in parallel,
+//! and the rule is visible at the top of each test):
+//!
+//! * [`exclusive`] (a write lock) for the timing-sensitive and the heavy
+//!   tests: while one runs, no other test holding either guard runs;
+//! * [`shared`] (a read lock) for the tests that load the machine but
+//!   tolerate load themselves (lockstep flights, fuzzing, the allocation
+//!   count's child process): they run beside each other, as they did in
+//!   their own binaries, but never beside an exclusive test;
+//! * none for quick tests (argument refusals, one short command).
+//!
+//! The lock ignores poisoning: a failed test must not fail the ones after it.
 #![allow(dead_code)]
 
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::{SocketAddr, UdpSocket};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::{Child, ChildStdout, Command, ExitStatus, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc;
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Mutex, PoisonError, RwLock, RwLockReadGuard, RwLockWriteGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use metafly::mav::codec::Decoder;
 use metafly::mav::proto::CompanionMsg;
 
-// Shared with the other suites, formatted by their owners.
-#[rustfmt::skip]
-#[path = "../common/mod.rs"]
-mod common;
-pub use common::*;
+/// How long a flight or a child process may take before a test gives up.
+pub const LONG: Duration = Duration::from_secs(60);
+
+static MACHINE: RwLock<()> = RwLock::new(());
+
+/// Held by a timing-sensitive or heavy test for its whole run: no other
+/// test holding [`exclusive`] or [`shared`] runs meanwhile (module docs).
+pub fn exclusive() -> RwLockWriteGuard<'static, ()> {
+    MACHINE.write().unwrap_or_else(PoisonError::into_inner)
+}
+
+/// Held by a test that loads the machine but tolerates load: it runs
+/// beside other such tests, never beside an [`exclusive`] one.
+pub fn shared() -> RwLockReadGuard<'static, ()> {
+    MACHINE.read().unwrap_or_else(PoisonError::into_inner)
+}
+
+/// The project root.
+pub fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// A command running the real `metafly` binary.
+pub fn metafly() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_metafly"))
+}
+
+/// A shipped test fixture.
+pub fn fixture(name: &str) -> PathBuf {
+    root().join("tests/fixtures").join(name)
+}
+
+/// The venv's Python with the pinned pymavlink, created on first use (a
+/// fresh clone has none; CI creates it up front).
+pub fn python() -> PathBuf {
+    let venv = root().join(".venv");
+    let py = venv.join("bin/python");
+    let stamp = venv.join(".metafly-ready");
+    set_up_once(
+        &root().join(".venv.lock"),
+        || stamp.exists(),
+        || {
+            run(Command::new("python3").args(["-m", "venv"]).arg(&venv))?;
+            run(Command::new(&py)
+                .args(["-m", "pip", "install", "-q", "-r"])
+                .arg(root().join("sitl/requirements.txt")))?;
+            std::fs::write(&stamp, b"ok").map_err(|e| e.to_string())
+        },
+    )
+    .unwrap_or_else(|e| {
+        panic!(
+            "could not set up the pymavlink venv in {}: {e}",
+            venv.display()
+        )
+    });
+    py
+}
+
+/// Runs `setup` unless `ready()` says it is done, serialised across test
+/// processes (and threads) with the lock directory `lock`: whoever holds it
+/// sets up, the others wait and find it ready.
+pub fn set_up_once(
+    lock: &Path,
+    ready: impl Fn() -> bool,
+    setup: impl FnOnce() -> Result<(), String>,
+) -> Result<(), String> {
+    if ready() {
+        return Ok(());
+    }
+    while std::fs::create_dir(lock).is_err() {
+        if ready() {
+            return Ok(());
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let result = if ready() { Ok(()) } else { setup() };
+    let _ = std::fs::remove_dir(lock);
+    result
+}
+
+/// Runs `cmd` to its end; a failure carries its status and output.
+pub fn run(cmd: &mut Command) -> Result<(), String> {
+    let out = cmd.output().map_err(|e| format!("{cmd:?}: {e}"))?;
+    if out.status.success() {
+        Ok(())
+    } else {
+        Err(format!(
+            "{cmd:?} failed ({}):\n{}{}",
+            out.status,
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        ))
+    }
+}
+
+/// A free UDP port on 127.0.0.1 (bound then released).
+pub fn free_udp_port() -> u16 {
+    std::net::UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// A temporary directory for a test's files.
+pub fn tempdir() -> tempfile::TempDir {
+    tempfile::tempdir().unwrap()
+}
+
+/// Reads a file to a string, with the path in the panic message.
+pub fn read(path: &Path) -> String {
+    std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
 
 /// The shipped policy the tests fly.
 pub fn policy() -> PathBuf {
@@ -93,6 +230,21 @@ impl Proc {
     /// What it wrote to stderr so far.
     pub fn stderr(&self) -> String {
         self.stderr.lock().unwrap().clone()
+    }
+
+    /// Waits until its stderr shows `text`, at most `timeout` (then panics
+    /// with its stderr).
+    pub fn wait_for_stderr(&self, text: &str, timeout: Duration) {
+        let end = Instant::now() + timeout;
+        while !self.stderr().contains(text) {
+            assert!(
+                Instant::now() < end,
+                "{}: no {text:?} within {timeout:?} in:\n{}",
+                self.name,
+                self.stderr()
+            );
+            std::thread::sleep(Duration::from_millis(10));
+        }
     }
 
     /// The next stdout line, waiting at most `timeout`.
@@ -172,6 +324,37 @@ pub fn fly_policy(policy: &std::path::Path, args: &[&str]) -> Proc {
     let mut cmd = metafly();
     cmd.arg("fly").arg("--policy").arg(policy).args(args);
     Proc::spawn("metafly fly", &mut cmd)
+}
+
+/// `metafly sitl` with `args`.
+pub fn sitl(args: &[&str]) -> Proc {
+    let mut cmd = metafly();
+    cmd.arg("sitl").args(args);
+    Proc::spawn("metafly sitl", &mut cmd)
+}
+
+/// `metafly record` with `args`.
+pub fn record(args: &[&str]) -> Proc {
+    let mut cmd = metafly();
+    cmd.arg("record").args(args);
+    Proc::spawn("metafly record", &mut cmd)
+}
+
+/// `metafly adapt` with `args`.
+pub fn adapt(args: &[&str]) -> Proc {
+    let mut cmd = metafly();
+    cmd.arg("adapt").args(args);
+    Proc::spawn("metafly adapt", &mut cmd)
+}
+
+/// A gzip file's text.
+pub fn read_gz(path: &Path) -> String {
+    let f = std::fs::File::open(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let mut s = String::new();
+    flate2::read::GzDecoder::new(f)
+        .read_to_string(&mut s)
+        .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    s
 }
 
 /// Reads `n` JSON lines of a process's stdout.
