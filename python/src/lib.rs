@@ -515,8 +515,9 @@ fn check_obs_row(row: &[f64], k: usize) -> PyResult<Obs> {
 impl CorePolicy {
     #[new]
     fn new(path: PathBuf) -> PyResult<Self> {
-        let f = PolicyFile::load(&path)
-            .map_err(|e| PyValueError::new_err(format!("policy {}: {e}", path.display())))?;
+        let f = PolicyFile::load(&path).map_err(|e| {
+            PyValueError::new_err(format!("policy {}: {}", path.display(), chain(&e)))
+        })?;
         Ok(CorePolicy {
             policy: f.policy(),
             path: path.display().to_string(),
@@ -626,7 +627,7 @@ fn evaluate_json(
         None if policy == "auto" => None,
         None => Some(
             PolicyFile::load(policy)
-                .map_err(|e| PyValueError::new_err(format!("policy {policy}: {e}")))?
+                .map_err(|e| PyValueError::new_err(format!("policy {policy}: {}", chain(&e))))?
                 .policy(),
         ),
     };
@@ -648,7 +649,7 @@ fn evaluate_json(
         &scenario.name,
         &outcomes,
     )
-    .map_err(|e| PyValueError::new_err(e.to_string()))?;
+    .map_err(|e| PyValueError::new_err(chain(&e)))?;
     let mut v = serde_json::to_value(&s).map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
     v["failed_seeds"] = failed.into();
     marks.add_json(&mut v);
@@ -681,7 +682,21 @@ fn options(
 }
 
 fn experiment_err(e: figures::ExperimentError) -> PyErr {
-    PyRuntimeError::new_err(e.to_string())
+    PyRuntimeError::new_err(chain(&e))
+}
+
+/// An error and every cause below it, each once (as `metafly` prints
+/// them): the library's errors name a file and leave the OS error to
+/// `source()`.
+fn chain(e: &dyn std::error::Error) -> String {
+    let mut s = e.to_string();
+    let mut cause = e.source();
+    while let Some(c) = cause {
+        s.push_str(": ");
+        s.push_str(&c.to_string());
+        cause = c.source();
+    }
+    s
 }
 
 /// Names of the experiments that split into independent runs.

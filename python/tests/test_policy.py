@@ -104,7 +104,7 @@ def test_evaluate_reports_excess_failures_against_given_labels(root: Path, tmp_p
 
 
 def test_bad_policy_files_raise_value_error(tmp_path: Path, root: Path) -> None:
-    with pytest.raises(ValueError, match="missing.json"):
+    with pytest.raises(ValueError, match="missing.json: No such file or directory"):
         Policy.load(tmp_path / "missing.json")
     corrupt = tmp_path / "corrupt.json"
     corrupt.write_bytes(b'{"format": "metafly-policy/1", "actor": [1, 2')
