@@ -593,7 +593,7 @@ async fn online(a: &AdaptArgs, s: Setup) -> Result<ExitCode> {
     let history = s.policy.history();
     let own_sysid = ccfg.vehicle_sysid.unwrap_or(1);
     let signing = a.signing.to_config()?;
-    let companion = Companion::new(ccfg, Box::new(sampler)).context("companion")?;
+    let companion = Companion::new(ccfg, sampler).context("companion")?;
     let link = Link::open(&a.connect).await?;
     let bound = link
         .local_addr()
@@ -659,7 +659,7 @@ async fn online(a: &AdaptArgs, s: Setup) -> Result<ExitCode> {
             Order::Collect {
                 sampler, budget, ..
             } => {
-                on.driver.endpoint_mut().set_policy(Box::new(sampler));
+                on.driver.endpoint_mut().set_policy(sampler);
                 on.restart(Pilot::Policy);
                 flight_budget = Some(budget);
             }
@@ -700,7 +700,7 @@ async fn online(a: &AdaptArgs, s: Setup) -> Result<ExitCode> {
                         return Ok(stop_early(other, session.reports().len(), session.pairs()))
                     }
                 }
-                on.driver.endpoint_mut().set_policy(Box::new(policy));
+                on.driver.endpoint_mut().set_policy(policy);
                 on.restart(Pilot::Policy);
                 let mut sc = Scorer::default();
                 let ended = on

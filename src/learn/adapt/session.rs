@@ -61,7 +61,7 @@ pub enum Order {
         /// Inner step (0-based).
         k: u32,
         /// The stochastic policy to fly.
-        sampler: Sampler,
+        sampler: Box<Sampler>,
         /// Transitions to collect.
         budget: usize,
         /// First offline episode seed.
@@ -70,7 +70,7 @@ pub enum Order {
     /// Hand control back (the vehicle holds on its own controller) and run
     /// [`Work::run`], on any thread; give the result to
     /// [`Session::computed`].
-    Compute(Work),
+    Compute(Box<Work>),
     /// Fly `policy` (deterministic) on one whole episode from its start and
     /// give the outcome to [`Session::evaluated`]. Flights alternate
     /// between the original and the adapted policy, original first;
@@ -81,7 +81,7 @@ pub enum Order {
         /// Which policy flies.
         which: Choice,
         /// That policy.
-        policy: MlpPolicy,
+        policy: Box<MlpPolicy>,
     },
     /// The sequence is over: [`Session::finish`].
     Done,
@@ -95,10 +95,11 @@ pub struct Work {
 
 impl Work {
     /// Runs the inner step ([`Adapter::inner_step`]).
-    pub fn run(mut self) -> Computed {
-        let result = self.adapter.inner_step(&self.segments);
+    pub fn run(self: Box<Self>) -> Computed {
+        let mut this = *self;
+        let result = this.adapter.inner_step(&this.segments);
         Computed {
-            adapter: self.adapter,
+            adapter: this.adapter,
             result,
         }
     }
@@ -212,7 +213,7 @@ impl Session {
                 let ad = self.adapter.as_ref().expect("the adapter is home");
                 let order = Order::Collect {
                     k,
-                    sampler: ad.sampler(self.cfg.seed ^ (u64::from(k) << 32)),
+                    sampler: Box::new(ad.sampler(self.cfg.seed ^ (u64::from(k) << 32))),
                     budget: self.cfg.steps_per_inner,
                     episode_base: adapt_episode_base(self.cfg.seed, u64::from(k)),
                 };
@@ -222,7 +223,7 @@ impl Session {
             Phase::Compute(k, segments) => {
                 self.phase = Phase::Computing(k);
                 let adapter = self.adapter.take().expect("the adapter is home");
-                Some(Order::Compute(Work { adapter, segments }))
+                Some(Order::Compute(Box::new(Work { adapter, segments })))
             }
             Phase::Evaluate(flight) if flight < 2 * self.cfg.eval_flights => {
                 let which = if flight % 2 == 0 {
@@ -230,10 +231,10 @@ impl Session {
                 } else {
                     Choice::Adapted
                 };
-                let policy = match which {
+                let policy = Box::new(match which {
                     Choice::Original => self.original.policy(),
                     Choice::Adapted => self.adapted_policy().policy(),
-                };
+                });
                 self.phase = Phase::Evaluating(flight);
                 Some(Order::Evaluate {
                     flight,
@@ -386,7 +387,7 @@ pub fn drive_offline(
                 flight, mut policy, ..
             } => {
                 let seed = eval_seed + (flight / 2) as u64;
-                let o = evaluate_episode(&mut policy, |s| scenario.episode_params(s), seed);
+                let o = evaluate_episode(&mut *policy, |s| scenario.episode_params(s), seed);
                 session.evaluated(o, u64::from(o.length));
             }
             Order::Done => break,
@@ -452,7 +453,7 @@ mod tests {
                     mut policy,
                 } => {
                     seen.push(format!("evaluate {flight} {which:?}"));
-                    let o = evaluate_episode(&mut policy, |x| sc.episode_params(x), 1000);
+                    let o = evaluate_episode(&mut *policy, |x| sc.episode_params(x), 1000);
                     s.evaluated(o, u64::from(o.length));
                 }
                 Order::Done => break,
