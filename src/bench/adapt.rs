@@ -2,7 +2,7 @@
 //! steps ([`crate::learn::adapt`]), the issue-6 budget being 10 s for K = 5
 //! on 2 cores.
 //!
-//! Each repeat builds an [`Adapter`] (discriminator pretraining and the
+//! Each repeat builds an [`Adapter`](crate::learn::adapt::Adapter) (discriminator pretraining and the
 //! first behaviour-cloning steps included) and runs K inner steps, each on
 //! a rollout of [`FLIGHT_STEPS_PER_INNER`] env steps flown by that step's
 //! sampler in the in-process SITL core. Only the adapter's calls are timed:

@@ -9,7 +9,7 @@
 //!   [`DEMO_EPISODES`] episodes on demo seeds ([`demo_seed_base`]);
 //! * the **meta-policy** (`--policy`, default `policies/meta-default.json`, the memoryless paper reproduction whose figures `docs/adaptation.md` reports; the shipped history policy is measured by `experiment generalise`) is
 //!   evaluated unadapted and after K = 1, 3, 5 inner steps of
-//!   [`Adapter`] with [`AdaptConfig::default`], each step flying
+//!   [`Adapter`](crate::learn::adapt::Adapter) with [`AdaptConfig::default`], each step flying
 //!   [`FLIGHT_STEPS_PER_INNER`] env steps (12 s at 60 Hz: 60 s over K = 5)
 //!   on adaptation seeds ([`adapt_episode_base`]);
 //! * **keep-the-better**: [`choose`] between the unadapted and the K = 5
