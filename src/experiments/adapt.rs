@@ -794,23 +794,9 @@ mod tests {
     /// once.
     #[test]
     fn an_unwritable_output_prints_its_cause_once() {
-        let dir = tempfile::tempdir().unwrap();
-        let file = dir.path().join("a-file");
-        std::fs::write(&file, "").unwrap();
-        let out_dir = file.join("results");
-        let cause = std::fs::create_dir_all(&out_dir).unwrap_err().to_string();
-        let o = Options {
-            quick: true,
-            seeds: None,
-            out_dir,
-            expert: dir.path().join("expert.json"),
-            policy: None,
-            threads: 1,
-        };
+        let (_dir, o, cause) = super::super::figures::unwritable_output();
         let e = run(&o, &mut |_| {}).unwrap_err();
         assert!(matches!(e, AdaptExperimentError::Io { .. }), "{e}");
-        let chain = format!("{:#}", anyhow::Error::new(e));
-        assert_eq!(chain.matches(&cause).count(), 1, "{chain}");
-        assert!(chain.contains("a-file/results"), "{chain}");
+        super::super::figures::assert_cause_once(e, &cause);
     }
 }

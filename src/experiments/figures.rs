@@ -1118,6 +1118,35 @@ fn fig9(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Report, ExperimentErro
     Ok(r)
 }
 
+/// Options whose output directory lies under a regular file (so creating
+/// it fails), with the OS error that gives; for the error-chain tests.
+#[cfg(test)]
+pub(crate) fn unwritable_output() -> (tempfile::TempDir, Options, String) {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("a-file");
+    std::fs::write(&file, "").unwrap();
+    let out_dir = file.join("results");
+    let cause = std::fs::create_dir_all(&out_dir).unwrap_err().to_string();
+    let o = Options {
+        quick: true,
+        seeds: None,
+        out_dir,
+        expert: dir.path().join("expert.json"),
+        policy: None,
+        threads: 1,
+    };
+    (dir, o, cause)
+}
+
+/// The chain as `metafly` prints it (`error: {:#}`) names `cause` once
+/// and the output directory.
+#[cfg(test)]
+pub(crate) fn assert_cause_once(e: impl std::error::Error + Send + Sync + 'static, cause: &str) {
+    let chain = format!("{:#}", anyhow::Error::new(e));
+    assert_eq!(chain.matches(cause).count(), 1, "{chain}");
+    assert!(chain.contains("a-file/results"), "{chain}");
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1126,24 +1155,10 @@ mod tests {
     /// once.
     #[test]
     fn an_unwritable_output_prints_its_cause_once() {
-        let dir = tempfile::tempdir().unwrap();
-        let file = dir.path().join("a-file");
-        std::fs::write(&file, "").unwrap();
-        let out_dir = file.join("results");
-        let cause = std::fs::create_dir_all(&out_dir).unwrap_err().to_string();
-        let o = Options {
-            quick: true,
-            seeds: None,
-            out_dir,
-            expert: dir.path().join("expert.json"),
-            policy: None,
-            threads: 1,
-        };
+        let (_dir, o, cause) = unwritable_output();
         let e = run("fig9", &o, &mut |_| {}).unwrap_err();
         assert!(matches!(e, ExperimentError::Io { .. }), "{e}");
-        let chain = format!("{:#}", anyhow::Error::new(e));
-        assert_eq!(chain.matches(&cause).count(), 1, "{chain}");
-        assert!(chain.contains("a-file/results"), "{chain}");
+        assert_cause_once(e, &cause);
     }
 
     #[test]
