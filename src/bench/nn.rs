@@ -53,9 +53,9 @@ pub struct NnReport {
     pub inference_ns: Vec<(Activation, Backend, f64)>,
     /// `(activation, ns per MlpPolicy::act)`: normalise + forward + clip.
     pub policy_act_ns: Vec<(Activation, f64)>,
-    /// `(history length, hidden widths, activation, ns per MlpPolicy::act)`
+    /// `(history layout, hidden widths, activation, ns per MlpPolicy::act)`
     /// of history policies: features + normalise + forward + clip + record.
-    pub history_act_ns: Vec<(usize, Vec<usize>, Activation, f64)>,
+    pub history_act_ns: Vec<(HistorySpec, Vec<usize>, Activation, f64)>,
     /// nalgebra static-matrix forward with `f32::tanh` \[ns\].
     pub nalgebra_tanh_ns: f64,
     /// nalgebra static-matrix forward with relu \[ns\].
@@ -236,12 +236,12 @@ pub fn run() -> NnReport {
         }
     }
 
-    for (len, hidden, act) in [
-        (8, vec![64, 64], Activation::Tanh),
-        (8, vec![128, 128], Activation::Relu),
-        (16, vec![128, 128], Activation::Relu),
+    for (spec, hidden, act) in [
+        (HistorySpec::new(8), vec![64, 64], Activation::Tanh),
+        (HistorySpec::new(8), vec![128, 128], Activation::Relu),
+        (HistorySpec::with_mean(8), vec![128, 128], Activation::Relu),
+        (HistorySpec::new(16), vec![128, 128], Activation::Relu),
     ] {
-        let spec = HistorySpec::new(len);
         let ac = ActorCritic::mlp(spec.input_dim(), &hidden, 2, act).expect("sizes");
         let p: Vec<f32> = ac.init(0.0, &mut rng);
         let norm = Normaliser::identity_dim(spec.input_dim());
@@ -251,7 +251,7 @@ pub fn run() -> NnReport {
             black_box(policy.act(black_box(&obs[i & 255])));
             i += 1;
         });
-        report.history_act_ns.push((len, hidden, act, ns));
+        report.history_act_ns.push((spec, hidden, act, ns));
     }
 
     let mlp = Mlp::new(&[8, 64, 64, 2], Activation::Tanh).expect("sizes");
@@ -349,14 +349,16 @@ impl fmt::Display for NnReport {
                 ns
             )?;
         }
-        for (len, hidden, act, ns) in &self.history_act_ns {
+        for (spec, hidden, act, ns) in &self.history_act_ns {
             let sizes: Vec<String> = hidden.iter().map(|h| h.to_string()).collect();
             writeln!(
                 f,
-                "  {:<5} best      MlpPolicy::act         {:>8.1} ns  (history {len}: {}-{}-2 actor, features + normalise + forward + clip + record)",
+                "  {:<5} best      MlpPolicy::act         {:>8.1} ns  (history {} {}: {}-{}-2 actor, features + normalise + forward + clip + record)",
                 format!("{act:?}"),
                 ns,
-                HistorySpec::new(*len).input_dim(),
+                spec.layout(),
+                spec.len,
+                spec.input_dim(),
                 sizes.join("-")
             )?;
         }

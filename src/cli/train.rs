@@ -279,7 +279,7 @@ fn ppo(a: PpoArgs) -> Result<ExitCode> {
     cfg.validate().map_err(anyhow::Error::msg)?;
     // The file's layout wins over the schedule's default of 0; a
     // configuration that asks for another length is a mistake.
-    cfg.history = history_of_init(&a.init, cfg.history)?;
+    history_of_init(&a.init, &mut cfg.history, &mut cfg.history_mean)?;
     let spec = RunSpec {
         init: load_init(&a.init, "PPO")?,
         learner: Learner::Ppo { cfg, scenario, mix },
@@ -640,19 +640,25 @@ fn load_init(path: &Option<PathBuf>, what: &str) -> Result<Option<Start>> {
     Ok(Some(Start::of_file(&f)))
 }
 
-/// The history length a learner trains with: the `--init` file's, which a
+/// The history layout a learner trains with: the `--init` file's, which a
 /// configuration may repeat but not contradict; else the configuration's.
-fn history_of_init(init: &Option<PathBuf>, configured: usize) -> Result<usize> {
+/// Written back into the configuration's `history` and `history_mean`.
+fn history_of_init(init: &Option<PathBuf>, len: &mut usize, mean: &mut bool) -> Result<()> {
     let Some(p) = init else {
-        return Ok(configured);
+        return Ok(());
     };
-    let h = PolicyFile::load(p)?.history().len;
+    let h = PolicyFile::load(p)?.history();
     anyhow::ensure!(
-        configured == 0 || configured == h,
-        "{}: reads a history of {h} steps but the configuration asks for {configured}",
-        p.display()
+        (*len == 0 || *len == h.len) && (!*mean || h.mean),
+        "{}: reads a history of {} steps in layout {} but the configuration asks for {} steps{}",
+        p.display(),
+        h.len,
+        h.layout(),
+        len,
+        if *mean { " with the mean action" } else { "" }
     );
-    Ok(h)
+    (*len, *mean) = (h.len, h.mean);
+    Ok(())
 }
 
 fn load_demos(path: &std::path::Path, keep: Option<usize>) -> Result<metafly::learn::demos::Demos> {
@@ -694,7 +700,7 @@ fn gail(a: GailArgs) -> Result<ExitCode> {
         &a.run.config,
     )?;
     cfg.gail.validate()?;
-    cfg.ppo.history = history_of_init(&a.run.init, cfg.ppo.history)?;
+    history_of_init(&a.run.init, &mut cfg.ppo.history, &mut cfg.ppo.history_mean)?;
     let history = cfg.ppo.history_spec();
     let max_steps = scenario.params.mdp.max_steps;
     let expert = match (&a.demo.demos, &a.demo.expert) {
@@ -743,7 +749,7 @@ fn reptile(a: ReptileArgs) -> Result<ExitCode> {
     let scenario = scenario_arg(&a.run.scenario).context("loading the scenario")?;
     let mut cfg = read_overlay(ReptileConfig::reptile(), &a.run.config)?;
     apply_meta_args(&mut cfg, &a.meta);
-    cfg.ppo.history = history_of_init(&a.run.init, cfg.ppo.history)?;
+    history_of_init(&a.run.init, &mut cfg.ppo.history, &mut cfg.ppo.history_mean)?;
     cfg.validate()?;
     let dist = TaskDistribution::new(scenario.clone(), cfg.zone_fraction);
     run_learner(&a.run, Learner::Reptile { cfg, dist }, scenario)
@@ -755,7 +761,7 @@ fn reptile_gail(a: ReptileGailArgs) -> Result<ExitCode> {
     let scenario = scenario_arg(&a.run.scenario).context("loading the scenario")?;
     let mut cfg = read_overlay(ReptileConfig::reptile_gail(), &a.run.config)?;
     apply_meta_args(&mut cfg, &a.meta);
-    cfg.ppo.history = history_of_init(&a.run.init, cfg.ppo.history)?;
+    history_of_init(&a.run.init, &mut cfg.ppo.history, &mut cfg.ppo.history_mean)?;
     cfg.validate()?;
     let history = cfg.ppo.history_spec();
     let pool = match (&a.demo.demos, &a.demo.expert) {

@@ -153,6 +153,7 @@ impl MetaRecipe {
         reptile.ppo.hidden = distill.hidden.clone();
         reptile.ppo.activation = distill.activation;
         reptile.ppo.history = distill.history;
+        reptile.ppo.history_mean = distill.history_mean;
         reptile.validate().map_err(|e| invalid(e.to_string()))?;
         if f.distill_steps == 0 || f.meta_steps == 0 || f.demo_tasks == 0 || f.demo_episodes == 0 {
             return Err(invalid(

@@ -123,6 +123,9 @@ pub struct DistillConfig {
     /// Past steps the student sees (`H` of [`crate::policy::history`]; 0 =
     /// memoryless, a `metafly-policy/1` file).
     pub history: usize,
+    /// Also read the mean applied action (layout `drone2d-hist/2`,
+    /// [`crate::policy::history`]); needs `history ≥ 1`.
+    pub history_mean: bool,
     /// Probability per step that an env's history is forgotten mid-episode,
     /// so that the student also flies well right after the companion resets
     /// it (a gap in the states, a hand-back).
@@ -160,6 +163,7 @@ impl Default for DistillConfig {
             saturation_aware: true,
             normalise_every: 0,
             history: 0,
+            history_mean: false,
             history_reset_prob: 0.0,
             fit_value: true,
             gamma: 0.99,
@@ -223,12 +227,18 @@ impl DistillConfig {
                 self.history
             ));
         }
+        if self.history_mean && self.history == 0 {
+            return err("history_mean needs history >= 1".into());
+        }
         Ok(())
     }
 
     /// The history layout of the student's inputs.
     pub fn history_spec(&self) -> HistorySpec {
-        HistorySpec::new(self.history)
+        HistorySpec {
+            len: self.history,
+            mean: self.history_mean,
+        }
     }
 
     /// The actor-critic architecture of this configuration.

@@ -114,6 +114,9 @@ pub struct PpoConfig {
     /// memoryless). Every lane keeps its own [`History`](crate::policy::history::History), broken after an
     /// episode's first step as evaluation and flight break it.
     pub history: usize,
+    /// Also read the mean applied action (layout `drone2d-hist/2`,
+    /// [`crate::policy::history`]); needs `history ≥ 1`.
+    pub history_mean: bool,
 }
 
 impl Default for PpoConfig {
@@ -157,6 +160,7 @@ impl PpoConfig {
             bound_coef: 0.0,
             bound: 1.0,
             history: 0,
+            history_mean: false,
         }
     }
 
@@ -247,12 +251,18 @@ impl PpoConfig {
                 self.history
             ));
         }
+        if self.history_mean && self.history == 0 {
+            return Err("history_mean needs history >= 1".into());
+        }
         Ok(())
     }
 
     /// The history layout of the policy's inputs.
     pub fn history_spec(&self) -> HistorySpec {
-        HistorySpec::new(self.history)
+        HistorySpec {
+            len: self.history,
+            mean: self.history_mean,
+        }
     }
 
     /// The actor-critic architecture of this configuration.

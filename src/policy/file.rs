@@ -6,7 +6,7 @@
 //! {
 //!   "format": "metafly-policy/1",            ("metafly-policy/2" with a history)
 //!   "obs_layout": "drone2d-obs/1",            (must equal crate::sim::OBS_LAYOUT)
-//!   "history": { "len": 8, "layout": "drone2d-hist/1" },   (version 2 only, required there)
+//!   "history": { "len": 8, "layout": "drone2d-hist/2" },   (version 2 only, required there)
 //!   "action_mapping": "a in [-1,1]^2 -> ...",  (must equal ACTION_MAPPING)
 //!   "actor":  { "sizes": [8, 64, 64, 2], "activation": "tanh",
 //!               "layers": [ { "inputs": 8, "outputs": 64,
@@ -23,7 +23,8 @@
 //! **Versions.** Version 2 adds the `history` field: the policy's inputs
 //! are the current observation and the last `len` steps
 //! ([`super::history`]), so the actor, critic and normaliser have
-//! `8 + 10·len` inputs. A memoryless policy is written as version 1, exactly
+//! `8 + 10·len` inputs (`drone2d-hist/1`), or `10 + 10·len` when the layout
+//! also reads the mean applied action (`drone2d-hist/2`). A memoryless policy is written as version 1, exactly
 //! as before, so every version-1 file loads, flies, adapts and saves
 //! unchanged; this build reads both.
 //!
@@ -41,7 +42,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use serde::{Deserialize, Serialize};
 use serde_json::ser::{CompactFormatter, Formatter};
 
-use super::history::{HistorySpec, HISTORY_LAYOUT, HISTORY_MAX};
+use super::history::{HistorySpec, HISTORY_LAYOUT, HISTORY_LAYOUT_MEAN, HISTORY_MAX};
 use super::mlp_policy::MlpPolicy;
 use super::normaliser::{Normaliser, NormaliserError};
 use crate::nn::{Activation, ActorCritic, Mlp};
@@ -133,7 +134,7 @@ pub enum PolicyFileError {
     UnexpectedHistory,
     /// A history laid out differently from this build's.
     #[error(
-        "field \"history.layout\": \"{found}\" does not match this build's \"{HISTORY_LAYOUT}\""
+        "field \"history.layout\": \"{found}\" is not one of this build's \"{HISTORY_LAYOUT}\" and \"{HISTORY_LAYOUT_MEAN}\""
     )]
     HistoryLayout {
         /// The file's layout.
@@ -361,7 +362,7 @@ impl PolicyFile {
                 POLICY_FORMAT_V2,
                 Some(HistoryRepr {
                     len: self.history.len,
-                    layout: HISTORY_LAYOUT.into(),
+                    layout: self.history.layout().into(),
                 }),
             )
         };
@@ -420,13 +421,15 @@ impl PolicyFile {
             (1, Some(_)) => return Err(PolicyFileError::UnexpectedHistory),
             (_, None) => return Err(PolicyFileError::MissingHistory),
             (_, Some(h)) => {
-                if h.layout != HISTORY_LAYOUT {
-                    return Err(PolicyFileError::HistoryLayout { found: h.layout });
-                }
+                let mean = match h.layout.as_str() {
+                    HISTORY_LAYOUT => false,
+                    HISTORY_LAYOUT_MEAN => true,
+                    _ => return Err(PolicyFileError::HistoryLayout { found: h.layout }),
+                };
                 if h.len == 0 || h.len > HISTORY_MAX {
                     return Err(PolicyFileError::HistoryLength { len: h.len });
                 }
-                HistorySpec::new(h.len)
+                HistorySpec { len: h.len, mean }
             }
         };
         let inputs = history.input_dim();
@@ -909,8 +912,12 @@ mod tests {
 
     /// A version-2 sample: 2×32 tanh over a history of `len` steps.
     fn history_file(len: usize) -> PolicyFile {
+        spec_file(HistorySpec::new(len))
+    }
+
+    /// A version-2 sample: 2×32 tanh over the history layout `spec`.
+    fn spec_file(spec: HistorySpec) -> PolicyFile {
         let mut rng = ChaCha8Rng::seed_from_u64(23);
-        let spec = HistorySpec::new(len);
         let d = spec.input_dim();
         let model = ActorCritic::mlp(d, &[32, 32], ACT_DIM, Activation::Tanh).unwrap();
         let params: Vec<f32> = model.init(-0.5, &mut rng);
@@ -945,6 +952,26 @@ mod tests {
         assert_eq!(v1.history(), HistorySpec::NONE);
         assert!(v1.to_json().contains("\"format\": \"metafly-policy/1\""));
         assert!(!v1.to_json().contains("\"history\""));
+    }
+
+    #[test]
+    fn the_mean_layout_round_trips_and_a_layout_that_does_not_fit_is_refused() {
+        let f = spec_file(HistorySpec::with_mean(4));
+        let text = f.to_json();
+        let v: Value = serde_json::from_str(&text).unwrap();
+        assert_eq!(v["history"], json!({"len": 4, "layout": "drone2d-hist/2"}));
+        let g = PolicyFile::from_json(text.as_bytes()).unwrap();
+        assert_eq!(g.history(), HistorySpec::with_mean(4));
+        assert_eq!(g.to_json(), text);
+        // The same network declared as the window-only layout: 2 inputs short.
+        let mut v = v;
+        v["history"]["layout"] = json!(HISTORY_LAYOUT);
+        let e = PolicyFile::from_json(serde_json::to_string(&v).unwrap().as_bytes()).unwrap_err();
+        assert!(
+            matches!(&e, PolicyFileError::Architecture { net: "actor", .. }),
+            "{e}"
+        );
+        assert!(e.to_string().contains("48 history inputs"), "{e}");
     }
 
     #[test]

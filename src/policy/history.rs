@@ -30,6 +30,19 @@
 //! policy's first command. `H = 0` is the memoryless layout: the input is
 //! `o_t` alone, exactly as in `metafly-policy/1` files.
 //!
+//! # Layout `drone2d-hist/2`
+//!
+//! `drone2d-hist/1` followed by two values, `ā` (rear, front): the mean of
+//! the actions applied since the history was last reset, exponentially
+//! weighted with a time constant of [`MEAN_STEPS`] steps (0.5 s), bias-
+//! corrected so that it is a true mean from the first step; [`PAD_ACTION`]
+//! before any. The window above is too short to tell a heavy drone from a
+//! light one through noisy velocities, but whatever thrust holds the drone
+//! still *is* its hover thrust: at any equilibrium `ā` equals it, per
+//! motor, whatever the mass, motor gains or wind. A policy that flies
+//! `ā` plus a correction towards the target has integral action, and
+//! learns it from labels of the true dynamics.
+//!
 //! **Only control periods.** Every entry is one 60 Hz step whose command
 //! the motors really followed. The env runs the throw and its motor-off
 //! fall inside an episode's first `step`, so training and evaluation break
@@ -44,6 +57,12 @@ use crate::sim::{Action, Obs, ACT_DIM, OBS_DIM};
 /// Name of the input layout written into policy files with a history.
 pub const HISTORY_LAYOUT: &str = "drone2d-hist/1";
 
+/// Name of the layout that also reads the mean applied action.
+pub const HISTORY_LAYOUT_MEAN: &str = "drone2d-hist/2";
+
+/// Time constant of the mean applied action of `drone2d-hist/2` \[steps\].
+pub const MEAN_STEPS: f64 = 30.0;
+
 /// Longest history a policy file may declare (inputs grow by 10 per step;
 /// 64 steps ≈ 1.07 s at 60 Hz, far beyond the slowest motor lag accepted).
 pub const HISTORY_MAX: usize = 64;
@@ -56,31 +75,56 @@ pub const PAD_ACTION: Action = [-1.0; ACT_DIM];
 pub struct HistorySpec {
     /// Past steps kept (`H`; 0 = memoryless).
     pub len: usize,
+    /// `drone2d-hist/2`: the inputs end with the mean applied action.
+    pub mean: bool,
 }
 
 impl HistorySpec {
     /// The memoryless layout (`H = 0`).
-    pub const NONE: HistorySpec = HistorySpec { len: 0 };
+    pub const NONE: HistorySpec = HistorySpec {
+        len: 0,
+        mean: false,
+    };
 
-    /// A history of `len` steps.
+    /// A `drone2d-hist/1` history of `len` steps.
     pub fn new(len: usize) -> HistorySpec {
-        HistorySpec { len }
+        HistorySpec { len, mean: false }
     }
 
-    /// Network inputs of this layout: `8 + 10·H`.
+    /// A `drone2d-hist/2` history of `len` steps (`len ≥ 1`).
+    pub fn with_mean(len: usize) -> HistorySpec {
+        HistorySpec { len, mean: true }
+    }
+
+    /// Network inputs of this layout: `8 + 10·H`, plus 2 with the mean.
     pub fn input_dim(&self) -> usize {
-        OBS_DIM + self.len * (OBS_DIM + ACT_DIM)
+        OBS_DIM + self.len * (OBS_DIM + ACT_DIM) + if self.mean { ACT_DIM } else { 0 }
     }
 
     /// True for `H = 0`.
     pub fn is_none(&self) -> bool {
-        self.len == 0
+        self.len == 0 && !self.mean
     }
 
-    /// The layout whose inputs number `dim` (`8 + 10·H`), if any.
+    /// The layout's name in policy files.
+    pub fn layout(&self) -> &'static str {
+        if self.mean {
+            HISTORY_LAYOUT_MEAN
+        } else {
+            HISTORY_LAYOUT
+        }
+    }
+
+    /// The layout whose inputs number `dim` (`8 + 10·H`, or `10 + 10·H`
+    /// with the mean), if any: the two never share a count.
     pub fn of_input_dim(dim: usize) -> Option<HistorySpec> {
         let rest = dim.checked_sub(OBS_DIM)?;
-        (rest % (OBS_DIM + ACT_DIM) == 0).then_some(HistorySpec::new(rest / (OBS_DIM + ACT_DIM)))
+        let per = OBS_DIM + ACT_DIM;
+        match rest % per {
+            0 => Some(HistorySpec::new(rest / per)),
+            r if r == ACT_DIM && rest / per > 0 => Some(HistorySpec::with_mean(rest / per)),
+            _ => None,
+        }
     }
 }
 
@@ -94,6 +138,10 @@ pub struct History {
     head: usize,
     /// Entries held (≤ H).
     filled: usize,
+    /// Mean applied action since the last reset (`drone2d-hist/2`).
+    mean: [f64; ACT_DIM],
+    /// Its bias-correction weight, `Σ λ^k` (0 = no action yet).
+    weight: f64,
 }
 
 impl History {
@@ -105,6 +153,8 @@ impl History {
             actions: vec![PAD_ACTION; spec.len],
             head: 0,
             filled: 0,
+            mean: [0.0; ACT_DIM],
+            weight: 0.0,
         }
     }
 
@@ -121,10 +171,19 @@ impl History {
     /// Forgets the past (new episode, mode change, lost link).
     pub fn reset(&mut self) {
         self.filled = 0;
+        self.weight = 0.0;
     }
 
     /// Records that `action` was applied after observing `obs`.
     pub fn push(&mut self, obs: &Obs, action: Action) {
+        if self.spec.mean {
+            // Bias-corrected exponential mean: a true mean of the actions
+            // seen until about MEAN_STEPS of them, then a moving one.
+            self.weight = self.weight * (1.0 - 1.0 / MEAN_STEPS) + 1.0;
+            for (m, &a) in self.mean.iter_mut().zip(&action) {
+                *m += (a as f64 - *m) / self.weight;
+            }
+        }
         let h = self.spec.len;
         if h == 0 {
             return;
@@ -157,6 +216,14 @@ impl History {
                 row[..OBS_DIM].fill(0.0);
                 row[OBS_DIM] = PAD_ACTION[0] as f64;
                 row[OBS_DIM + 1] = PAD_ACTION[1] as f64;
+            }
+        }
+        if self.spec.mean {
+            let tail = &mut out[OBS_DIM + h * (OBS_DIM + ACT_DIM)..];
+            if self.weight > 0.0 {
+                tail.copy_from_slice(&self.mean);
+            } else {
+                tail.copy_from_slice(&PAD_ACTION.map(f64::from));
             }
         }
     }
@@ -315,6 +382,44 @@ mod tests {
     }
 
     #[test]
+    fn the_mean_layout_ends_with_the_mean_applied_action() {
+        let spec = HistorySpec::with_mean(2);
+        assert_eq!(spec.input_dim(), 30);
+        assert_eq!(spec.layout(), HISTORY_LAYOUT_MEAN);
+        assert_eq!(HistorySpec::of_input_dim(30), Some(spec));
+        assert_eq!(HistorySpec::of_input_dim(10), None, "a mean needs a window");
+        let mut h = History::new(spec);
+        let mut out = vec![f64::NAN; 30];
+        h.features(&o(0.0), &mut out);
+        assert_eq!(&out[28..], &[-1.0, -1.0], "no action yet: padding");
+        // The window part is drone2d-hist/1's, unchanged.
+        let mut plain = History::new(HistorySpec::new(2));
+        let mut want = vec![0.0; 28];
+        // Bias-corrected: a true mean of the first steps.
+        h.push(&o(0.1), [0.5, -0.5]);
+        plain.push(&o(0.1), [0.5, -0.5]);
+        h.features(&o(0.2), &mut out);
+        assert_eq!(&out[28..], &[0.5, -0.5]);
+        h.push(&o(0.2), [0.0, 0.5]);
+        plain.push(&o(0.2), [0.0, 0.5]);
+        h.features(&o(0.3), &mut out);
+        plain.features(&o(0.3), &mut want);
+        assert_eq!(&out[..28], &want[..]);
+        let l = 1.0 - 1.0 / MEAN_STEPS;
+        let w = [(0.5 * l + 0.0) / (l + 1.0), (-0.5 * l + 0.5) / (l + 1.0)];
+        assert!((out[28] - w[0]).abs() < 1e-12 && (out[29] - w[1]).abs() < 1e-12);
+        // A held action becomes the mean, long after the window forgot it.
+        for _ in 0..400 {
+            h.push(&o(0.3), [0.3, 0.6]);
+        }
+        h.features(&o(0.3), &mut out);
+        assert!((out[28] - 0.3).abs() < 1e-6 && (out[29] - 0.6).abs() < 1e-6);
+        h.reset();
+        h.features(&o(0.3), &mut out);
+        assert_eq!(&out[28..], &[-1.0, -1.0], "a reset forgets the mean too");
+    }
+
+    #[test]
     fn the_ring_keeps_only_the_last_steps_and_reset_forgets() {
         let mut h = History::new(HistorySpec::new(2));
         for k in 0..5 {
@@ -336,9 +441,14 @@ mod tests {
 
     #[test]
     fn a_replayed_sequence_gives_the_inputs_flown() {
+        for spec in [HistorySpec::new(3), HistorySpec::with_mean(3)] {
+            replays_as_flown(spec);
+        }
+    }
+
+    fn replays_as_flown(spec: HistorySpec) {
         // Fly two short episodes through a History as evaluation does
         // (break after the first step), with a gap in the second.
-        let spec = HistorySpec::new(3);
         let obs: Vec<Obs> = (0..9).map(|k| o(k as f64 / 10.0)).collect();
         let acts: Vec<Action> = (0..9).map(|k| [k as f32 / 9.0, 2.0]).collect();
         let idx = [

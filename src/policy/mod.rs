@@ -11,7 +11,7 @@ pub mod normaliser;
 pub use file::{
     PolicyFile, PolicyFileError, Provenance, ACTION_MAPPING, POLICY_FORMAT, POLICY_FORMAT_V2,
 };
-pub use history::{History, HistoryLanes, HistorySpec, HISTORY_LAYOUT};
+pub use history::{History, HistoryLanes, HistorySpec, HISTORY_LAYOUT, HISTORY_LAYOUT_MEAN};
 pub use mlp_policy::MlpPolicy;
 pub use normaliser::{Normaliser, NormaliserError, RunningStats, NORM_CLIP, NORM_EPS};
 

@@ -1259,6 +1259,10 @@ impl Adapter {
         let pad = PAD_ACTION.map(f64::from);
         let is_pad = |e: &[f64]| e[..OBS_DIM].iter().all(|&v| v == 0.0) && e[OBS_DIM..] == pad;
         let n = s.obs.len();
+        // The window ends here; the means, if any, follow it.
+        let w_end = OBS_DIM + h * E;
+        let mut empty = vec![0.0; d];
+        crate::policy::History::new(self.history).features(&[0.0; OBS_DIM], &mut empty);
         let rows: Vec<&[f64]> = s.inputs.chunks_exact(d).collect();
         let name = |k: usize| {
             if k < n {
@@ -1284,8 +1288,10 @@ impl Adapter {
             let continued = (0..OBS_DIM).all(|i| newest[i] == obs[i] - prev_obs[i])
                 && (0..ACT_DIM)
                     .all(|i| newest[OBS_DIM + i] == f64::from(prev_a[i].clamp(-1.0, 1.0)))
-                && row[OBS_DIM + E..] == prev[OBS_DIM..d - E];
-            let reset = row[OBS_DIM..].chunks_exact(E).all(is_pad);
+                && row[OBS_DIM + E..w_end] == prev[OBS_DIM..w_end - E];
+            // A reset also forgets the means (drone2d-hist/2).
+            let reset = row[OBS_DIM..w_end].chunks_exact(E).all(is_pad)
+                && row[w_end..] == empty[w_end..];
             if continued || reset {
                 Ok(())
             } else {
