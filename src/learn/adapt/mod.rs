@@ -1290,8 +1290,8 @@ impl Adapter {
                     .all(|i| newest[OBS_DIM + i] == f64::from(prev_a[i].clamp(-1.0, 1.0)))
                 && row[OBS_DIM + E..w_end] == prev[OBS_DIM..w_end - E];
             // A reset also forgets the means (drone2d-hist/2).
-            let reset = row[OBS_DIM..w_end].chunks_exact(E).all(is_pad)
-                && row[w_end..] == empty[w_end..];
+            let reset =
+                row[OBS_DIM..w_end].chunks_exact(E).all(is_pad) && row[w_end..] == empty[w_end..];
             if continued || reset {
                 Ok(())
             } else {
