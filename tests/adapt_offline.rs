@@ -3,11 +3,11 @@
 //! must improve its return (the experiment's own check), and write its
 //! table, CSV and plot.
 
-use crate::helpers::{self, exclusive};
+use crate::helpers::{self, shared};
 
 #[test]
 fn quick_adapt_experiment_improves_the_return_on_a_shifted_scenario() {
-    let _machine = exclusive();
+    let _machine = shared();
     let dir = helpers::tempdir();
     let out = dir.path().join("results");
     let o = helpers::metafly()
@@ -65,7 +65,7 @@ fn adapt_experiment_refuses_a_missing_policy_file() {
 
 #[test]
 fn bench_adapt_runs_and_reports_the_budget() {
-    let _machine = exclusive();
+    let _machine = shared();
     let o = helpers::metafly()
         .current_dir(helpers::root())
         .args(["bench", "adapt", "--repeats", "1", "--scenario", "windy"])

@@ -1,11 +1,11 @@
 //! Runs one `--quick` experiment through the real binary: Fig. 9/10 (PCA of
 //! visited states), with no expert file so that it also trains its own.
 
-use crate::helpers::{self, exclusive};
+use crate::helpers::{self, shared};
 
 #[test]
 fn quick_fig9_writes_its_figures_and_passes_its_check() {
-    let _machine = exclusive();
+    let _machine = shared();
     let dir = helpers::tempdir();
     let out = dir.path().join("results");
     let missing = dir.path().join("absent.json");

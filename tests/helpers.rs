@@ -14,20 +14,23 @@
 //! share the machine with just anything: real-time flights whose
 //! assertions or deadlines depend on the scheduler (latency under a flood,
 //! the soak, a link loss, Ctrl-C, real-time record and signing refusals,
-//! the lockstep start-up figure, the stream transports), and tests that
-//! keep every core busy (building and testing the Python package, the
-//! quick experiments and adaptation).
+//! the lockstep start-up figure, the stream transports). Tests that keep
+//! every core busy but assert nothing about time (building and testing the
+//! Python package, the quick experiments and adaptation) must not run
+//! beside those, but may run beside each other and beside lockstep
+//! flights: holding the whole machine for them left a core idle through
+//! their single-threaded phases (a cold wheel build, pip, pytest).
 //!
 //! A lock in the process orders them (a lock rather than a second
 //! binary or `--test-threads=1`: the quick tests still run in parallel,
 //! and the rule is visible at the top of each test):
 //!
-//! * [`exclusive`] (a write lock) for the timing-sensitive and the heavy
-//!   tests: while one runs, no other test holding either guard runs;
+//! * [`exclusive`] (a write lock) for the timing-sensitive tests: while one
+//!   runs, no other test holding either guard runs;
 //! * [`shared`] (a read lock) for the tests that load the machine but
-//!   tolerate load themselves (lockstep flights, fuzzing, the allocation
-//!   count's child process): they run beside each other, as they did in
-//!   their own binaries, but never beside an exclusive test;
+//!   tolerate load themselves (the heavy ones above, lockstep flights,
+//!   fuzzing, the allocation count's child process): they run beside each
+//!   other, but never beside an exclusive test;
 //! * none for quick tests (argument refusals, one short command).
 //!
 //! The lock ignores poisoning: a failed test must not fail the ones after it.

@@ -14,7 +14,7 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use crate::helpers::{exclusive, root, run, set_up_once};
+use crate::helpers::{root, run, set_up_once, shared};
 
 /// The venv's python, with the pinned requirements installed (set up under
 /// a lock directory; redone when the requirements file changes).
@@ -75,7 +75,7 @@ fn install_package(py: &Path) {
 
 #[test]
 fn the_python_package_test_suite_passes() {
-    let _machine = exclusive();
+    let _machine = shared();
     let py = venv_python();
     install_package(&py);
     let out = Command::new(&py)

@@ -112,7 +112,7 @@ pub struct AdaptArgs {
     #[arg(long, requires = "offline")]
     pub scenario: Option<String>,
     /// First episode seed of the offline evaluation.
-    #[arg(long, default_value_t = 1000)]
+    #[arg(long, default_value_t = metafly::learn::seeds::EVALUATION_SEED)]
     pub eval_seed: u64,
     /// Print one JSON summary on stdout at exit.
     #[arg(long)]
@@ -773,7 +773,7 @@ mod tests {
             tlog: None,
             offline: false,
             scenario: None,
-            eval_seed: 1000,
+            eval_seed: metafly::learn::seeds::EVALUATION_SEED,
             signing: link_opts::SigningArgs::default(),
             json: false,
             quiet: true,

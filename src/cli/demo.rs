@@ -40,7 +40,7 @@ pub struct DemoArgs {
     #[arg(long, default_value = "default")]
     pub scenario: String,
     /// Seed of the first episode.
-    #[arg(long, default_value_t = 1000)]
+    #[arg(long, default_value_t = metafly::learn::seeds::EVALUATION_SEED)]
     pub seed: u64,
     /// Directory for demo.tlog and demo.png (soak.csv with --soak).
     #[arg(long, default_value = "out/demo")]

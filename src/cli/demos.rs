@@ -26,7 +26,7 @@ pub struct DemosArgs {
     #[arg(long, default_value_t = 1000)]
     pub pairs: usize,
     /// Seed of the first episode; episode k uses seed + k (the episodes `metafly eval --seed` scores).
-    #[arg(long, default_value_t = 1000)]
+    #[arg(long, default_value_t = metafly::learn::seeds::EVALUATION_SEED)]
     pub seed: u64,
     /// Output file (.jsonl), written atomically.
     #[arg(long)]

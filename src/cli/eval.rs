@@ -23,7 +23,7 @@ pub struct EvalArgs {
     #[arg(long, default_value_t = 200)]
     pub episodes: usize,
     /// Seed of the first episode; episode i uses seed + i (Python's random.seed on the default scenario).
-    #[arg(long, default_value_t = 1000)]
+    #[arg(long, default_value_t = metafly::learn::seeds::EVALUATION_SEED)]
     pub seed: u64,
     /// Print one JSON object instead of a table.
     #[arg(long)]

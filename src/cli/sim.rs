@@ -20,7 +20,7 @@ pub enum SimCommand {
         #[arg(long, default_value = "default")]
         scenario: String,
         /// Seed of the first episode.
-        #[arg(long, default_value_t = 1000)]
+        #[arg(long, default_value_t = metafly::learn::seeds::EVALUATION_SEED)]
         seed: u64,
         /// Number of episodes.
         #[arg(long, default_value_t = 5)]

@@ -45,7 +45,7 @@ pub struct SitlArgs {
     #[arg(long, default_value = "default")]
     pub scenario: String,
     /// Seed of the first episode; episode k uses seed + k.
-    #[arg(long, default_value_t = 1000)]
+    #[arg(long, default_value_t = metafly::learn::seeds::EVALUATION_SEED)]
     pub seed: u64,
     /// Exit after this many finished episodes (0: never).
     #[arg(long, default_value_t = 0)]
