@@ -1,6 +1,9 @@
-//! The experiments of the paper's §5, one function each, writing CSV and
-//! PNG into an output directory and returning a [`Report`] (text lines and
-//! pass/fail checks that learning happened).
+//! The experiments of the paper's §5, writing CSV and PNG into an output
+//! directory and returning a [`Report`] (text lines and pass/fail checks
+//! that learning happened). Those of [`SWEEPABLE`] are a plan of
+//! independent runs and a merge of their records ([`plan`],
+//! [`run_planned`], [`merge`]), so that the runs can execute anywhere (the
+//! Python package's Ray sweep); [`run`] executes the same plan in order.
 //!
 //! Common setup: the env is `sitl/scenarios/default.toml` (the paper's
 //! drone2d env); the meta-learners' tasks are its target sub-zones
@@ -108,7 +111,10 @@ pub enum ExperimentError {
     #[error(transparent)]
     Plot(#[from] plot::PlotError),
     /// The experiment does not split into independent runs.
-    #[error("experiment {0:?} cannot be swept run by run (sweepable: fig11, fig12)")]
+    #[error(
+        "experiment {0:?} cannot be swept run by run (sweepable: {sweepable})",
+        sweepable = SWEEPABLE.join(", ")
+    )]
     NotSweepable(String),
     /// A run index past the plan's end.
     #[error("{experiment} has {runs} runs: there is no run {index}")]
@@ -130,10 +136,7 @@ pub fn run(name: &str, o: &Options, log: &mut dyn FnMut(&str)) -> Result<Report,
     std::fs::create_dir_all(&o.out_dir).map_err(|e| io_err(&o.out_dir, e))?;
     match name {
         "fig9" | "fig10" => fig9(o, log),
-        "fig11" | "fig12" => run_serial(name, o, log),
-        "table3" => table3(o, log),
-        "fig13" => fig13(o, log),
-        "fig14" => fig14(o, log),
+        "fig11" | "fig12" | "table3" | "fig13" | "fig14" => run_serial(name, o, log),
         other => Err(ExperimentError::Unknown(other.to_string())),
     }
 }
@@ -296,23 +299,50 @@ pub struct RunRecord {
 
 /// Experiments that [`plan`], [`run_planned`] and [`merge`] split into
 /// independent runs (the others run only whole, through [`run`]).
-pub const SWEEPABLE: [&str; 2] = ["fig11", "fig12"];
+pub const SWEEPABLE: [&str; 5] = ["fig11", "fig12", "table3", "fig13", "fig14"];
+
+/// One run of a [`Plan`] with everything [`run_one`] needs. Budget and
+/// evaluation are per run because table3's configurations differ in both
+/// (its evaluation interval is one meta-iteration of the run's `N`).
+struct PlannedRun {
+    label: String,
+    learner: Learner,
+    seed: u64,
+    /// Env steps of the run.
+    steps: u64,
+    eval: EvalSpec,
+}
+
+/// What a merge needs besides the run records: the parameters of the
+/// experiment's figures and tables, fixed when the plan is built.
+enum Merge {
+    /// Fig. 11; its bands span `0..=steps` env steps.
+    Fig11 { steps: u64 },
+    /// Fig. 12; its bands span `0..=steps` env steps.
+    Fig12 { steps: u64 },
+    /// Fig. 13 or 14 (see [`demo_plan`]).
+    Demos { steps: u64, title: &'static str },
+    /// Table 3: moving averages over `t_iters` meta-iterations, one row
+    /// per configuration of [`TABLE3_ROWS`].
+    Table3 { t_iters: usize },
+}
 
 /// An experiment's runs with their inputs, in serial order.
 struct Plan {
     name: &'static str,
-    /// Env steps per run.
-    steps: u64,
-    eval: EvalSpec,
-    runs: Vec<(String, Learner, u64)>,
+    runs: Vec<PlannedRun>,
     /// Report lines that precede the merged results.
     lines: Vec<String>,
+    merge: Merge,
 }
 
 fn build_plan(name: &str, o: &Options, log: &mut dyn FnMut(&str)) -> Result<Plan, ExperimentError> {
     match name {
         "fig11" => fig11_plan(o, log),
         "fig12" => fig12_plan(o, log),
+        "table3" => table3_plan(o, log),
+        "fig13" => fig13_plan(o, log),
+        "fig14" => fig14_plan(o, log),
         other => Err(ExperimentError::NotSweepable(other.to_string())),
     }
 }
@@ -328,11 +358,11 @@ pub fn plan(
     Ok(p.runs
         .iter()
         .enumerate()
-        .map(|(index, (label, _, seed))| RunSpec {
+        .map(|(index, r)| RunSpec {
             experiment: p.name.to_string(),
             index,
-            label: label.clone(),
-            seed: *seed,
+            label: r.label.clone(),
+            seed: r.seed,
         })
         .collect())
 }
@@ -345,19 +375,19 @@ pub fn run_planned(
     log: &mut dyn FnMut(&str),
 ) -> Result<RunRecord, ExperimentError> {
     let p = build_plan(name, o, log)?;
-    let Some((label, learner, seed)) = p.runs.get(index) else {
+    let Some(r) = p.runs.get(index) else {
         return Err(ExperimentError::NoSuchRun {
             experiment: p.name.to_string(),
             index,
             runs: p.runs.len(),
         });
     };
-    run_one(label, learner, *seed, p.steps, &p.eval, o, log)
+    run_one(r, o, log)
 }
 
 /// Writes sweepable experiment `name`'s CSV and PNG files from the records
-/// of its runs (in plan order; missing runs are left out of the figures)
-/// and returns its report, exactly as the serial [`run`] does.
+/// of its runs (in plan order; missing runs are left out of the figures
+/// and tables) and returns its report, exactly as the serial [`run`] does.
 pub fn merge(
     name: &str,
     o: &Options,
@@ -366,10 +396,7 @@ pub fn merge(
 ) -> Result<Report, ExperimentError> {
     std::fs::create_dir_all(&o.out_dir).map_err(|e| io_err(&o.out_dir, e))?;
     let p = build_plan(name, o, log)?;
-    match p.name {
-        "fig11" => fig11_merge(&p, o, records),
-        _ => fig12_merge(&p, o, records),
-    }
+    merge_plan(&p, o, records)
 }
 
 /// Plans, runs every run in order, merges.
@@ -380,12 +407,18 @@ fn run_serial(
 ) -> Result<Report, ExperimentError> {
     let p = build_plan(name, o, log)?;
     let mut records = Vec::with_capacity(p.runs.len());
-    for (label, learner, seed) in &p.runs {
-        records.push(run_one(label, learner, *seed, p.steps, &p.eval, o, log)?);
+    for r in &p.runs {
+        records.push(run_one(r, o, log)?);
     }
-    match p.name {
-        "fig11" => fig11_merge(&p, o, &records),
-        _ => fig12_merge(&p, o, &records),
+    merge_plan(&p, o, &records)
+}
+
+fn merge_plan(p: &Plan, o: &Options, records: &[RunRecord]) -> Result<Report, ExperimentError> {
+    match &p.merge {
+        Merge::Fig11 { steps } => fig11_merge(p, *steps, o, records),
+        Merge::Fig12 { steps } => fig12_merge(p, *steps, o, records),
+        Merge::Demos { steps, title } => demo_merge(p, *steps, title, o, records),
+        Merge::Table3 { t_iters } => table3_merge(*t_iters, o, records),
     }
 }
 
@@ -481,21 +514,17 @@ impl RunRecord {
 }
 
 fn run_one(
-    label: &str,
-    learner: &Learner,
-    seed: u64,
-    steps: u64,
-    eval: &EvalSpec,
+    run: &PlannedRun,
     o: &Options,
     log: &mut dyn FnMut(&str),
 ) -> Result<RunRecord, ExperimentError> {
     let trained = train(
-        learner,
+        &run.learner,
         None,
-        seed,
-        steps,
+        run.seed,
+        run.steps,
         o.threads,
-        Some(eval),
+        Some(&run.eval),
         &mut |_| {},
     )?;
     let last = trained
@@ -505,12 +534,12 @@ fn run_one(
         .find(|p| p.eval_return.is_finite())
         .map_or(f64::NAN, |p| p.eval_return);
     log(&format!(
-        "{label} seed {seed}: {} env steps, {} episodes, final eval return {last:.0}",
-        trained.env_steps, trained.episodes
+        "{} seed {}: {} env steps, {} episodes, final eval return {last:.0}",
+        run.label, run.seed, trained.env_steps, trained.episodes
     ));
     Ok(RunRecord {
-        label: label.to_string(),
-        seed,
+        label: run.label.clone(),
+        seed: run.seed,
         env_steps: trained.env_steps,
         episodes: trained.episodes,
         curve: trained.curve,
@@ -712,25 +741,34 @@ fn fig11_plan(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Plan, Experiment
     let mut runs = Vec::new();
     for seed in seeds(o, 1, 5) {
         for (label, l) in &methods {
-            runs.push((label.clone(), l.clone(), seed));
+            runs.push(PlannedRun {
+                label: label.clone(),
+                learner: l.clone(),
+                seed,
+                steps,
+                eval: eval.clone(),
+            });
         }
     }
     Ok(Plan {
         name: "fig11",
-        steps,
-        eval,
         runs,
         lines,
+        merge: Merge::Fig11 { steps },
     })
 }
 
-fn fig11_merge(p: &Plan, o: &Options, runs: &[RunRecord]) -> Result<Report, ExperimentError> {
+fn fig11_merge(
+    p: &Plan,
+    steps: u64,
+    o: &Options,
+    runs: &[RunRecord],
+) -> Result<Report, ExperimentError> {
     let mut r = Report {
         name: "fig11".into(),
         lines: p.lines.clone(),
         ..Report::default()
     };
-    let steps = p.steps;
     write_curves(&o.out_dir.join("fig11_runs.csv"), runs, &mut r)?;
     let (by_steps, by_eps) = bands(runs, steps);
     bands_csv(
@@ -794,26 +832,36 @@ fn fig12_plan(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Plan, Experiment
                 cfg: c,
                 pool: pool.clone(),
             };
-            runs.push((format!("N = {n}"), l, seed));
+            runs.push(PlannedRun {
+                label: format!("N = {n}"),
+                learner: l,
+                seed,
+                steps,
+                eval: eval.clone(),
+            });
         }
     }
     Ok(Plan {
         name: "fig12",
-        steps,
-        eval,
         runs,
         lines: Vec::new(),
+        merge: Merge::Fig12 { steps },
     })
 }
 
-fn fig12_merge(p: &Plan, o: &Options, runs: &[RunRecord]) -> Result<Report, ExperimentError> {
+fn fig12_merge(
+    p: &Plan,
+    steps: u64,
+    o: &Options,
+    runs: &[RunRecord],
+) -> Result<Report, ExperimentError> {
     let mut r = Report {
         name: "fig12".into(),
         lines: p.lines.clone(),
         ..Report::default()
     };
     write_curves(&o.out_dir.join("fig12_runs.csv"), runs, &mut r)?;
-    let (by_steps, _) = bands(runs, p.steps);
+    let (by_steps, _) = bands(runs, steps);
     bands_csv(
         &o.out_dir.join("fig12_steps.csv"),
         "env_steps",
@@ -834,34 +882,33 @@ fn fig12_merge(p: &Plan, o: &Options, runs: &[RunRecord]) -> Result<Report, Expe
     Ok(r)
 }
 
-fn table3(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Report, ExperimentError> {
-    let mut r = Report {
-        name: "table3".into(),
-        ..Report::default()
-    };
+/// Table 3's configurations in row (and run) order: `N` tasks per
+/// meta-iteration, `num` expert trajectories, and the paper's
+/// moving-average returns at epochs 0, 250 and 2500.
+const TABLE3_ROWS: [(usize, usize, [f64; 3]); 6] = [
+    (5, 100, [2650.6, 4022.2, 7603.1]),
+    (10, 100, [2998.1, 4953.3, 7988.3]),
+    (20, 100, [3158.9, 5603.8, 7999.3]),
+    (5, 250, [2836.3, 4183.2, 8020.5]),
+    (10, 250, [3104.2, 5287.6, 8035.9]),
+    (20, 250, [3223.8, 5584.3, 8027.3]),
+];
+
+/// The label of a Table 3 configuration's runs; the merge finds a row's
+/// records by it.
+fn table3_label(n: usize, num: usize) -> String {
+    format!("n={n} num={num}")
+}
+
+/// One Reptile+GAIL run per configuration and seed, each evaluated once
+/// per meta-iteration of its own `N`.
+fn table3_plan(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Plan, ExperimentError> {
     // The paper's columns are epochs 0, 250 and 2500 of T = 2500: here T
     // meta-iterations and columns 0, T/10 and T.
     let t_iters: usize = if o.quick { 3 } else { 100 };
-    let cols = [0, (t_iters / 10).max(1), t_iters];
-    let window = (t_iters / 8).max(1);
     let (mut ex, _) = expert(o, log)?;
-    let paper: [(usize, usize, [f64; 3]); 6] = [
-        (5, 100, [2650.6, 4022.2, 7603.1]),
-        (10, 100, [2998.1, 4953.3, 7988.3]),
-        (20, 100, [3158.9, 5603.8, 7999.3]),
-        (5, 250, [2836.3, 4183.2, 8020.5]),
-        (10, 250, [3104.2, 5287.6, 8035.9]),
-        (20, 250, [3223.8, 5584.3, 8027.3]),
-    ];
-    r.lines.push(format!(
-        "| n, num | MA return at 0 | at {} | at {} | paper (0 / 250 / 2500) |",
-        cols[1], cols[2]
-    ));
-    r.lines.push("| --- | --- | --- | --- | --- |".into());
-    let mut csv = String::from("n,num,seed,meta_iteration,env_steps,eval_return,moving_average\n");
-    let mut table = String::from("n,num,ma_at_0,ma_at_t10,ma_at_t,paper_0,paper_250,paper_2500\n");
-    let mut improved = 0;
-    for &(n, num, p) in &paper {
+    let mut runs = Vec::new();
+    for &(n, num, _) in &TABLE3_ROWS {
         let pl = pool(&mut ex, num, 0.0, 11)?;
         let mut c = rg_cfg(o.quick);
         c.tasks = n;
@@ -872,9 +919,51 @@ fn table3(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Report, ExperimentEr
             ..eval_spec(steps, o.quick)
         };
         let l = Learner::ReptileGail { cfg: c, pool: pl };
-        let mut at = vec![Vec::new(); 3];
         for seed in seeds(o, 1, 1) {
-            let run = run_one(&format!("n={n} num={num}"), &l, seed, steps, &eval, o, log)?;
+            runs.push(PlannedRun {
+                label: table3_label(n, num),
+                learner: l.clone(),
+                seed,
+                steps,
+                eval: eval.clone(),
+            });
+        }
+    }
+    Ok(Plan {
+        name: "table3",
+        runs,
+        lines: Vec::new(),
+        merge: Merge::Table3 { t_iters },
+    })
+}
+
+/// The table's rows from the records, matched to configurations by label:
+/// a missing run leaves its row the mean of the seeds that ran (NaN if
+/// none did).
+fn table3_merge(
+    t_iters: usize,
+    o: &Options,
+    runs: &[RunRecord],
+) -> Result<Report, ExperimentError> {
+    let mut r = Report {
+        name: "table3".into(),
+        ..Report::default()
+    };
+    let cols = [0, (t_iters / 10).max(1), t_iters];
+    let window = (t_iters / 8).max(1);
+    r.lines.push(format!(
+        "| n, num | MA return at 0 | at {} | at {} | paper (0 / 250 / 2500) |",
+        cols[1], cols[2]
+    ));
+    r.lines.push("| --- | --- | --- | --- | --- |".into());
+    let mut csv = String::from("n,num,seed,meta_iteration,env_steps,eval_return,moving_average\n");
+    let mut table = String::from("n,num,ma_at_0,ma_at_t10,ma_at_t,paper_0,paper_250,paper_2500\n");
+    let mut improved = 0;
+    for &(n, num, p) in &TABLE3_ROWS {
+        let label = table3_label(n, num);
+        let mut at = vec![Vec::new(); 3];
+        for run in runs.iter().filter(|x| x.label == label) {
+            let seed = run.seed;
             let e: Vec<&CurvePoint> = run
                 .curve
                 .iter()
@@ -914,29 +1003,30 @@ fn table3(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Report, ExperimentEr
     Ok(r)
 }
 
-fn demo_sweep(
+/// Fig. 13 and 14: Reptile+GAIL with one demonstration pool per
+/// configuration `(label, trajectories, action noise)`, one run per seed
+/// and pool (seed by seed, as the figures have always run). The pools are
+/// collected here, in configuration order, and described in the plan's
+/// lines.
+fn demo_plan(
     o: &Options,
     log: &mut dyn FnMut(&str),
-    name: &str,
+    name: &'static str,
     configs: &[(String, usize, f64)],
-    title: &str,
-) -> Result<Report, ExperimentError> {
-    let mut r = Report {
-        name: name.into(),
-        ..Report::default()
-    };
+    title: &'static str,
+) -> Result<Plan, ExperimentError> {
     let steps: u64 = if o.quick { 120_000 } else { 1_000_000 };
     let (mut ex, _) = expert(o, log)?;
     let eval = eval_spec(steps, o.quick);
-    let mut runs = Vec::new();
-    r.lines
-        .push("| demonstrations | tasks | pairs | mean demo return | demo failure ends |".into());
-    r.lines.push("| --- | --- | --- | --- | --- |".into());
+    let mut lines = vec![
+        "| demonstrations | tasks | pairs | mean demo return | demo failure ends |".to_string(),
+        "| --- | --- | --- | --- | --- |".to_string(),
+    ];
     let mut pools = Vec::new();
     for (label, num, noise) in configs {
         let pl = pool(&mut ex, *num, *noise, 13)?;
         let fails: usize = pl.tasks.iter().map(|t| t.data.failure_ends).sum();
-        r.lines.push(format!(
+        lines.push(format!(
             "| {label} | {} | {} | {:.0} | {fails} |",
             pl.tasks.len(),
             pl.pairs(),
@@ -944,17 +1034,44 @@ fn demo_sweep(
         ));
         pools.push((label.clone(), pl));
     }
+    let mut runs = Vec::new();
     for seed in seeds(o, 1, 2) {
         for (label, pl) in &pools {
-            let l = Learner::ReptileGail {
-                cfg: rg_cfg(o.quick),
-                pool: pl.clone(),
-            };
-            runs.push(run_one(label, &l, seed, steps, &eval, o, log)?);
+            runs.push(PlannedRun {
+                label: label.clone(),
+                learner: Learner::ReptileGail {
+                    cfg: rg_cfg(o.quick),
+                    pool: pl.clone(),
+                },
+                seed,
+                steps,
+                eval: eval.clone(),
+            });
         }
     }
-    write_curves(&o.out_dir.join(format!("{name}_runs.csv")), &runs, &mut r)?;
-    let (by_steps, _) = bands(&runs, steps);
+    Ok(Plan {
+        name,
+        runs,
+        lines,
+        merge: Merge::Demos { steps, title },
+    })
+}
+
+fn demo_merge(
+    p: &Plan,
+    steps: u64,
+    title: &str,
+    o: &Options,
+    runs: &[RunRecord],
+) -> Result<Report, ExperimentError> {
+    let name = p.name;
+    let mut r = Report {
+        name: name.into(),
+        lines: p.lines.clone(),
+        ..Report::default()
+    };
+    write_curves(&o.out_dir.join(format!("{name}_runs.csv")), runs, &mut r)?;
+    let (by_steps, _) = bands(runs, steps);
     bands_csv(
         &o.out_dir.join(format!("{name}_steps.csv")),
         "env_steps",
@@ -969,7 +1086,7 @@ fn demo_sweep(
         &mut r,
     )?;
     r.lines.push(String::new());
-    let s = summary(&runs, &mut r);
+    let s = summary(runs, &mut r);
     let best = s.iter().map(|v| v.2).fold(f64::MIN, f64::max);
     let start = s.iter().map(|v| v.1).fold(f64::MAX, f64::min);
     r.check(
@@ -979,13 +1096,13 @@ fn demo_sweep(
     Ok(r)
 }
 
-fn fig13(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Report, ExperimentError> {
+fn fig13_plan(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Plan, ExperimentError> {
     let nums: &[usize] = if o.quick { &[2, 40] } else { &[2, 10, 40, 100] };
     let configs: Vec<(String, usize, f64)> = nums
         .iter()
         .map(|&n| (format!("{n} trajectories"), n, 0.0))
         .collect();
-    demo_sweep(
+    demo_plan(
         o,
         log,
         "fig13",
@@ -994,7 +1111,7 @@ fn fig13(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Report, ExperimentErr
     )
 }
 
-fn fig14(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Report, ExperimentError> {
+fn fig14_plan(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Plan, ExperimentError> {
     let noises: &[f64] = if o.quick {
         &[0.0, 1.0]
     } else {
@@ -1004,7 +1121,7 @@ fn fig14(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Report, ExperimentErr
         .iter()
         .map(|&s| (format!("action noise σ = {s}"), 100, s))
         .collect();
-    demo_sweep(
+    demo_plan(
         o,
         log,
         "fig14",
@@ -1219,7 +1336,7 @@ mod tests {
     }
 
     #[test]
-    fn only_fig11_and_fig12_split_into_runs() {
+    fn only_the_sweepable_experiments_split_into_runs() {
         let o = Options {
             quick: true,
             seeds: None,
@@ -1228,11 +1345,64 @@ mod tests {
             policy: None,
             threads: 1,
         };
-        for name in ["fig9", "table3", "nope"] {
+        for name in ["fig9", "fig10", "nope"] {
+            let e = plan(name, &o, &mut |_| {}).unwrap_err();
+            assert!(matches!(e, ExperimentError::NotSweepable(_)), "{e}");
+            assert!(
+                e.to_string()
+                    .ends_with("(sweepable: fig11, fig12, table3, fig13, fig14)"),
+                "{e}"
+            );
+        }
+    }
+
+    /// What a sweep does (plan, every run on its own with its record sent
+    /// as text, merge) writes the same bytes and report as the serial
+    /// `run`. Table 3 and Fig. 13 stand for the merges that the Python
+    /// package's Ray test of fig11 does not reach; fig14 is Fig. 13's plan
+    /// and merge with other demonstrations, left out to keep the test short.
+    #[test]
+    fn planned_runs_merge_into_the_serial_files() {
+        let dir = tempfile::tempdir().unwrap();
+        let opts = |sub: &str| Options {
+            quick: true,
+            seeds: None,
+            out_dir: dir.path().join(sub),
+            expert: Path::new(env!("CARGO_MANIFEST_DIR")).join("policies/expert.json"),
+            policy: None,
+            threads: 1,
+        };
+        let (serial, swept) = (opts("serial"), opts("swept"));
+        for name in ["table3", "fig13"] {
+            let want = run(name, &serial, &mut |_| {}).unwrap();
+            let specs = plan(name, &swept, &mut |_| {}).unwrap();
+            assert!(specs.len() >= 2, "{name}: {specs:?}");
+            let records: Vec<RunRecord> = specs
+                .iter()
+                .map(|s| {
+                    let r = run_planned(name, &swept, s.index, &mut |_| {}).unwrap();
+                    assert_eq!((&r.label, r.seed), (&s.label, s.seed));
+                    RunRecord::decode(&r.encode()).unwrap()
+                })
+                .collect();
             assert!(matches!(
-                plan(name, &o, &mut |_| {}),
-                Err(ExperimentError::NotSweepable(_))
+                run_planned(name, &swept, specs.len(), &mut |_| {}),
+                Err(ExperimentError::NoSuchRun { .. })
             ));
+            let got = merge(name, &swept, &records, &mut |_| {}).unwrap();
+            assert_eq!(got.lines, want.lines, "{name}");
+            assert_eq!(got.checks, want.checks, "{name}");
+            assert!(!want.files.is_empty());
+            assert_eq!(got.files.len(), want.files.len(), "{name}");
+            for (g, w) in got.files.iter().zip(&want.files) {
+                assert_eq!(g.file_name(), w.file_name(), "{name}");
+                let (gb, wb) = (std::fs::read(g).unwrap(), std::fs::read(w).unwrap());
+                assert!(
+                    gb == wb,
+                    "{name}: {} differs from the serial run",
+                    g.display()
+                );
+            }
         }
     }
 }
