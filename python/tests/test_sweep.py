@@ -61,6 +61,6 @@ def test_failing_runs_are_retried_or_reported(local_ray, root: Path, tmp_path: P
 
 def test_unsweepable_experiment_is_refused(capsys) -> None:
     with pytest.raises(SystemExit) as e:
-        main(["table3"])
+        main(["fig9"])
     assert e.value.code == 2
-    assert "sweepable: fig11, fig12" in capsys.readouterr().err
+    assert "sweepable: fig11, fig12, table3, fig13, fig14" in capsys.readouterr().err
