@@ -350,7 +350,12 @@ mod tests {
         assert_eq!(HistorySpec::of_input_dim(8), Some(HistorySpec::NONE));
         assert_eq!(HistorySpec::of_input_dim(88), Some(HistorySpec::new(8)));
         assert_eq!(HistorySpec::of_input_dim(7), None);
-        assert_eq!(HistorySpec::of_input_dim(20), None);
+        assert_eq!(HistorySpec::of_input_dim(21), None);
+        assert_eq!(
+            HistorySpec::of_input_dim(20),
+            Some(HistorySpec::with_mean(1)),
+            "8 + 10 + 2: one step and the mean"
+        );
     }
 
     #[test]

@@ -1751,7 +1751,11 @@ mod tests {
     /// A random policy over a history of `h` steps, with a normaliser that
     /// is not the identity (so that normalisation is exercised).
     fn history_policy(seed: u64, h: usize) -> PolicyFile {
-        let spec = HistorySpec::new(h);
+        spec_policy(seed, HistorySpec::new(h))
+    }
+
+    /// [`history_policy`] over any history layout.
+    fn spec_policy(seed: u64, spec: HistorySpec) -> PolicyFile {
         let d = spec.input_dim();
         let model = ActorCritic::mlp_64x64(d, ACT_DIM, Activation::Tanh);
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -2227,7 +2231,15 @@ mod tests {
 
     #[test]
     fn a_history_policy_adapts_offline_and_keeps_its_history() {
-        let policy = history_policy(12, 4);
+        // Both layouts: drone2d-hist/2's rows end with the mean action,
+        // which the segment check must accept as flown.
+        for spec in [HistorySpec::new(4), HistorySpec::with_mean(4)] {
+            adapts_offline_and_keeps(spec);
+        }
+    }
+
+    fn adapts_offline_and_keeps(spec: HistorySpec) {
+        let policy = spec_policy(12, spec);
         let sc = Scenario::shipped("weak-rear-motor").unwrap();
         let cfg = AdaptConfig {
             steps: 2,
@@ -2269,14 +2281,14 @@ mod tests {
             Trainable::Auto.resolve(HistorySpec::NONE),
             Trainable::InOutBiases
         );
-        assert_eq!(adapted.history(), HistorySpec::new(4));
+        assert_eq!(adapted.history(), spec);
         let text = adapted.to_json();
         assert!(
             text.contains(crate::policy::POLICY_FORMAT_V2),
             "saved as v2"
         );
         let back = PolicyFile::from_json(text.as_bytes()).unwrap();
-        assert_eq!(back.history(), HistorySpec::new(4));
+        assert_eq!(back.history(), spec);
         assert_eq!(back.params(), adapted.params());
         assert_eq!(back.normaliser(), policy.normaliser());
         let ev = evaluate_on(&mut back.policy(), &sc, 5000, 3, |_| {});
