@@ -3,9 +3,10 @@
 //! used by `metafly train meta` and by `metafly experiment generalise`
 //! (which trains it for several seeds).
 //!
-//! Two stages, both on the meta-training task distribution (`tasks`: every
-//! episode or task draws mass, inertia, per-motor gains, motor lag, wind
-//! and sensor noise from ranges wider than every shipped scenario):
+//! Two stages and an optional third, all on the meta-training task
+//! distribution (`tasks`: every episode or task draws mass, inertia,
+//! per-motor gains, motor lag, wind and sensor noise from ranges wider than
+//! every shipped scenario):
 //!
 //! 1. **pre-training by DAgger distillation** of the AUTO controller
 //!    ([`crate::learn::distill`]): AUTO on each episode's true dynamics (a
@@ -16,7 +17,13 @@
 //!    from the student: tasks drawn from the same distribution, AUTO
 //!    demonstrations per task, GAIL inner steps whose behaviour-cloning line
 //!    uses DAgger relabelling of the visited states
-//!    ([`crate::learn::gail::GailConfig::dagger`]).
+//!    ([`crate::learn::gail::GailConfig::dagger`]);
+//! 3. **PPO fine-tuning on the env reward** (`finetune_steps`, `[finetune]`
+//!    over [`PpoConfig::fast`], the network and history the student's):
+//!    domain randomisation over the same tasks. Imitation alone leaves the
+//!    policy only as good as its copy of AUTO, whose recovery labels it
+//!    cannot reproduce from what it observes; the reward says what a
+//!    recovery is for.
 //!
 //! Everything is deterministic for a seed and independent of `threads`.
 
@@ -30,6 +37,7 @@ use crate::learn::eval::EvalSummary;
 use crate::learn::gail::GailError;
 use crate::learn::meta::{ExpertPool, TaskDistribution};
 use crate::learn::overlay::overlay_table;
+use crate::learn::ppo::PpoConfig;
 use crate::learn::reptile::ReptileConfig;
 use crate::learn::run::{
     finish, model_history, policy_file, train, FinalEval, Learner, RunError, Start,
@@ -55,6 +63,10 @@ struct RecipeFile {
     distill: toml::Table,
     #[serde(default)]
     reptile: toml::Table,
+    #[serde(default)]
+    finetune_steps: u64,
+    #[serde(default)]
+    finetune: toml::Table,
 }
 
 /// A loaded recipe.
@@ -82,6 +94,11 @@ pub struct MetaRecipe {
     /// [`ReptileConfig::reptile_gail`]); its `ppo` network and history are
     /// the distilled student's.
     pub reptile: ReptileConfig,
+    /// Env steps of the PPO fine-tuning stage (0 = none).
+    pub finetune_steps: u64,
+    /// Its configuration (the file's `[finetune]` over
+    /// [`PpoConfig::fast`]); network and history are the student's.
+    pub finetune: PpoConfig,
 }
 
 /// Why a recipe could not be loaded or trained.
@@ -155,6 +172,15 @@ impl MetaRecipe {
         reptile.ppo.history = distill.history;
         reptile.ppo.history_mean = distill.history_mean;
         reptile.validate().map_err(|e| invalid(e.to_string()))?;
+        let mut finetune: PpoConfig = overlay_table(&PpoConfig::fast(), f.finetune)
+            .map_err(|e| invalid(format!("[finetune]: {e}")))?;
+        finetune.hidden = distill.hidden.clone();
+        finetune.activation = distill.activation;
+        finetune.history = distill.history;
+        finetune.history_mean = distill.history_mean;
+        finetune
+            .validate()
+            .map_err(|e| invalid(format!("[finetune]: {e}")))?;
         if f.distill_steps == 0 || f.meta_steps == 0 || f.demo_tasks == 0 || f.demo_episodes == 0 {
             return Err(invalid(
                 "distill_steps, meta_steps, demo_tasks and demo_episodes must be positive".into(),
@@ -170,6 +196,8 @@ impl MetaRecipe {
             demo_episodes: f.demo_episodes,
             distill,
             reptile,
+            finetune_steps: f.finetune_steps,
+            finetune,
         })
     }
 
@@ -180,6 +208,9 @@ impl MetaRecipe {
         let mut r = self.clone();
         r.distill_steps = (r.distill_steps / f).max(1);
         r.meta_steps = (r.meta_steps / f).max(1);
+        if r.finetune_steps > 0 {
+            r.finetune_steps = (r.finetune_steps / f).max(1);
+        }
         r.demo_tasks = (r.demo_tasks / f as usize).max(1);
         r
     }
@@ -200,12 +231,13 @@ pub struct Net {
     pub env_steps: u64,
 }
 
-/// Both stages' results.
+/// The stages' results.
 #[derive(Clone, Debug)]
 pub struct MetaTrained {
     /// The distilled student (stage 1).
     pub student: Net,
-    /// The meta-policy (stage 2).
+    /// The meta-policy (stage 2, fine-tuned by stage 3 if the recipe has
+    /// one; its `env_steps` count both).
     pub meta: Net,
     /// Pairs in the expert pool and its mean AUTO return.
     pub pool: (usize, f64),
@@ -350,14 +382,51 @@ pub fn train_meta(
         "seed {seed}: Reptile + GAIL {} env steps over {} demonstrated pairs",
         t.env_steps, pool_figures.0
     ));
-    Ok(MetaTrained {
-        meta: Net {
-            model: t.model,
-            params: t.params,
-            normaliser: t.normaliser,
+    let mut meta = Net {
+        model: t.model,
+        params: t.params,
+        normaliser: t.normaliser,
+        history: student.history,
+        env_steps: t.env_steps,
+    };
+    if recipe.finetune_steps > 0 {
+        let cfg = PpoConfig {
+            threads,
+            ..recipe.finetune.clone()
+        };
+        let learner = Learner::Ppo {
+            cfg,
+            scenario: recipe.tasks.clone(),
+            mix: recipe.starts.iter().cloned().collect(),
+        };
+        let start = Start {
+            model: meta.model.clone(),
+            params: meta.params.clone(),
+            normaliser: meta.normaliser.clone(),
+        };
+        let f = train(
+            &learner,
+            Some(start),
+            seed,
+            recipe.finetune_steps,
+            threads,
+            None,
+            &mut |_| {},
+        )?;
+        log(&format!(
+            "seed {seed}: PPO fine-tuning {} env steps on the env reward",
+            f.env_steps
+        ));
+        meta = Net {
+            model: f.model,
+            params: f.params,
+            normaliser: f.normaliser,
             history: student.history,
-            env_steps: t.env_steps,
-        },
+            env_steps: meta.env_steps + f.env_steps,
+        };
+    }
+    Ok(MetaTrained {
+        meta,
         student,
         pool: pool_figures,
     })
@@ -383,15 +452,20 @@ mod tests {
         assert!(r.distill.history > 0);
         assert!(r.reptile.gail.dagger);
         assert_eq!(r.reptile.ppo.hidden, r.distill.hidden);
+        assert!(r.finetune_steps > 0);
+        assert_eq!(r.finetune.hidden, r.distill.hidden);
+        assert_eq!(r.finetune.history_spec(), r.distill.history_spec());
     }
 
     #[test]
-    fn a_tiny_recipe_trains_both_stages_deterministically() {
+    fn a_tiny_recipe_trains_every_stage_deterministically() {
         let mut r = shipped().scaled_down(1000);
         r.distill.n_envs = 4;
         r.distill.round_steps = 50;
         r.reptile.tasks = 2;
         r.reptile.inner_iters = 1;
+        r.finetune.n_envs = 4;
+        r.finetune.batch_size = 128;
         let run = || train_meta(&r, 3, 1, &mut |_| {}).unwrap();
         let (a, b) = (run(), run());
         assert_eq!(a.meta.params, b.meta.params);
