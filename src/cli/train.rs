@@ -230,7 +230,7 @@ fn meta(a: MetaRecipeArgs) -> Result<ExitCode> {
     }
     save_policy(&stamp(files.meta, wall), &a.out)?;
     eprintln!(
-        "meta: {} distillation + {} Reptile + GAIL env steps ({} demonstrated pairs, AUTO mean {:.0}) in {wall:.1} s; wrote {}",
+        "meta: {} distillation + {} Reptile + GAIL and PPO fine-tuning env steps ({} demonstrated pairs, AUTO mean {:.0}) in {wall:.1} s; wrote {}",
         t.student.env_steps,
         t.meta.env_steps,
         t.pool.0,
