@@ -167,17 +167,11 @@ impl MetaRecipe {
         let mut reptile: ReptileConfig = overlay_table(&ReptileConfig::reptile_gail(), f.reptile)
             .map_err(|e| invalid(format!("[reptile]: {e}")))?;
         // The second stage continues the student: same network, same history.
-        reptile.ppo.hidden = distill.hidden.clone();
-        reptile.ppo.activation = distill.activation;
-        reptile.ppo.history = distill.history;
-        reptile.ppo.history_mean = distill.history_mean;
+        student_net(&mut reptile.ppo, &distill);
         reptile.validate().map_err(|e| invalid(e.to_string()))?;
         let mut finetune: PpoConfig = overlay_table(&PpoConfig::fast(), f.finetune)
             .map_err(|e| invalid(format!("[finetune]: {e}")))?;
-        finetune.hidden = distill.hidden.clone();
-        finetune.activation = distill.activation;
-        finetune.history = distill.history;
-        finetune.history_mean = distill.history_mean;
+        student_net(&mut finetune, &distill);
         finetune
             .validate()
             .map_err(|e| invalid(format!("[finetune]: {e}")))?;
@@ -214,6 +208,14 @@ impl MetaRecipe {
         r.demo_tasks = (r.demo_tasks / f as usize).max(1);
         r
     }
+}
+
+/// The later stages continue the student: its network and input layout.
+fn student_net(cfg: &mut PpoConfig, student: &DistillConfig) {
+    cfg.hidden = student.hidden.clone();
+    cfg.activation = student.activation;
+    cfg.history = student.history;
+    cfg.history_mean = student.history_mean;
 }
 
 /// A trained network with its normaliser and input layout.
@@ -256,6 +258,15 @@ pub struct MetaFiles {
 }
 
 impl Net {
+    /// Where the next stage starts.
+    fn start(&self) -> Start {
+        Start {
+            model: self.model.clone(),
+            params: self.params.clone(),
+            normaliser: self.normaliser.clone(),
+        }
+    }
+
     fn file(&self, seed: u64) -> Result<PolicyFile, PolicyFileError> {
         let f = policy_file(
             &self.model,
@@ -364,14 +375,9 @@ pub fn train_meta(
         cfg: recipe.reptile.clone(),
         pool,
     };
-    let start = Start {
-        model: student.model.clone(),
-        params: student.params.clone(),
-        normaliser: student.normaliser.clone(),
-    };
     let t = train(
         &learner,
-        Some(start),
+        Some(student.start()),
         seed,
         recipe.meta_steps,
         threads,
@@ -399,14 +405,9 @@ pub fn train_meta(
             scenario: recipe.tasks.clone(),
             mix: recipe.starts.iter().cloned().collect(),
         };
-        let start = Start {
-            model: meta.model.clone(),
-            params: meta.params.clone(),
-            normaliser: meta.normaliser.clone(),
-        };
         let f = train(
             &learner,
-            Some(start),
+            Some(meta.start()),
             seed,
             recipe.finetune_steps,
             threads,
