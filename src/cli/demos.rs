@@ -15,8 +15,9 @@ use super::bench::scenario_arg;
 
 #[derive(Args, Debug)]
 pub struct DemosArgs {
-    /// The expert: a policy file (flown deterministically), or `auto` for the
-    /// model-based AUTO controller on each episode's true dynamics.
+    /// The expert: a policy file (flown deterministically), `auto` for the
+    /// model-based AUTO controller on each episode's true dynamics, or
+    /// `auto-nominal` for AUTO planning with the nominal dynamics.
     #[arg(long)]
     pub expert: ExpertArg,
     /// Scenario: a shipped name or a path to a .toml file.
@@ -39,11 +40,13 @@ pub struct DemosArgs {
     pub epsilon: f64,
 }
 
-/// `--expert`: a policy file or `auto`.
+/// `--expert`: a policy file, `auto` or `auto-nominal`.
 #[derive(Clone, Debug)]
 pub enum ExpertArg {
     /// The model-based AUTO controller on each episode's true dynamics.
     Auto,
+    /// AUTO planning with the nominal dynamics whatever the episode's are.
+    AutoNominal,
     /// A policy file.
     File(PathBuf),
 }
@@ -51,10 +54,10 @@ pub enum ExpertArg {
 impl std::str::FromStr for ExpertArg {
     type Err = std::convert::Infallible;
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        Ok(if s == "auto" {
-            ExpertArg::Auto
-        } else {
-            ExpertArg::File(PathBuf::from(s))
+        Ok(match s {
+            "auto" => ExpertArg::Auto,
+            "auto-nominal" => ExpertArg::AutoNominal,
+            _ => ExpertArg::File(PathBuf::from(s)),
         })
     }
 }
@@ -63,6 +66,7 @@ impl std::fmt::Display for ExpertArg {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
             ExpertArg::Auto => f.write_str("auto"),
+            ExpertArg::AutoNominal => f.write_str("auto-nominal"),
             ExpertArg::File(p) => write!(f, "{}", p.display()),
         }
     }
@@ -72,6 +76,8 @@ impl std::fmt::Display for ExpertArg {
 pub enum LoadedExpert {
     /// AUTO.
     Auto,
+    /// AUTO on the nominal dynamics.
+    AutoNominal,
     /// A policy file's deterministic policy.
     Policy(Box<MlpPolicy>),
 }
@@ -81,6 +87,7 @@ impl ExpertArg {
     pub fn load(&self) -> Result<LoadedExpert> {
         Ok(match self {
             ExpertArg::Auto => LoadedExpert::Auto,
+            ExpertArg::AutoNominal => LoadedExpert::AutoNominal,
             ExpertArg::File(p) => LoadedExpert::Policy(Box::new(PolicyFile::load(p)?.policy())),
         })
     }
@@ -91,6 +98,7 @@ impl LoadedExpert {
     pub fn demonstrator(&mut self) -> Demonstrator<'_> {
         match self {
             LoadedExpert::Auto => Demonstrator::Auto,
+            LoadedExpert::AutoNominal => Demonstrator::AutoNominal,
             LoadedExpert::Policy(p) => Demonstrator::Policy(&mut **p),
         }
     }

@@ -12,8 +12,9 @@ use super::demos::ExpertArg;
 
 #[derive(Args, Debug)]
 pub struct EvalArgs {
-    /// Policy file to evaluate, or `auto` for the model-based AUTO
-    /// controller on each episode's true dynamics (the second expert).
+    /// Policy file to evaluate, `auto` for the model-based AUTO controller
+    /// on each episode's true dynamics (the second expert), or
+    /// `auto-nominal` for AUTO planning with the nominal dynamics.
     #[arg(long)]
     pub policy: ExpertArg,
     /// Scenario: a shipped name or a path to a .toml file.

@@ -463,6 +463,11 @@ pub enum Demonstrator<'a> {
     /// episode's true parameters: what the SITL's AUTO mode flies when a
     /// recorder asks it for demonstrations of a task.
     Auto,
+    /// The AUTO controller planning with the nominal (reference) dynamics
+    /// whatever the episode's are, on the episode's flight box and sensing:
+    /// a model-based controller that was never told the vehicle changed
+    /// (how much AUTO owes to knowing the true dynamics).
+    AutoNominal,
 }
 
 impl Demonstrator<'_> {
@@ -476,7 +481,17 @@ impl Demonstrator<'_> {
         match self {
             Demonstrator::Policy(p) => &mut **p,
             Demonstrator::Auto => slot.insert(ObsPilot::new(params)),
+            Demonstrator::AutoNominal => slot.insert(ObsPilot::new(&nominal_dynamics(params))),
         }
+    }
+}
+
+/// `params` with the reference env's dynamics (mass, inertia, motors, lag,
+/// wind) and everything else kept.
+pub fn nominal_dynamics(params: &TaskParams) -> TaskParams {
+    TaskParams {
+        dynamics: TaskParams::default().dynamics,
+        ..*params
     }
 }
 
@@ -682,6 +697,32 @@ mod tests {
         // A policy built for the default dynamics would fly other actions.
         let mut other = ObsPilot::new(&Scenario::default().params);
         assert!(pairs.iter().take(100).any(|p| other.act(&p.obs) != p.a));
+    }
+
+    #[test]
+    fn nominal_auto_plans_with_the_reference_dynamics_on_the_episodes_box() {
+        let mut heavy = Scenario::shipped("heavy").unwrap();
+        heavy.params.mdp.max_steps = 200;
+        let cfg = DemoGenConfig::clean(2 * 200, 1000);
+        let mut pairs = Vec::new();
+        generate(&mut Demonstrator::AutoNominal, &heavy, &cfg, |p| {
+            pairs.push(*p);
+            Ok::<(), DemoError>(())
+        })
+        .unwrap();
+        let nominal = nominal_dynamics(&heavy.params);
+        assert_eq!(nominal.dynamics, TaskParams::default().dynamics);
+        assert_eq!(nominal.mdp, heavy.params.mdp);
+        let mut pilot = None;
+        for p in &pairs {
+            if p.t == 0 {
+                pilot = Some(ObsPilot::new(&nominal));
+            }
+            assert_eq!(pilot.as_mut().unwrap().act(&p.obs), p.a, "{p:?}");
+        }
+        // It is not the AUTO that knows the payload.
+        let mut knowing = ObsPilot::new(&heavy.params);
+        assert!(pairs.iter().take(100).any(|p| knowing.act(&p.obs) != p.a));
     }
 
     #[test]
