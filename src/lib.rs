@@ -10,7 +10,7 @@
 //! | --- | --- |
 //! | [`sim`] | exact drone2d dynamics (3 bodies, 6 pivot joints, sequential impulses), the env logic (draws, throw, fall, observation, reward, termination), task parameters and scenarios, batched stepping, the reference-file verifier |
 //! | [`frames`] | env units (px, y up) ↔ SI/NED (m, z down), motor order, action `a` ↔ normalised thrust `u` |
-//! | [`control`] | model-based controllers on the true dynamics: the SITL's AUTO mode, a second expert |
+//! | [`control`] | model-based controllers on the true dynamics: the SITL's AUTO mode, a second expert; least-squares identification of their model from a flight (`control::identify`) and a learned policy whose recoveries AUTO's planner flies (`control::guarded`) |
 //! | [`nn`] | MLPs with exact hand-written gradients, Gaussian policy head, Adam |
 //! | [`policy`] | the [`policy::Policy`] trait, the policy's history of recent steps (the one builder of history inputs, [`policy::history`]), the versioned policy file (`metafly-policy/1`, and `/2` with a history) with its frozen normaliser |
 //! | [`learn`] | rollouts, PPO, GAIL, Reptile, distillation of the AUTO controller, on-site adaptation (sans-IO: `learn::adapt::Session` orders the flights, its callers fly them; flight segmentation in `learn::adapt::collect`), demonstrations, evaluation, the one training driver of every learner (`learn::run`: curves, checkpoint selection, final evaluation) and the episode-seed blocks (`learn::seeds`) |

@@ -98,7 +98,9 @@ impl LoadedExpert {
     pub fn demonstrator(&mut self) -> Demonstrator<'_> {
         match self {
             LoadedExpert::Auto => Demonstrator::Auto,
-            LoadedExpert::AutoNominal => Demonstrator::AutoNominal,
+            LoadedExpert::AutoNominal => {
+                Demonstrator::AutoModel(metafly::learn::demos::nominal_dynamics())
+            }
             LoadedExpert::Policy(p) => Demonstrator::Policy(&mut **p),
         }
     }

@@ -13,7 +13,7 @@ use metafly::experiments::figures::{self, Options, NAMES};
 
 #[derive(Args, Debug)]
 pub struct ExperimentArgs {
-    /// fig9 (with fig10), fig11, fig12, table3, fig13, fig14, adapt, generalise, recoverable, or all (the paper's).
+    /// fig9 (with fig10), fig11, fig12, table3, fig13, fig14, adapt, generalise, identify, recoverable, or all (the paper's).
     pub name: String,
     /// Tiny budgets (all experiments together in under two minutes); assert learning.
     #[arg(long)]
@@ -27,9 +27,9 @@ pub struct ExperimentArgs {
     /// The expert policy file for demonstrations (trained with PPO if missing).
     #[arg(long, default_value = "policies/expert.json")]
     pub expert: PathBuf,
-    /// Fig. 9's well-trained policy and the meta-policy of `experiment adapt` (default: the memoryless paper reproduction those docs report; `generalise` trains its own).
-    #[arg(long, default_value = "policies/meta-default.json")]
-    pub policy: PathBuf,
+    /// Fig. 9's well-trained policy, the meta-policy of `experiment adapt` (default for both: policies/meta-default.json, the memoryless paper reproduction those docs report) and the flying policy of `identify` (default: policies/meta.json); `generalise` trains its own.
+    #[arg(long)]
+    pub policy: Option<PathBuf>,
     /// Env threads per run.
     #[arg(long, default_value_t = 2)]
     pub threads: usize,
@@ -74,7 +74,13 @@ pub fn run(a: ExperimentArgs) -> Result<ExitCode> {
         seeds: a.seeds,
         out_dir: out.clone(),
         expert: a.expert.clone(),
-        policy: Some(a.policy.clone()),
+        policy: Some(a.policy.clone().unwrap_or_else(|| {
+            PathBuf::from(if a.name == "identify" {
+                "policies/meta.json"
+            } else {
+                "policies/meta-default.json"
+            })
+        })),
         threads: a.threads,
     };
     if a.name == "recoverable" {
@@ -94,6 +100,8 @@ pub fn run(a: ExperimentArgs) -> Result<ExitCode> {
         let mut log = |l: &str| eprintln!("[{:7.1} s] {l}", t0.elapsed().as_secs_f64());
         let report = if name == "adapt" {
             metafly::experiments::adapt::run(&o, &mut log)?
+        } else if name == "identify" {
+            metafly::experiments::identify::run(&o, &mut log)?
         } else if name == "generalise" {
             metafly::experiments::generalise::run(&o, &a.recipe, &mut log)?
         } else {

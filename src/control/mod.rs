@@ -7,6 +7,8 @@
 //! * [`auto`]: the AUTO controller, cascade plus recovery planner.
 //! * [`obs_pilot`]: the AUTO controller behind the `Policy` trait, from observations.
 //! * [`eval`]: reproducible evaluation over a seed range.
+//! * [`guarded`]: a learned policy whose recoveries AUTO's planner flies (an evaluation tool).
+//! * [`identify`]: least-squares system identification of the model from flown observations.
 //!
 //! Controllers see the true frame state in env units (px, px/s, rad, y up),
 //! not an observation: the vehicle has it, and the observation's clipping
@@ -33,6 +35,8 @@
 pub mod auto;
 pub mod cascade;
 pub mod eval;
+pub mod guarded;
+pub mod identify;
 pub mod model;
 pub mod obs_pilot;
 pub mod planner;

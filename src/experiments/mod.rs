@@ -15,6 +15,9 @@
 //! * [`generalise`]: the shipped meta-policy on the default, changed and
 //!   out-of-range scenarios, unadapted and after K = 1, 3, 5 inner steps,
 //!   over training seeds of its recipe (issue 11).
+//! * [`identify`]: AUTO planning with the dynamics identified from 12 s and
+//!   60 s of the learned policy's flight, against AUTO on the true and on
+//!   the nominal dynamics (issue 11).
 //! * [`meta_recipe`]: the shipped meta-policy's recipe file and its two
 //!   stages (DAgger distillation of AUTO into a history-aware student, then
 //!   Reptile + GAIL over the wide task distribution).
@@ -24,6 +27,7 @@
 pub mod adapt;
 pub mod figures;
 pub mod generalise;
+pub mod identify;
 pub mod meta_recipe;
 pub mod plot;
 pub mod recoverable;

@@ -49,7 +49,7 @@ use crate::control::ObsPilot;
 use crate::frames::ACTION_MAPPING;
 use crate::policy::Policy;
 use crate::sim::env::Env;
-use crate::sim::params::TaskParams;
+use crate::sim::params::{DynamicsParams, TaskParams};
 use crate::sim::reference;
 use crate::sim::scenario::Scenario;
 use crate::sim::{Action, Obs, OBS_LAYOUT};
@@ -463,11 +463,12 @@ pub enum Demonstrator<'a> {
     /// episode's true parameters: what the SITL's AUTO mode flies when a
     /// recorder asks it for demonstrations of a task.
     Auto,
-    /// The AUTO controller planning with the nominal (reference) dynamics
-    /// whatever the episode's are, on the episode's flight box and sensing:
-    /// a model-based controller that was never told the vehicle changed
-    /// (how much AUTO owes to knowing the true dynamics).
-    AutoNominal,
+    /// The AUTO controller planning with these dynamics whatever the
+    /// episode's are, on the episode's flight box and sensing: with the
+    /// reference dynamics ([`nominal_dynamics`]) a model-based controller
+    /// that was never told the vehicle changed, with identified ones
+    /// ([`crate::control::identify`]) one that learnt it from a flight.
+    AutoModel(DynamicsParams),
 }
 
 impl Demonstrator<'_> {
@@ -481,16 +482,20 @@ impl Demonstrator<'_> {
         match self {
             Demonstrator::Policy(p) => &mut **p,
             Demonstrator::Auto => slot.insert(ObsPilot::new(params)),
-            Demonstrator::AutoNominal => slot.insert(ObsPilot::new(&nominal_dynamics(params))),
+            Demonstrator::AutoModel(d) => slot.insert(ObsPilot::new(&with_dynamics(params, *d))),
         }
     }
 }
 
-/// `params` with the reference env's dynamics (mass, inertia, motors, lag,
-/// wind) and everything else kept.
-pub fn nominal_dynamics(params: &TaskParams) -> TaskParams {
+/// The reference env's dynamics (mass, inertia, motors, lag, wind).
+pub fn nominal_dynamics() -> DynamicsParams {
+    TaskParams::default().dynamics
+}
+
+/// `params` with `dynamics` and everything else kept.
+pub fn with_dynamics(params: &TaskParams, dynamics: DynamicsParams) -> TaskParams {
     TaskParams {
-        dynamics: TaskParams::default().dynamics,
+        dynamics,
         ..*params
     }
 }
@@ -705,12 +710,17 @@ mod tests {
         heavy.params.mdp.max_steps = 200;
         let cfg = DemoGenConfig::clean(2 * 200, 1000);
         let mut pairs = Vec::new();
-        generate(&mut Demonstrator::AutoNominal, &heavy, &cfg, |p| {
-            pairs.push(*p);
-            Ok::<(), DemoError>(())
-        })
+        generate(
+            &mut Demonstrator::AutoModel(nominal_dynamics()),
+            &heavy,
+            &cfg,
+            |p| {
+                pairs.push(*p);
+                Ok::<(), DemoError>(())
+            },
+        )
         .unwrap();
-        let nominal = nominal_dynamics(&heavy.params);
+        let nominal = with_dynamics(&heavy.params, nominal_dynamics());
         assert_eq!(nominal.dynamics, TaskParams::default().dynamics);
         assert_eq!(nominal.mdp, heavy.params.mdp);
         let mut pilot = None;
