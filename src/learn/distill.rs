@@ -24,7 +24,7 @@
 //! labels are exactly its actions (tested).
 //!
 //! **Loss.** Weighted MSE between the actor's Gaussian mean and the label
-//! ([`bc_loss`]); a label at an action bound with the mean beyond it costs
+//! ([`super::bc`], shape `e²`, saturation-aware); a label at an action bound with the mean beyond it costs
 //! nothing, because flight clips the mean to [−1, 1] (the planner flies
 //! bang-bang, and chasing ±1 exactly would waste capacity). Samples in
 //! which the recovery planner is flying and samples early in an episode
@@ -50,6 +50,7 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use super::bc::{BcLoss, BcShape};
 use super::ppo::fold_normaliser;
 use crate::control::ObsPilot;
 use crate::nn::{clip_grad_norm, Activation, ActorCritic, Adam, AdamConfig, MlpWorkspace};
@@ -260,50 +261,6 @@ impl DistillConfig {
             self.beta0 * self.beta_decay.powi((round - self.bc_rounds) as i32)
         }
     }
-}
-
-/// Weighted behaviour-cloning loss of Gaussian means against labels:
-/// `Σ_i w_i Σ_k e_ik² / Σ_i w_i` with `e = μ − a`, except that with
-/// `saturation_aware` a label at a bound (|a| ≥ 1) with the mean beyond it
-/// has `e = 0`. `means` and `labels` are `batch × ACT_DIM`, `weights` one per
-/// sample. Overwrites `d_means` with ∂loss/∂μ and returns the loss (0 for
-/// zero total weight).
-pub fn bc_loss<T: Real>(
-    means: &[T],
-    labels: &[T],
-    weights: &[T],
-    saturation_aware: bool,
-    d_means: &mut [T],
-) -> T {
-    assert!(
-        means.len() == labels.len()
-            && d_means.len() == means.len()
-            && means.len() == weights.len() * ACT_DIM,
-        "bc_loss: mismatched lengths"
-    );
-    let total = weights.iter().fold(T::ZERO, |s, &w| s + w);
-    if total <= T::ZERO {
-        d_means.iter_mut().for_each(|d| *d = T::ZERO);
-        return T::ZERO;
-    }
-    let inv = T::ONE / total;
-    let two = T::from_f64(2.0);
-    let mut loss = T::ZERO;
-    for (i, &w) in weights.iter().enumerate() {
-        for k in 0..ACT_DIM {
-            let j = i * ACT_DIM + k;
-            let (mu, a) = (means[j], labels[j]);
-            let beyond = (a >= T::ONE && mu > a) || (a <= -T::ONE && mu < a);
-            let e = if saturation_aware && beyond {
-                T::ZERO
-            } else {
-                mu - a
-            };
-            loss += w * e * e;
-            d_means[j] = two * w * e * inv;
-        }
-    }
-    loss * inv
 }
 
 /// Mean squared error over the samples whose target is finite (a NaN
@@ -799,7 +756,7 @@ impl Distiller {
         let mut g_critic = vec![0.0f32; critic.n_params()];
         let (mut bc_sum, mut vl_sum) = (0.0, 0.0);
         let fit_value = self.cfg.fit_value;
-        let sat = self.cfg.saturation_aware;
+        let bc = BcLoss::new(BcShape::Squared).saturation_aware(self.cfg.saturation_aware);
         let max_norm = self.cfg.max_grad_norm;
         for _ in 0..updates {
             for i in idx.iter_mut() {
@@ -826,12 +783,12 @@ impl Distiller {
             let critic = &critic;
             let actor_side = move || {
                 let means = actor.forward_batch(actor_p, mb_obs, ws_a);
-                let l = bc_loss(means, mb_lab, mb_w, sat, d_means);
+                let l = bc.eval(means, mb_lab, Some(mb_w), d_means);
                 g_actor.iter_mut().for_each(|g| *g = 0.0);
                 actor.backward_batch(actor_p, ws_a, d_means, g_actor, None);
                 clip_grad_norm(g_actor, max_norm);
                 adam_a.step(actor_p, g_actor);
-                l as f64
+                l
             };
             let critic_side = move || {
                 if !fit_value {
@@ -913,7 +870,6 @@ mod tests {
     use super::*;
     use crate::control::eval::evaluate_policy;
     use crate::learn::eval::evaluate;
-    use crate::nn::Mlp;
     use crate::policy::Policy;
     use crate::sim::params::TaskParams;
     use crate::sim::OBS_DIM;
@@ -934,33 +890,6 @@ mod tests {
     }
 
     #[test]
-    fn bc_loss_value_and_gradient_on_every_branch() {
-        // Sample 0: plain; 1: label at +1, mean beyond (free) and at −1
-        // with the mean inside; 2: zero weight; 3: label −1, mean beyond.
-        let means = [0.3, -0.2, 1.4, -0.5, 0.7, 0.1, -1.3, 0.9];
-        let labels = [0.1, 0.4, 1.0, -1.0, -0.2, 0.5, -1.0, 1.0];
-        let w = [1.0, 2.0, 0.0, 0.5];
-        let mut d = [0.0; 8];
-        let l = bc_loss(&means, &labels, &w, true, &mut d);
-        let want =
-            (0.2f64.powi(2) + 0.6f64.powi(2) + 2.0 * 0.5f64.powi(2) + 0.5 * 0.1f64.powi(2)) / 3.5;
-        assert!((l - want).abs() < 1e-12, "{l} vs {want}");
-        assert_eq!((d[2], d[4], d[5], d[6]), (0.0, 0.0, 0.0, 0.0));
-        assert!(d[3] != 0.0 && d[7] != 0.0);
-        fd_check(|x| bc_loss(x, &labels, &w, true, &mut [0.0; 8]), &means, &d);
-        // Without saturation awareness every error counts.
-        let l2 = bc_loss(&means, &labels, &w, false, &mut d);
-        assert!(l2 > l);
-        assert!(d[2] != 0.0 && d[6] != 0.0);
-        fd_check(
-            |x| bc_loss(x, &labels, &w, false, &mut [0.0; 8]),
-            &means,
-            &d,
-        );
-        assert_eq!(bc_loss(&means, &labels, &[0.0; 4], true, &mut d), 0.0);
-    }
-
-    #[test]
     fn masked_value_loss_skips_unknown_returns() {
         let v = [0.5, -1.0, 2.0, 0.0];
         let t = [1.0, f64::NAN, 0.5, 0.25];
@@ -969,42 +898,6 @@ mod tests {
         assert!((l - (0.25 + 2.25 + 0.0625) / 3.0).abs() < 1e-15);
         assert_eq!(d[1], 0.0);
         fd_check(|x| masked_value_loss(x, &t, &mut [0.0; 4]), &v, &d);
-    }
-
-    /// The BC loss through the actor network: ∂loss/∂params by backprop
-    /// against central differences in f64.
-    #[test]
-    fn bc_gradient_through_the_network_matches_central_differences() {
-        let mlp = Mlp::new(&[OBS_DIM, 9, 7, ACT_DIM], Activation::Tanh).unwrap();
-        let mut rng = ChaCha8Rng::seed_from_u64(4);
-        let params: Vec<f64> = (0..mlp.n_params())
-            .map(|_| rng.random_range(-0.8..0.8))
-            .collect();
-        let batch = 6;
-        let x: Vec<f64> = (0..batch * OBS_DIM)
-            .map(|_| rng.random_range(-1.5..1.5))
-            .collect();
-        // Labels inside and at the bounds; none within reach of a kink.
-        let labels: Vec<f64> = (0..batch * ACT_DIM)
-            .map(|i| match i % 4 {
-                0 => 1.0,
-                1 => -1.0,
-                _ => rng.random_range(-0.9..0.9),
-            })
-            .collect();
-        let w: Vec<f64> = (0..batch).map(|_| rng.random_range(0.5..3.0)).collect();
-        let loss = |p: &[f64]| {
-            let mut ws = MlpWorkspace::<f64>::new();
-            let means = mlp.forward_batch(p, &x, &mut ws).to_vec();
-            bc_loss(&means, &labels, &w, true, &mut vec![0.0; means.len()])
-        };
-        let mut ws = MlpWorkspace::<f64>::new();
-        let means = mlp.forward_batch(&params, &x, &mut ws).to_vec();
-        let mut d = vec![0.0; means.len()];
-        bc_loss(&means, &labels, &w, true, &mut d);
-        let mut g = vec![0.0; mlp.n_params()];
-        mlp.backward_batch(&params, &mut ws, &d, &mut g, None);
-        fd_check(loss, &params, &g);
     }
 
     fn tiny_cfg() -> DistillConfig {

@@ -90,8 +90,8 @@
 //! The paper's Algorithm 2 has three steps per inner iteration: "train π_s
 //! by imitating E_s" (10), train `D_s` (11), update π_s to maximise the
 //! score of `D_s` (12). `bc_steps > 0` implements line 10 as minibatch
-//! steps of mean-squared error between the actor's mean and the expert's
-//! action (its own Adam, at the start of an iteration so that PPO's
+//! steps of `½‖μ(s) − a_E‖²` between the actor's mean and the expert's
+//! action ([`super::bc`], [`BcShape::HalfSquared`]; its own Adam, at the start of an iteration so that PPO's
 //! importance ratios refer to the policy that collected the rollout).
 //! `bc_steps = 0` is plain GAIL.
 
@@ -101,8 +101,8 @@ use rand_distr::{Distribution, Normal};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use super::bc::{BcLoss, BcShape};
 use super::demos::DemoPair;
-use super::distill::bc_loss;
 use super::ppo::{IterStats, Ppo};
 use crate::control::ObsPilot;
 use crate::nn::{Activation, Adam, AdamConfig, InitGains, Mlp, MlpWorkspace};
@@ -836,16 +836,8 @@ impl Gail {
                 self.ppo.normaliser.apply_into(self.expert.input(k), row);
                 acts.extend_from_slice(&self.expert.actions[k]);
             }
-            let inv = 1.0 / m as f32;
-            total += self.bc_adam_step(|mu, d_mu| {
-                let mut loss = 0.0f64;
-                for ((d, &u), &a) in d_mu.iter_mut().zip(mu).zip(&acts) {
-                    let e = u - a;
-                    loss += 0.5 * (e * e) as f64;
-                    *d = e * inv;
-                }
-                loss / m as f64
-            });
+            let bc = BcLoss::new(BcShape::HalfSquared);
+            total += self.bc_adam_step(|mu, d_mu| bc.eval(mu, &acts, None, d_mu));
         }
         total / self.cfg.bc_steps as f64
     }
@@ -874,8 +866,8 @@ impl Gail {
     }
 
     /// Line 10 with DAgger relabelling: `bc_steps` Adam steps of the
-    /// weighted, saturation-aware behaviour-cloning loss
-    /// ([`super::distill::bc_loss`]) on minibatches of the teacher-labelled
+    /// weighted, saturation-aware squared behaviour-cloning loss
+    /// ([`super::bc`], as distillation's) on minibatches of the teacher-labelled
     /// states aggregated so far.
     fn dagger_cloning(&mut self) -> f64 {
         // Out of `self` while the steps borrow the learner mutably.
@@ -888,6 +880,7 @@ impl Gail {
             let (mut labels, mut weights) =
                 (Vec::with_capacity(m * ACT_DIM), Vec::with_capacity(m));
             let mut total = 0.0f64;
+            let bc = BcLoss::new(BcShape::Squared).saturation_aware(true);
             for _ in 0..self.cfg.bc_steps {
                 self.bc_obs.clear();
                 labels.clear();
@@ -898,8 +891,7 @@ impl Gail {
                     labels.extend_from_slice(&t.labels[k * ACT_DIM..(k + 1) * ACT_DIM]);
                     weights.push(t.weights[k]);
                 }
-                total +=
-                    self.bc_adam_step(|mu, d_mu| bc_loss(mu, &labels, &weights, true, d_mu) as f64);
+                total += self.bc_adam_step(|mu, d_mu| bc.eval(mu, &labels, Some(&weights), d_mu));
             }
             total / self.cfg.bc_steps as f64
         };

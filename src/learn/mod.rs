@@ -2,6 +2,8 @@
 //!
 //! * [`adapt`]: on-site few-shot adaptation (Algorithm 2's inner loop,
 //!   sans-IO: the caller flies a sampler and hands back segments).
+//! * [`bc`]: the one behaviour-cloning loss (squared, ½-squared or Huber;
+//!   weights, the saturation rule) of distillation, GAIL and adaptation.
 //! * [`demos`]: the demonstration file format, its reader (also for the
 //!   reference `expert_demos.jsonl`) and a streaming, atomic writer.
 //! * [`distill`]: behaviour cloning + DAgger of the AUTO controller into an MLP.
@@ -19,6 +21,7 @@
 //!   evaluation, …) and the rule that they never overlap.
 
 pub mod adapt;
+pub mod bc;
 pub mod demos;
 pub mod distill;
 pub mod eval;

@@ -71,7 +71,7 @@
 //! biases). What a heavier, weaker-motored or windy vehicle changes is
 //! mostly offsets — motor trims (output biases) and how the state is read,
 //! e.g. the tilt held against wind (first-layer biases). The
-//! behaviour-cloning loss is Huber (`bc_huber`), so AUTO's few large,
+//! behaviour-cloning loss is Huber ([`super::bc`], threshold `bc_huber`), so AUTO's few large,
 //! saturated recovery actions do not dominate the fit of those offsets.
 //! Measured honestly: on the held-out scenarios the PPO step on `−log D`
 //! adds nothing over discriminator + behaviour cloning (85.0 vs 85.1 % of
@@ -159,6 +159,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
+use super::bc::BcLoss;
 use super::demos::{DemoPair, Demos};
 use super::eval::EvalSummary;
 use super::gail::{Discriminator, ExpertData, GailConfig, GailError, DISC_IN};
@@ -1380,8 +1381,9 @@ impl Adapter {
         (loss / done as f64, last.acc_expert, last.acc_policy)
     }
 
-    /// Algorithm 2 line 10: `bc_steps` Adam steps of `½‖μ(s_E) − a_E‖²`
-    /// on the actor; returns the mean loss.
+    /// Algorithm 2 line 10: `bc_steps` Adam steps of the behaviour-cloning
+    /// loss (Huber with δ = `bc_huber`, or `½‖μ(s_E) − a_E‖²` for δ = 0) on
+    /// the actor; returns the mean loss.
     fn behaviour_cloning(&mut self) -> f64 {
         if self.cfg.bc_steps == 0 {
             return 0.0;
@@ -1394,10 +1396,11 @@ impl Adapter {
         let mut d = vec![0.0f32; m * ACT_DIM];
         let mut g = vec![0.0f32; a];
         let mut total = 0.0;
+        let bc = BcLoss::huber_or_half_squared(self.cfg.bc_huber);
         for _ in 0..self.cfg.bc_steps {
             self.demo_minibatch(m, &mut xb, &mut ab);
             let mu = self.actor.forward_batch(&self.params[..a], &xb, &mut ws);
-            total += bc_loss_grad(mu, &ab, 1.0, self.cfg.bc_huber as f32, &mut d);
+            total += bc.eval(mu, &ab, None, &mut d);
             g.fill(0.0);
             self.actor
                 .backward_batch(&self.params[..a], &mut ws, &d, &mut g, None);
@@ -1634,13 +1637,9 @@ impl Adapter {
                     let mu = self
                         .actor
                         .forward_batch(&self.params[..a], &bc_x, &mut ws_a);
-                    bc_loss_grad(
-                        mu,
-                        &bc_a,
-                        cfg.bc_weight as f32,
-                        cfg.bc_huber as f32,
-                        &mut bc_d,
-                    );
+                    BcLoss::huber_or_half_squared(cfg.bc_huber)
+                        .with_coef(cfg.bc_weight)
+                        .eval(mu, &bc_a, None, &mut bc_d);
                     self.actor.backward_batch(
                         &self.params[..a],
                         &mut ws_a,
@@ -1683,27 +1682,6 @@ impl Adapter {
         f.grad_norm /= c;
         f
     }
-}
-
-/// `w · mean_i Σ_k h(μ_ik − a_ik)` over a minibatch with `h(e) = ½e²`, or
-/// Huber's `h` with threshold `delta > 0`; writes its gradient with respect
-/// to μ into `d` and returns the unweighted loss.
-fn bc_loss_grad(mu: &[f32], target: &[f32], w: f32, delta: f32, d: &mut Vec<f32>) -> f64 {
-    let m = (mu.len() / ACT_DIM).max(1);
-    d.resize(mu.len(), 0.0);
-    let inv = w / m as f32;
-    let mut loss = 0.0f64;
-    for ((d, &u), &a) in d.iter_mut().zip(mu).zip(target) {
-        let e = u - a;
-        if delta > 0.0 && e.abs() > delta {
-            loss += (delta * (e.abs() - 0.5 * delta)) as f64;
-            *d = delta * e.signum() * inv;
-        } else {
-            loss += 0.5 * (e * e) as f64;
-            *d = e * inv;
-        }
-    }
-    loss / m as f64
 }
 
 /// Offline adaptation in the in-process SITL core: K inner steps, each
