@@ -9,6 +9,9 @@
 //! * [`distill`]: behaviour cloning + DAgger of the AUTO controller into an MLP.
 //! * [`eval`]: deterministic evaluation over episode seeds.
 //! * [`ppo`]: PPO after SB3/CleanRL, over [`crate::sim::vec_env::VecEnv`].
+//! * [`ppo_update`]: the one PPO minibatch update (surrogate, value,
+//!   entropy, optional BC term and parameter mask, plain or censored
+//!   Gaussian likelihood) of PPO and adaptation.
 //! * [`gail`]: GAIL's discriminator, reward and learner over PPO.
 //! * [`overlay`]: configuration overlays (a recipe's keys over defaults).
 //! * [`meta`]: tasks of a scenario's distribution (dynamics + target
@@ -29,6 +32,7 @@ pub mod gail;
 pub mod meta;
 pub mod overlay;
 pub mod ppo;
+pub mod ppo_update;
 pub mod reptile;
 pub mod run;
 pub mod seeds;

@@ -10,7 +10,8 @@
 //! [`Ppo::collect`] fills the rollout buffer from a [`VecEnv`],
 //! [`Ppo::compute_advantages`] runs GAE over the env reward or any other
 //! per-step reward, [`Ppo::update`] does the epochs. [`Ppo::iterate`] is the
-//! three in a row with the env reward.
+//! three in a row with the env reward. Each minibatch step is
+//! [`super::ppo_update`]'s, the one adaptation uses too.
 //!
 //! Speed: the rollout evaluates actor and critic once per step for all envs
 //! as one batch; the update runs the actor and the critic on the two cores
@@ -27,9 +28,8 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::nn::{
-    clip_grad_norm, Activation, ActorCritic, Adam, AdamConfig, DiagGaussian, Mlp, MlpWorkspace,
-};
+use super::ppo_update::{Likelihood, Minibatch, PpoUpdate, UpdateConfig, UpdateWork};
+use crate::nn::{Activation, ActorCritic, Adam, AdamConfig, DiagGaussian, Mlp, MlpWorkspace};
 use crate::policy::history::{HistoryLanes, HistorySpec, HISTORY_MAX};
 use crate::policy::normaliser::{Normaliser, RunningStats};
 use crate::sim::vec_env::{EpisodeEnd, EpisodeStats, VecEnv};
@@ -373,18 +373,15 @@ struct Work {
     term_feat: Vec<f64>,
     term_x: Vec<f32>,
     act_flat: Vec<f32>,
-    grads: Vec<f32>,
     mb_obs: Vec<f32>,
     mb_act: Vec<f32>,
     mb_logp_old: Vec<f32>,
     mb_adv: Vec<f32>,
     mb_ret: Vec<f32>,
     mb_val_old: Vec<f32>,
-    logp_new: Vec<f32>,
-    d_logp: Vec<f32>,
-    d_means: Vec<f32>,
-    d_values: Vec<f32>,
     perm: Vec<usize>,
+    /// The minibatch update's own buffers.
+    update: UpdateWork,
 }
 
 impl Work {
@@ -398,18 +395,14 @@ impl Work {
             term_feat: Vec::new(),
             term_x: Vec::new(),
             act_flat: Vec::new(),
-            grads: Vec::new(),
             mb_obs: Vec::new(),
             mb_act: Vec::new(),
             mb_logp_old: Vec::new(),
             mb_adv: Vec::new(),
             mb_ret: Vec::new(),
             mb_val_old: Vec::new(),
-            logp_new: Vec::new(),
-            d_logp: Vec::new(),
-            d_means: Vec::new(),
-            d_values: Vec::new(),
             perm: Vec::new(),
+            update: UpdateWork::default(),
         }
     }
 }
@@ -767,12 +760,29 @@ impl Ppo {
             .cfg
             .log_std_final
             .map(|f| (self.cfg.log_std_init + (f - self.cfg.log_std_init) * progress) as f32);
-        let ls_range = self.model.log_std_range();
-        let a_len = ls_range.end;
+        let ucfg = UpdateConfig {
+            likelihood: Likelihood::Gaussian,
+            clip_range: self.cfg.clip_range,
+            clip_range_vf: self.cfg.clip_range_vf,
+            vf_coef: self.cfg.vf_coef,
+            ent_coef,
+            bound_coef: self.cfg.bound_coef,
+            bound: self.cfg.bound,
+            max_grad_norm: self.cfg.max_grad_norm,
+            separate_grad_clip: self.cfg.separate_grad_clip,
+            target_kl: self.cfg.target_kl,
+            log_std_cap,
+            parallel: true,
+        };
+        let update = PpoUpdate {
+            actor: &self.model.actor,
+            critic: self.model.critic.as_ref().expect("critic"),
+            cfg: &ucfg,
+            mask: None,
+        };
         let mut w = std::mem::replace(&mut self.work, Work::new());
         w.perm.clear();
         w.perm.extend(0..n);
-        w.grads.resize(self.params.len(), 0.0);
         let (mut pl_sum, mut vl_sum, mut cf_sum, mut kl_sum, mut gn_sum, mut count) =
             (0.0, 0.0, 0.0, 0.0, 0.0, 0usize);
         let mut stop = false;
@@ -804,31 +814,26 @@ impl Ppo {
                 if self.cfg.normalize_advantage && m > 1 {
                     normalise_advantages(&mut w.mb_adv);
                 }
-                let (pl, vl, cf, kl) = self.minibatch_grads(&mut w, m, ent_coef);
-                if self.cfg.target_kl.is_some_and(|t| kl > 1.5 * t) {
+                let mb = Minibatch {
+                    obs: &w.mb_obs,
+                    actions: &w.mb_act,
+                    logp_old: &w.mb_logp_old,
+                    advantages: &w.mb_adv,
+                    returns: &w.mb_ret,
+                    values_old: &w.mb_val_old,
+                };
+                let Some(s) =
+                    update.step(&mut self.params, &mut self.adam, &mb, None, &mut w.update)
+                else {
                     // SB3 skips this minibatch's step and ends the update.
                     stop = true;
                     break;
-                }
-                let gn = if self.cfg.separate_grad_clip {
-                    let (ga, gc) = w.grads.split_at_mut(a_len);
-                    let na = clip_grad_norm(ga, self.cfg.max_grad_norm);
-                    let nc = clip_grad_norm(gc, self.cfg.max_grad_norm);
-                    (na * na + nc * nc).sqrt()
-                } else {
-                    clip_grad_norm(&mut w.grads, self.cfg.max_grad_norm)
                 };
-                self.adam.step(&mut self.params, &w.grads);
-                if let Some(cap) = log_std_cap {
-                    for v in &mut self.params[ls_range.clone()] {
-                        *v = v.min(cap);
-                    }
-                }
-                pl_sum += pl;
-                vl_sum += vl;
-                cf_sum += cf;
-                kl_sum += kl;
-                gn_sum += gn;
+                pl_sum += s.policy_loss;
+                vl_sum += s.value_loss;
+                cf_sum += s.clip_fraction;
+                kl_sum += s.approx_kl;
+                gn_sum += s.grad_norm;
                 count += 1;
             }
         }
@@ -876,108 +881,6 @@ impl Ppo {
             std: [(log_std[0] as f64).exp(), (log_std[1] as f64).exp()],
             minibatches: count,
         }
-    }
-
-    /// Gradients of the PPO loss on one minibatch into `w.grads`; returns
-    /// (policy loss, value loss, clip fraction, approx KL).
-    fn minibatch_grads(&mut self, w: &mut Work, m: usize, ent_coef: f64) -> (f64, f64, f64, f64) {
-        let model = &self.model;
-        let params = &self.params;
-        let head = self.head;
-        let clip = self.cfg.clip_range as f32;
-        let ent_coef = ent_coef as f32;
-        let bound_coef = self.cfg.bound_coef as f32;
-        let bound = self.cfg.bound as f32;
-        let vf_coef = self.cfg.vf_coef as f32;
-        let clip_vf = self.cfg.clip_range_vf.map(|c| c as f32);
-        w.grads.iter_mut().for_each(|g| *g = 0.0);
-        let a_len = model.actor.n_params();
-        let ls_len = model.act_dim();
-        let (g_actor, rest) = w.grads.split_at_mut(a_len);
-        let (g_log_std, g_critic) = rest.split_at_mut(ls_len);
-        let parts = model.split(params);
-        let Work {
-            ws_actor,
-            ws_critic,
-            mb_obs,
-            mb_act,
-            mb_logp_old,
-            mb_adv,
-            mb_ret,
-            mb_val_old,
-            logp_new,
-            d_logp,
-            d_means,
-            d_values,
-            ..
-        } = w;
-        let actor_side = || {
-            let means = model.actor.forward_batch(parts.actor, mb_obs, ws_actor);
-            logp_new.resize(m, 0.0);
-            head.log_prob_batch(means, parts.log_std, mb_act, logp_new);
-            d_logp.resize(m, 0.0);
-            let (mut pl, mut cf, mut kl) = (0.0f64, 0.0f64, 0.0f64);
-            let inv_m = 1.0 / m as f32;
-            for i in 0..m {
-                let log_ratio = logp_new[i] - mb_logp_old[i];
-                let ratio = log_ratio.exp();
-                let adv = mb_adv[i];
-                let s1 = ratio * adv;
-                let s2 = ratio.clamp(1.0 - clip, 1.0 + clip) * adv;
-                // loss = -min(s1, s2); its gradient flows only through the
-                // unclipped branch when that branch is the minimum.
-                pl -= s1.min(s2) as f64;
-                d_logp[i] = if s1 <= s2 { -adv * ratio * inv_m } else { 0.0 };
-                if (ratio - 1.0).abs() > clip {
-                    cf += 1.0;
-                }
-                kl += ((ratio - 1.0) - log_ratio) as f64;
-            }
-            d_means.resize(m * ACT_DIM, 0.0);
-            head.log_prob_backward_batch(means, parts.log_std, mb_act, d_logp, d_means, g_log_std);
-            if bound_coef != 0.0 {
-                let scale = 2.0 * bound_coef * inv_m;
-                for (d, &mu) in d_means.iter_mut().zip(means.iter()) {
-                    let excess = if mu > bound {
-                        mu - bound
-                    } else if mu < -bound {
-                        mu + bound
-                    } else {
-                        0.0
-                    };
-                    *d += scale * excess;
-                }
-            }
-            // Entropy bonus: loss -= ent_coef · H, ∂H/∂log σ = 1.
-            if ent_coef != 0.0 {
-                head.entropy_grad(-ent_coef, g_log_std);
-            }
-            model
-                .actor
-                .backward_batch(parts.actor, ws_actor, d_means, g_actor, None);
-            let mf = m as f64;
-            (pl / mf, cf / mf, kl / mf)
-        };
-        let critic_side = || {
-            let critic = model.critic.as_ref().expect("critic");
-            let values = critic.forward_batch(parts.critic.expect("critic"), mb_obs, ws_critic);
-            d_values.resize(m, 0.0);
-            let vl = match clip_vf {
-                None => crate::nn::value_loss(values, mb_ret, d_values),
-                Some(c) => crate::nn::clipped_value_loss(values, mb_val_old, mb_ret, c, d_values),
-            };
-            d_values.iter_mut().for_each(|d| *d *= vf_coef);
-            critic.backward_batch(
-                parts.critic.expect("critic"),
-                ws_critic,
-                d_values,
-                g_critic,
-                None,
-            );
-            vl as f64
-        };
-        let ((pl, cf, kl), vl) = rayon::join(actor_side, critic_side);
-        (pl, vl, cf, kl)
     }
 
     /// Freezes the statistics gathered since the last refit into a new

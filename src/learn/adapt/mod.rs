@@ -56,7 +56,9 @@
 //!    file's critic was fitted to the env reward), GAE(γ, λ), then
 //!    `ppo_epochs` epochs of the clipped surrogate in minibatches, critic
 //!    regression and a behaviour-cloning term `bc_weight · Huber(μ(s_E) −
-//!    a_E)` on a demo minibatch in the same gradient;
+//!    a_E)` on a demo minibatch in the same gradient (PPO's own minibatch
+//!    update, [`super::ppo_update`], with the censored likelihood and the
+//!    trainable-parameter mask, on one thread);
 //! 3. **line 10 of the next iteration**: `bc_steps` Adam steps of
 //!    behaviour cloning on the demos.
 //!
@@ -164,6 +166,9 @@ use super::demos::{DemoPair, Demos};
 use super::eval::EvalSummary;
 use super::gail::{Discriminator, ExpertData, GailConfig, GailError, DISC_IN};
 use super::ppo::{gae, normalise_advantages};
+use super::ppo_update::{
+    BcTerm, Likelihood, Minibatch, ParamMask, PpoUpdate, UpdateConfig, UpdateWork,
+};
 use crate::frames::ACTION_MAPPING;
 use crate::nn::censored_log_prob;
 use crate::nn::{clip_grad_norm, Adam, AdamConfig, InitGains, Mlp, MlpWorkspace};
@@ -719,8 +724,9 @@ pub struct Adapter {
     critic: Mlp,
     /// `[actor | log_std | critic]`.
     params: Vec<f32>,
-    /// The actor parameters that may change (ranges of the actor's).
-    trainable: Vec<std::ops::Range<usize>>,
+    /// The actor parameters that may change, how the others move, the
+    /// proximal anchor (the meta-policy's actor parameters).
+    mask: ParamMask,
     normaliser: Normaliser,
     /// The policy's input layout (memoryless or a history).
     history: HistorySpec,
@@ -738,8 +744,6 @@ pub struct Adapter {
     samples_used: u64,
     rollbacks_in_a_row: u32,
     pretrain: (f64, f64),
-    /// The meta-policy's actor parameters (the proximal anchor).
-    anchor: Vec<f32>,
     /// Cumulative behaviour-cloning sampling weights of the demo pairs.
     bc_cdf: Vec<f64>,
 }
@@ -868,8 +872,15 @@ impl Adapter {
                 .map(|l| l.b_offset..l.b_offset + l.outputs)
                 .collect(),
         };
-        let mut ad = Adapter {
+        let mask = ParamMask {
             trainable,
+            actor_len: actor.n_params(),
+            other_lr_scale: cfg.other_lr_scale,
+            prox_l2: cfg.prox_l2,
+            anchor: policy.actor_params().to_vec(),
+        };
+        let mut ad = Adapter {
+            mask,
             cfg,
             actor,
             critic,
@@ -888,7 +899,6 @@ impl Adapter {
             samples_used: 0,
             rollbacks_in_a_row: 0,
             pretrain: (f64::NAN, f64::NAN),
-            anchor: policy.actor_params().to_vec(),
             bc_cdf: demos
                 .pairs
                 .iter()
@@ -1404,61 +1414,12 @@ impl Adapter {
             g.fill(0.0);
             self.actor
                 .backward_batch(&self.params[..a], &mut ws, &d, &mut g, None);
-            self.mask_actor(&mut g);
-            let before = self.frozen_before();
+            self.mask.mask_grads(&self.params, &mut g);
+            let before = self.mask.before_step(&self.params);
             self.bc_adam.step(&mut self.params[..a], &g);
-            self.scale_frozen(before);
+            self.mask.after_step(&mut self.params, before);
         }
         total / self.cfg.bc_steps as f64
-    }
-
-    /// Zeroes the actor gradients outside the trainable range (Adam then
-    /// leaves those parameters exactly where they are).
-    fn mask_actor(&self, g: &mut [f32]) {
-        if self.cfg.prox_l2 > 0.0 {
-            let w = self.cfg.prox_l2 as f32;
-            for ((g, p), a) in g.iter_mut().zip(&self.params).zip(&self.anchor) {
-                *g += w * (p - a);
-            }
-        }
-        if self.cfg.other_lr_scale > 0.0 {
-            return;
-        }
-        let mut from = 0;
-        for r in &self.trainable {
-            g[from..r.start].fill(0.0);
-            from = r.end;
-        }
-        g[from..self.a_len()].fill(0.0);
-    }
-
-    /// The actor parameters before an Adam step when the non-trainable
-    /// ones move at a reduced rate (`other_lr_scale > 0`).
-    fn frozen_before(&self) -> Option<Vec<f32>> {
-        (self.cfg.other_lr_scale > 0.0).then(|| self.params[..self.a_len()].to_vec())
-    }
-
-    /// Shrinks the last Adam step of the non-trainable actor parameters to
-    /// `other_lr_scale` of its length.
-    fn scale_frozen(&mut self, before: Option<Vec<f32>>) {
-        let Some(before) = before else { return };
-        let s = self.cfg.other_lr_scale as f32;
-        let mut from = 0;
-        let ends: Vec<_> = self
-            .trainable
-            .iter()
-            .map(|r| (r.start, r.end))
-            .chain(std::iter::once((before.len(), before.len())))
-            .collect();
-        for (start, end) in ends {
-            for (p, b) in self.params[from..start]
-                .iter_mut()
-                .zip(&before[from..start])
-            {
-                *p = b + s * (*p - b);
-            }
-            from = end;
-        }
     }
 
     fn demo_minibatch(&mut self, m: usize, xb: &mut Vec<f32>, ab: &mut Vec<f32>) {
@@ -1491,7 +1452,6 @@ impl Adapter {
         let cfg = self.cfg.clone();
         let a = self.a_len();
         let c0 = a + ACT_DIM;
-        let mut ws_a = MlpWorkspace::new();
         let mut ws_c = MlpWorkspace::new();
         let mut grads = vec![0.0f32; self.params.len()];
         let mut returns = vec![0.0f32; n];
@@ -1560,11 +1520,25 @@ impl Adapter {
         let mut ab = Vec::with_capacity(bs * ACT_DIM);
         let mut lpo = Vec::with_capacity(bs);
         let mut advb = Vec::with_capacity(bs);
-        let mut d_means = vec![0.0f32; bs * ACT_DIM];
         let mut bc_x = Vec::new();
         let mut bc_a = Vec::new();
-        let mut bc_d = vec![0.0f32; cfg.bc_batch * ACT_DIM];
-        let clip = cfg.clip_range;
+        let bc_loss = BcLoss::huber_or_half_squared(cfg.bc_huber).with_coef(cfg.bc_weight);
+        let ucfg = UpdateConfig {
+            likelihood: Likelihood::Censored,
+            clip_range: cfg.clip_range,
+            clip_range_vf: None,
+            vf_coef: cfg.vf_coef,
+            ent_coef: cfg.ent_coef,
+            bound_coef: 0.0,
+            bound: 1.0,
+            max_grad_norm: cfg.max_grad_norm,
+            separate_grad_clip: false,
+            target_kl: None,
+            log_std_cap: None,
+            // One thread: the other core belongs to the companion.
+            parallel: false,
+        };
+        let mut work = UpdateWork::default();
         for _ in 0..cfg.ppo_epochs {
             perm.shuffle(&mut self.rng);
             for chunk in perm.chunks(bs) {
@@ -1584,93 +1558,36 @@ impl Adapter {
                 if m > 1 {
                     normalise_advantages(&mut advb);
                 }
-                grads.fill(0.0);
-                let ls = self.log_std();
-                let means = self.actor.forward_batch(&self.params[..a], &xb, &mut ws_a);
-                d_means.resize(m * ACT_DIM, 0.0);
-                let (mut pl, mut cf, mut kl) = (0.0f64, 0.0f64, 0.0f64);
-                let mut g_ls = [0.0f64; ACT_DIM];
-                let inv_m = 1.0 / m as f64;
-                for j in 0..m {
-                    let mut lp = 0.0;
-                    let mut dmu = [0.0f64; ACT_DIM];
-                    let mut dls = [0.0f64; ACT_DIM];
-                    for k in 0..ACT_DIM {
-                        let (l, gm, gs) = censored_log_prob(
-                            means[j * ACT_DIM + k] as f64,
-                            ls[k] as f64,
-                            ab[j * ACT_DIM + k] as f64,
-                        );
-                        lp += l;
-                        dmu[k] = gm;
-                        dls[k] = gs;
-                    }
-                    let log_ratio = lp - lpo[j] as f64;
-                    let ratio = log_ratio.exp();
-                    let ad = advb[j] as f64;
-                    let s1 = ratio * ad;
-                    let s2 = ratio.clamp(1.0 - clip, 1.0 + clip) * ad;
-                    pl -= s1.min(s2);
-                    let d_lp = if s1 <= s2 { -ad * ratio * inv_m } else { 0.0 };
-                    if (ratio - 1.0).abs() > clip {
-                        cf += 1.0;
-                    }
-                    kl += (ratio - 1.0) - log_ratio;
-                    for k in 0..ACT_DIM {
-                        d_means[j * ACT_DIM + k] = (d_lp * dmu[k]) as f32;
-                        g_ls[k] += d_lp * dls[k];
-                    }
-                }
-                for k in 0..ACT_DIM {
-                    // Entropy bonus: ∂H/∂log σ = 1 (of the unclipped Gaussian).
-                    grads[a + k] = (g_ls[k] - cfg.ent_coef) as f32;
-                }
-                self.actor.backward_batch(
-                    &self.params[..a],
-                    &mut ws_a,
-                    &d_means,
-                    &mut grads[..a],
-                    None,
-                );
-                if cfg.bc_weight > 0.0 {
+                let bc = (cfg.bc_weight > 0.0).then(|| {
                     self.demo_minibatch(cfg.bc_batch, &mut bc_x, &mut bc_a);
-                    let mu = self
-                        .actor
-                        .forward_batch(&self.params[..a], &bc_x, &mut ws_a);
-                    BcLoss::huber_or_half_squared(cfg.bc_huber)
-                        .with_coef(cfg.bc_weight)
-                        .eval(mu, &bc_a, None, &mut bc_d);
-                    self.actor.backward_batch(
-                        &self.params[..a],
-                        &mut ws_a,
-                        &bc_d,
-                        &mut grads[..a],
-                        None,
-                    );
-                }
-                let v = self
-                    .critic
-                    .forward_batch(&self.params[c0..], &xb, &mut ws_c);
-                dv.resize(m, 0.0);
-                let vl = crate::nn::value_loss(v, &rb, &mut dv);
-                dv.iter_mut().for_each(|d| *d *= cfg.vf_coef as f32);
-                self.critic.backward_batch(
-                    &self.params[c0..],
-                    &mut ws_c,
-                    &dv,
-                    &mut grads[c0..],
-                    None,
-                );
-                self.mask_actor(&mut grads[..a]);
-                let gn = clip_grad_norm(&mut grads, cfg.max_grad_norm);
-                let before = self.frozen_before();
-                self.adam.step(&mut self.params, &grads);
-                self.scale_frozen(before);
-                f.policy_loss += pl * inv_m;
-                f.value_loss += vl as f64;
-                f.approx_kl += kl * inv_m;
-                f.clip_fraction += cf * inv_m;
-                f.grad_norm += gn;
+                    BcTerm {
+                        obs: &bc_x,
+                        labels: &bc_a,
+                        loss: bc_loss,
+                    }
+                });
+                let mb = Minibatch {
+                    obs: &xb,
+                    actions: &ab,
+                    logp_old: &lpo,
+                    advantages: &advb,
+                    returns: &rb,
+                    values_old: &[],
+                };
+                let update = PpoUpdate {
+                    actor: &self.actor,
+                    critic: &self.critic,
+                    cfg: &ucfg,
+                    mask: Some(&self.mask),
+                };
+                let s = update
+                    .step(&mut self.params, &mut self.adam, &mb, bc, &mut work)
+                    .expect("no target_kl: every minibatch steps");
+                f.policy_loss += s.policy_loss;
+                f.value_loss += s.value_loss;
+                f.approx_kl += s.approx_kl;
+                f.clip_fraction += s.clip_fraction;
+                f.grad_norm += s.grad_norm;
                 count += 1;
             }
         }
@@ -1903,7 +1820,7 @@ mod tests {
             let ad = Adapter::new(&policy, &demos, cfg, 3).unwrap();
             let first = ad.actor.layers()[0];
             (first.w_offset..first.b_offset)
-                .map(|i| (ad.params[i] - ad.anchor[i]).abs())
+                .map(|i| (ad.params[i] - ad.mask.anchor[i]).abs())
                 .sum::<f32>()
         };
         let base = AdaptConfig {
