@@ -16,7 +16,9 @@
 //! Actions are sampled unclipped (PPO's log-probabilities refer to these);
 //! the env and the flight path clip to [-1, 1] ([`DiagGaussian::deterministic`]).
 //! Where only the clipped action is known (what a vehicle flew), its exact
-//! likelihood is the censored Gaussian's ([`censored_log_prob`]).
+//! likelihood is the censored Gaussian's ([`censored_log_prob`]), whose
+//! tail masses come from [`ln_norm_cdf`]: the `libm` crate's `erfc`, and an
+//! asymptotic series in log form where that underflows ([`ln_erfc`]).
 
 use rand::Rng;
 use rand_distr::StandardNormal;
@@ -221,24 +223,34 @@ pub fn ln_norm_cdf(x: f64) -> f64 {
     ln_erfc(-x * std::f64::consts::FRAC_1_SQRT_2) - std::f64::consts::LN_2
 }
 
-/// `ln erfc(z)`: Chebyshev fit of Numerical Recipes' `erfcc` (fractional
-/// error of `erfc` below 1.2·10⁻⁷ everywhere), written in log form for
-/// `z ≥ 0` so that the far tail neither underflows nor loses precision.
+/// Where [`ln_erfc`] leaves `libm::erfc` for the asymptotic series.
+///
+/// `erfc(z) ≈ e^{−z²}/(z√π)` leaves the normal `f64` range near z = 26.5
+/// (subnormal, losing digits) and is 0 from about z = 27.3, so the logarithm
+/// of libm's value would lose precision and then be −∞. The censored
+/// likelihood reaches that far: a mean a few tenths past a bound with σ =
+/// e⁻⁴ puts `z` in the tens. At z = 20 both forms agree to the last bits
+/// (libm is correctly rounded to about 1 ulp there, the series' first
+/// omitted term is 1.2·10⁻¹⁷ relative), well before any underflow.
+pub const LN_ERFC_TAIL_FROM: f64 = 20.0;
+
+/// `ln erfc(z)` for every `z`: `ln(libm::erfc(z))` below
+/// [`LN_ERFC_TAIL_FROM`], beyond it the asymptotic expansion
+/// `erfc(z) = e^{−z²}/(z√π) · (1 + Σ_{n≥1} (−1)ⁿ (2n−1)!! / (2z²)ⁿ)` in log
+/// form (seven terms: below the `f64` resolution for z ≥ 20), which
+/// neither underflows nor loses precision however far the tail.
 pub fn ln_erfc(z: f64) -> f64 {
-    if z < 0.0 {
-        // erfc(z) = 2 − erfc(−z) ∈ (1, 2]: no precision issue.
-        return (2.0 - ln_erfc(-z).exp()).ln();
+    if z < LN_ERFC_TAIL_FROM {
+        return libm::erfc(z).ln();
     }
-    let t = 1.0 / (1.0 + 0.5 * z);
-    let poly = -1.265_512_23
-        + t * (1.000_023_68
-            + t * (0.374_091_96
-                + t * (0.096_784_18
-                    + t * (-0.186_288_06
-                        + t * (0.278_868_07
-                            + t * (-1.135_203_98
-                                + t * (1.488_515_87 + t * (-0.822_152_23 + t * 0.170_872_77))))))));
-    t.ln() - z * z + poly
+    let q = 1.0 / (2.0 * z * z);
+    let (mut term, mut sum) = (1.0f64, 0.0f64);
+    for n in 1..=7 {
+        term *= -((2 * n - 1) as f64) * q;
+        sum += term;
+    }
+    // ln(z√π) = ln z + ln(π)/2.
+    -z * z - z.ln() - 0.572_364_942_924_700_1 + sum.ln_1p()
 }
 
 /// `ln N(x; 0, 1)`.
@@ -271,6 +283,71 @@ pub fn censored_log_prob(mu: f64, log_std: f64, a: f64) -> (f64, f64, f64) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// `ln erfc(z)` to 25 digits (mpmath, 40-digit arithmetic).
+    // The digits as computed, beyond f64's: the nearest f64 is the reference.
+    #[allow(clippy::excessive_precision)]
+    const LN_ERFC: [(f64, f64); 15] = [
+        (-3.0, 0.693_136_135_250_446_810_3),
+        (-0.5, 0.419_039_147_775_559_580_4),
+        (0.0, 0.0),
+        (0.5, -0.735_011_129_837_084_403_0),
+        (1.0, -1.849_605_509_933_248_248_6),
+        (3.0, -10.720_363_041_981_112_567_7),
+        (5.0, -27.200_889_545_537_434_422_4),
+        (10.0, -102.879_889_024_844_888_574_8),
+        (20.0, -403.569_343_334_104_234_963_0),
+        (26.0, -679.831_199_763_194_230_262_4),
+        (27.0, -732.868_886_507_897_410_976_4),
+        (30.0, -903.974_117_110_643_878_079_6),
+        (50.0, -2_504.484_587_848_451_371_873),
+        (100.0, -10_005.177_585_122_664_332_57),
+        (1000.0, -1_000_007.480_120_721_906_212),
+    ];
+
+    #[test]
+    #[allow(clippy::excessive_precision)]
+    fn ln_erfc_is_accurate_on_both_sides_of_the_tail_switch() {
+        for &(z, want) in &LN_ERFC {
+            let got = ln_erfc(z);
+            // A few ulps of the value (or of 1 near 0).
+            assert!(
+                (got - want).abs() <= 4.0 * f64::EPSILON * want.abs().max(1.0),
+                "ln erfc({z}) = {got}, want {want} (off by {:e})",
+                got - want
+            );
+        }
+        // Where libm alone fails: subnormal near 27, zero beyond.
+        assert!(libm::erfc(27.5) < f64::MIN_POSITIVE && libm::erfc(28.0) == 0.0);
+        assert!(ln_erfc(28.0).is_finite() && ln_erfc(1e6).is_finite());
+        // Continuous at the switch: libm's value just below and the series
+        // just above agree with each other and with libm at the point.
+        let z = LN_ERFC_TAIL_FROM;
+        let below = ln_erfc(z - 1e-12);
+        let above = ln_erfc(z);
+        let slope = -2.0 * z - 1.0 / z; // d/dz ln erfc(z) in the tail.
+        assert!(
+            (above - below - slope * 1e-12).abs() < 1e-12,
+            "{below} {above}"
+        );
+        assert!((above - libm::erfc(z).ln()).abs() <= 2.0 * f64::EPSILON * above.abs());
+        // Monotone through the switch.
+        let zs: Vec<f64> = (0..200).map(|i| z - 1e-3 + i as f64 * 1e-5).collect();
+        assert!(zs.windows(2).all(|w| ln_erfc(w[1]) < ln_erfc(w[0])));
+        // ln Φ(x) = ln erfc(−x/√2) − ln 2, to 25 digits (mpmath).
+        for &(x, want) in &[
+            (-1.0, -1.841_021_645_009_263_505_8),
+            (2.0, -0.023_012_909_328_963_488_465),
+            (-10.0, -53.231_285_150_512_470_578),
+            (-40.0, -804.608_442_013_753_788_167),
+        ] {
+            let got = ln_norm_cdf(x);
+            assert!(
+                (got - want).abs() <= 8.0 * f64::EPSILON * want.abs().max(1.0),
+                "ln Φ({x}) = {got}, want {want}"
+            );
+        }
+    }
 
     #[test]
     fn censored_likelihood_matches_finite_differences_and_known_values() {
