@@ -163,7 +163,7 @@ impl BcLoss {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
@@ -171,8 +171,9 @@ mod tests {
     use crate::nn::{Activation, Mlp, MlpWorkspace};
     use crate::sim::OBS_DIM;
 
-    /// Central differences of `f` at `x` against the analytic `d`.
-    fn fd_check(f: impl Fn(&[f64]) -> f64, x: &[f64], d: &[f64]) {
+    /// Central differences of `f` at `x` against the analytic `d` (also
+    /// distillation's value-loss test).
+    pub(crate) fn fd_check(f: impl Fn(&[f64]) -> f64, x: &[f64], d: &[f64]) {
         let h = 1e-6;
         for i in 0..x.len() {
             let (mut p, mut m) = (x.to_vec(), x.to_vec());

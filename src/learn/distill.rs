@@ -869,25 +869,11 @@ impl Distiller {
 mod tests {
     use super::*;
     use crate::control::eval::evaluate_policy;
+    use crate::learn::bc::tests::fd_check;
     use crate::learn::eval::evaluate;
     use crate::policy::Policy;
     use crate::sim::params::TaskParams;
     use crate::sim::OBS_DIM;
-
-    fn fd_check(f: impl Fn(&[f64]) -> f64, x: &[f64], d: &[f64]) {
-        let h = 1e-6;
-        for i in 0..x.len() {
-            let (mut p, mut m) = (x.to_vec(), x.to_vec());
-            p[i] += h;
-            m[i] -= h;
-            let fd = (f(&p) - f(&m)) / (2.0 * h);
-            assert!(
-                (d[i] - fd).abs() <= 1e-7 * (1.0 + fd.abs()),
-                "component {i}: analytic {} vs fd {fd}",
-                d[i]
-            );
-        }
-    }
 
     #[test]
     fn masked_value_loss_skips_unknown_returns() {
