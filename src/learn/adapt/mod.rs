@@ -69,15 +69,15 @@
 //! learn freely. 3600 rollout pairs cannot move a 4,866-parameter actor
 //! usefully, and cloning a few AUTO episodes into all its weights destroys
 //! the meta-policy's recovery from the throw (measured in
-//! `docs/adaptation.md`: 66 % of AUTO's return against 85 % with the
+//! `docs/adaptation.md`: 67.5 % of AUTO's return against 86.8 % with the
 //! biases). What a heavier, weaker-motored or windy vehicle changes is
 //! mostly offsets — motor trims (output biases) and how the state is read,
 //! e.g. the tilt held against wind (first-layer biases). The
-//! behaviour-cloning loss is Huber ([`super::bc`], threshold `bc_huber`), so AUTO's few large,
-//! saturated recovery actions do not dominate the fit of those offsets.
-//! Measured honestly: on the held-out scenarios the PPO step on `−log D`
-//! adds nothing over discriminator + behaviour cloning (85.0 vs 85.1 % of
-//! AUTO on average); it is kept because it is the GAIL inner loop the
+//! behaviour-cloning loss is Huber ([`super::bc`], threshold `bc_huber`),
+//! so AUTO's few large, saturated recovery actions do not dominate the fit
+//! of those offsets. Measured honestly: on the held-out scenarios the PPO
+//! step on `−log D` adds nothing over discriminator + behaviour cloning
+//! (86.7 vs 86.8 % of AUTO on average); it is kept because it is the GAIL inner loop the
 //! issue specifies and costs 0.3 s.
 //!
 //! # Policies with a history
