@@ -1,6 +1,5 @@
 //! Helpers shared by the commands: provenance, progress bars, CSV curves.
 
-use std::io::Write;
 use std::path::Path;
 
 use anyhow::{Context, Result};
@@ -44,29 +43,40 @@ pub fn steps_bar(total: u64) -> ProgressBar {
     bar
 }
 
-/// A CSV file with a header line, flushed per row so a killed run keeps its curve.
+/// A CSV file with a header line, flushed per row so a killed run keeps its
+/// curve (the `csv` crate's writer: a field with a comma or quote is quoted).
 pub struct Csv {
-    out: std::io::BufWriter<std::fs::File>,
+    out: csv::Writer<std::fs::File>,
+    path: std::path::PathBuf,
 }
 
 impl Csv {
-    /// Creates `path` (and its directory) with `header`.
+    /// Creates `path` (and its directory) with `header` (comma-separated
+    /// column names).
     pub fn create(path: &Path, header: &str) -> Result<Self> {
-        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-            std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-        }
-        let f =
-            std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
-        let mut out = std::io::BufWriter::new(f);
-        writeln!(out, "{header}")?;
-        Ok(Csv { out })
+        ensure_parent(path)?;
+        let out = csv::WriterBuilder::new()
+            .has_headers(false)
+            .from_path(path)
+            .with_context(|| format!("creating {}", path.display()))?;
+        let mut c = Csv {
+            out,
+            path: path.to_path_buf(),
+        };
+        c.row(header.split(','))?;
+        Ok(c)
     }
 
     /// Appends one row.
-    pub fn row(&mut self, fields: &[String]) -> Result<()> {
-        writeln!(self.out, "{}", fields.join(","))?;
-        self.out.flush()?;
-        Ok(())
+    pub fn row<I>(&mut self, fields: I) -> Result<()>
+    where
+        I: IntoIterator,
+        I::Item: AsRef<[u8]>,
+    {
+        self.out
+            .write_record(fields)
+            .and_then(|()| Ok(self.out.flush()?))
+            .with_context(|| format!("writing {}", self.path.display()))
     }
 }
 

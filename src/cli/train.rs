@@ -310,7 +310,7 @@ fn ppo(a: PpoArgs) -> Result<ExitCode> {
         let Stats::Ppo(s) = p.stats else {
             return Ok(None);
         };
-        curve.row(&driver::ppo_curve_row(s, t, p.validation))?;
+        curve.row(driver::ppo_curve_row(s, t, p.validation))?;
         Ok((s.iter_episodes > 0).then(|| {
             format!(
                 "return {:.0} fail {:.0}%",
@@ -445,7 +445,7 @@ fn distill(a: DistillArgs) -> Result<ExitCode> {
         let Stats::Distill(s) = p.stats else {
             return Ok(None);
         };
-        curve.row(&driver::distill_curve_row(s, t, p.validation))?;
+        curve.row(driver::distill_curve_row(s, t, p.validation))?;
         let [val_mean, val_fail] = driver::validation_fields(p.validation);
         Ok(Some(format!(
             "round {} β {:.2} fail {:.1}% | val {val_mean} fail {val_fail}",
