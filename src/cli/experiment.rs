@@ -1,6 +1,9 @@
 //! `metafly experiment <name>`: regenerates one of the paper's figures or
 //! tables (CSV + PNG in `--out`), prints its results, and in `--quick` mode
 //! exits non-zero when a check that learning happened fails.
+//! `metafly experiment replot` redraws every figure in `--out` from the CSV
+//! files there, with no training (the experiments draw through the same
+//! code).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -13,7 +16,7 @@ use metafly::experiments::figures::{self, Options, NAMES};
 
 #[derive(Args, Debug)]
 pub struct ExperimentArgs {
-    /// fig9 (with fig10), fig11, fig12, table3, fig13, fig14, adapt, generalise, recoverable, or all (the paper's).
+    /// fig9 (with fig10), fig11, fig12, table3, fig13, fig14, adapt, generalise, recoverable, all (the paper's), or replot (every figure in --out redrawn from its CSV files, no training).
     pub name: String,
     /// Tiny budgets (all experiments together in under two minutes); assert learning.
     #[arg(long)]
@@ -77,6 +80,16 @@ pub fn run(a: ExperimentArgs) -> Result<ExitCode> {
         policy: Some(a.policy.clone()),
         threads: a.threads,
     };
+    if a.name == "replot" {
+        let r = metafly::experiments::replot::replot(&out)?;
+        for f in &r.drawn {
+            println!("wrote {}", f.display());
+        }
+        for (png, csv) in &r.skipped {
+            println!("skipped {png}: no {}", csv.display());
+        }
+        return Ok(ExitCode::SUCCESS);
+    }
     if a.name == "recoverable" {
         return super::recoverable::run(super::recoverable::RecoverableArgs {
             scenario: &a.scenario,

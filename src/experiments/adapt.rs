@@ -26,8 +26,10 @@
 
 use std::path::PathBuf;
 
+use super::csvio::{self, CsvError, Fixed};
 use super::figures::{Check, Options, Report};
-use super::plot::{line_plot, PlotError, Series};
+use super::plot::PlotError;
+use super::replot::{self, ReplotError};
 use super::stats::mean_ci;
 use crate::learn::adapt::{
     adapt_episode_base, choose, drive_offline, AdaptConfig, AdaptError, Choice, Session,
@@ -72,6 +74,12 @@ pub enum AdaptExperimentError {
     /// The figure could not be drawn.
     #[error(transparent)]
     Plot(#[from] PlotError),
+    /// A CSV file could not be written.
+    #[error(transparent)]
+    Csv(#[from] CsvError),
+    /// The figure could not be drawn from its CSV file.
+    #[error(transparent)]
+    Replot(#[from] ReplotError),
 }
 
 fn io_err(path: &std::path::Path, source: std::io::Error) -> AdaptExperimentError {
@@ -547,7 +555,7 @@ pub fn run(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Report, AdaptExperi
             log(&format!("{name} seed {seed} done"));
         }
     }
-    write_outputs(o, &rows, &scenarios, &mut report)?;
+    write_outputs(o, &rows, &mut report)?;
     summarise(&rows, &scenarios, o.quick, &mut report);
     if !o.quick {
         alternatives_table(o, &meta, &scenarios, seeds, n_eval, &mut report, log)?;
@@ -578,67 +586,30 @@ fn select<'a>(rows: &'a [Row], sc: &str, method: &str, k: u32) -> Vec<&'a Row> {
 fn write_outputs(
     o: &Options,
     rows: &[Row],
-    scenarios: &[&str],
     report: &mut Report,
 ) -> Result<(), AdaptExperimentError> {
-    let mut csv = String::from(
-        "scenario,method,seed,k,flight_steps,demo_pairs,mean_return,pct_of_auto,failure_rate,arrival_rate,episodes,first_eval_seed,compute_s\n",
-    );
-    for r in rows {
-        debug_assert!(
-            !r.method.contains(','),
-            "CSV field with a comma: {}",
-            r.method
-        );
-        csv.push_str(&format!(
-            "{},{},{},{},{},{},{:.2},{:.2},{:.4},{:.4},{},{},{:.4}\n",
-            r.scenario,
-            r.method,
+    let csv = rows.iter().map(|r| {
+        (
+            &r.scenario,
+            &r.method,
             r.seed,
             r.k,
             r.flight_steps,
             r.demo_pairs,
-            r.eval.mean_return,
-            r.pct,
-            r.eval.failure_rate,
-            r.eval.arrival_rate,
+            Fixed::<2>(r.eval.mean_return),
+            Fixed::<2>(r.pct),
+            Fixed::<4>(r.eval.failure_rate),
+            Fixed::<4>(r.eval.arrival_rate),
             r.eval.episodes,
             r.eval.first_seed,
-            r.compute_s
-        ));
-    }
+            Fixed::<4>(r.compute_s),
+        )
+    });
     let path = o.out_dir.join("adapt.csv");
-    std::fs::write(&path, csv).map_err(|e| io_err(&path, e))?;
-    report.files.push(path);
-    let series: Vec<Series> = scenarios
-        .iter()
-        .map(|sc| {
-            let mut points = Vec::new();
-            for (m, k) in [
-                ("meta", 0),
-                ("meta + adaptation", 1),
-                ("meta + adaptation", 3),
-                ("meta + adaptation", 5),
-            ] {
-                let v: Vec<f64> = select(rows, sc, m, k).iter().map(|r| r.pct).collect();
-                let (mean, lo, hi) = mean_ci(&v);
-                points.push((k as f64, mean, lo, hi));
-            }
-            Series {
-                name: sc.to_string(),
-                points,
-            }
-        })
-        .collect();
-    let png = o.out_dir.join("adapt.png");
-    line_plot(
-        &png,
-        "On-site adaptation of the meta-policy (AUTO demos, 720 flight steps per inner step)",
-        "inner steps K",
-        "return, % of AUTO's",
-        &series,
-    )?;
-    report.files.push(png);
+    report
+        .files
+        .push(csvio::write(&path, &replot::ADAPT_HEADER, csv)?);
+    report.files.push(replot::adapt(&o.out_dir)?);
     Ok(())
 }
 
@@ -717,9 +688,7 @@ fn alternatives_table(
     report: &mut Report,
     log: &mut dyn FnMut(&str),
 ) -> Result<(), AdaptExperimentError> {
-    let mut csv = String::from(
-        "alternative,scenario,seed,k,mean_return,pct_of_auto,failure_rate,compute_s\n",
-    );
+    let mut csv = Vec::new();
     let mut table = vec![
         String::new(),
         "Alternatives, K = 5, return as % of AUTO's (mean over seeds; failures in parentheses):"
@@ -763,9 +732,15 @@ fn alternatives_table(
                 )?;
                 let (k, e, c) = ev.last().cloned().expect("K >= 1 evaluates once");
                 let pct = 100.0 * e.mean_return / auto.mean_return;
-                csv.push_str(&format!(
-                    "{alt},{},{seed},{k},{:.2},{pct:.2},{:.4},{c:.4}\n",
-                    sc.name, e.mean_return, e.failure_rate
+                csv.push((
+                    alt,
+                    sc.name.clone(),
+                    seed,
+                    k,
+                    Fixed::<2>(e.mean_return),
+                    Fixed::<2>(pct),
+                    Fixed::<4>(e.failure_rate),
+                    Fixed::<4>(c),
                 ));
                 p.push(pct);
                 f.push(100.0 * e.failure_rate);
@@ -779,9 +754,18 @@ fn alternatives_table(
         log(&format!("alternative {alt} done"));
         table.push(line);
     }
+    let header = [
+        "alternative",
+        "scenario",
+        "seed",
+        "k",
+        "mean_return",
+        "pct_of_auto",
+        "failure_rate",
+        "compute_s",
+    ];
     let path = o.out_dir.join("adapt_alternatives.csv");
-    std::fs::write(&path, csv).map_err(|e| io_err(&path, e))?;
-    report.files.push(path);
+    report.files.push(csvio::write(&path, &header, csv)?);
     report.lines.extend(table);
     Ok(())
 }

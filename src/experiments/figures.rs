@@ -17,7 +17,9 @@
 
 use std::path::{Path, PathBuf};
 
-use super::plot::{self, line_plot, quiver_plot, Series};
+use super::csvio::{self, CsvError, Fixed};
+use super::plot::{self, Series};
+use super::replot::{self, CurveX, ReplotError};
 use super::stats::{arrow_coherence, band, linspace, mean_ci, moving_average, pca, project};
 use crate::learn::demos::Demonstrator;
 use crate::learn::gail::{ExpertData, GailConfig, GailError};
@@ -110,6 +112,12 @@ pub enum ExperimentError {
     /// A figure could not be drawn.
     #[error(transparent)]
     Plot(#[from] plot::PlotError),
+    /// A CSV file could not be written.
+    #[error(transparent)]
+    Csv(#[from] CsvError),
+    /// A figure could not be drawn from its CSV files.
+    #[error(transparent)]
+    Replot(#[from] ReplotError),
     /// The experiment does not split into independent runs.
     #[error(
         "experiment {0:?} cannot be swept run by run (sweepable: {sweepable})",
@@ -321,7 +329,7 @@ enum Merge {
     /// Fig. 12; its bands span `0..=steps` env steps.
     Fig12 { steps: u64 },
     /// Fig. 13 or 14 (see [`demo_plan`]).
-    Demos { steps: u64, title: &'static str },
+    Demos { steps: u64 },
     /// Table 3: moving averages over `t_iters` meta-iterations, one row
     /// per configuration of [`TABLE3_ROWS`].
     Table3 { t_iters: usize },
@@ -417,7 +425,7 @@ fn merge_plan(p: &Plan, o: &Options, records: &[RunRecord]) -> Result<Report, Ex
     match &p.merge {
         Merge::Fig11 { steps } => fig11_merge(p, *steps, o, records),
         Merge::Fig12 { steps } => fig12_merge(p, *steps, o, records),
-        Merge::Demos { steps, title } => demo_merge(p, *steps, title, o, records),
+        Merge::Demos { steps } => demo_merge(p, *steps, o, records),
         Merge::Table3 { t_iters } => table3_merge(*t_iters, o, records),
     }
 }
@@ -546,21 +554,16 @@ fn run_one(
     })
 }
 
-fn write_text(path: &Path, text: &str, r: &mut Report) -> Result<(), ExperimentError> {
-    std::fs::write(path, text).map_err(|e| io_err(path, e))?;
-    r.files.push(path.to_path_buf());
-    Ok(())
-}
-
 /// Every evaluated point of every run, long format.
 fn write_curves(path: &Path, runs: &[RunRecord], r: &mut Report) -> Result<(), ExperimentError> {
-    let mut s = format!("label,seed,{}\n", CurvePoint::CSV_HEADER);
-    for run in runs {
-        for p in &run.curve {
-            s += &format!("{},{},{}\n", run.label, run.seed, p.csv_row().join(","));
-        }
-    }
-    write_text(path, &s, r)
+    let rows = runs.iter().flat_map(|run| {
+        run.curve
+            .iter()
+            .map(|p| (&run.label, run.seed, p.csv_row()))
+    });
+    r.files
+        .push(csvio::write(path, &replot::runs_header(), rows)?);
+    Ok(())
 }
 
 fn evaluated(run: &RunRecord, x: impl Fn(&CurvePoint) -> f64) -> Vec<(f64, f64)> {
@@ -596,6 +599,7 @@ fn bands(runs: &[RunRecord], steps: u64) -> (Vec<Series>, Vec<Series>) {
         by_steps.push(Series {
             name: l.clone(),
             points: band(&s, &grid),
+            seeds: Vec::new(),
         });
         let e: Vec<Vec<(f64, f64)>> = mine
             .iter()
@@ -608,6 +612,7 @@ fn bands(runs: &[RunRecord], steps: u64) -> (Vec<Series>, Vec<Series>) {
         by_eps.push(Series {
             name: l,
             points: band(&e, &linspace(0.0, max_e.max(1.0), 10)),
+            seeds: Vec::new(),
         });
     }
     (by_steps, by_eps)
@@ -619,30 +624,31 @@ fn bands_csv(
     series: &[Series],
     r: &mut Report,
 ) -> Result<(), ExperimentError> {
-    let mut s = format!("label,{x},mean_eval_return,ci95_lo,ci95_hi\n");
-    for se in series {
-        for p in &se.points {
-            s += &format!("{},{:.0},{:.2},{:.2},{:.2}\n", se.name, p.0, p.1, p.2, p.3);
-        }
-    }
-    write_text(path, &s, r)
+    let rows = series.iter().flat_map(|se| {
+        se.points.iter().map(|p| {
+            (
+                &se.name,
+                Fixed::<0>(p.0),
+                Fixed::<2>(p.1),
+                Fixed::<2>(p.2),
+                Fixed::<2>(p.3),
+            )
+        })
+    });
+    let header = ["label", x, "mean_eval_return", "ci95_lo", "ci95_hi"];
+    r.files.push(csvio::write(path, &header, rows)?);
+    Ok(())
 }
 
-fn png(
-    path: PathBuf,
-    title: &str,
-    x: &str,
-    series: &[Series],
-    r: &mut Report,
-) -> Result<(), ExperimentError> {
-    line_plot(
-        &path,
-        title,
-        x,
-        "deterministic return (default, 95% CI)",
-        series,
-    )?;
-    r.files.push(path);
+/// Draws learning-curve figure `name` against `x` from the CSV files just
+/// written, exactly as `metafly experiment replot` does.
+fn png(o: &Options, name: &str, x: CurveX, r: &mut Report) -> Result<(), ExperimentError> {
+    let (_, _, title) = replot::CURVES
+        .iter()
+        .find(|c| c.0 == name && c.1 == x)
+        .expect("every learning-curve figure is in replot::CURVES");
+    r.files
+        .push(replot::learning_curve(&o.out_dir, name, x, title)?);
     Ok(())
 }
 
@@ -783,20 +789,8 @@ fn fig11_merge(
         &by_eps,
         &mut r,
     )?;
-    png(
-        o.out_dir.join("fig11_steps.png"),
-        "Fig. 11: learning curves against env steps",
-        "env steps",
-        &by_steps,
-        &mut r,
-    )?;
-    png(
-        o.out_dir.join("fig11_episodes.png"),
-        "Fig. 11: learning curves against training episodes",
-        "training episodes",
-        &by_eps,
-        &mut r,
-    )?;
+    png(o, "fig11", CurveX::Steps, &mut r)?;
+    png(o, "fig11", CurveX::Episodes, &mut r)?;
     let s = summary(runs, &mut r);
     for (l, f0, m) in &s {
         if l == "Reptile+GAIL" || l == "GAIL" {
@@ -868,13 +862,7 @@ fn fig12_merge(
         &by_steps,
         &mut r,
     )?;
-    png(
-        o.out_dir.join("fig12_steps.png"),
-        "Fig. 12: Reptile+GAIL with N tasks per meta-iteration",
-        "env steps",
-        &by_steps,
-        &mut r,
-    )?;
+    png(o, "fig12", CurveX::Steps, &mut r)?;
     let s = summary(runs, &mut r);
     for (l, f0, m) in s {
         r.check(format!("{l} learned: {m:.0} > {f0:.0}"), m > f0);
@@ -956,8 +944,8 @@ fn table3_merge(
         cols[1], cols[2]
     ));
     r.lines.push("| --- | --- | --- | --- | --- |".into());
-    let mut csv = String::from("n,num,seed,meta_iteration,env_steps,eval_return,moving_average\n");
-    let mut table = String::from("n,num,ma_at_0,ma_at_t10,ma_at_t,paper_0,paper_250,paper_2500\n");
+    let mut curves = Vec::new();
+    let mut table = Vec::new();
     let mut improved = 0;
     for &(n, num, p) in &TABLE3_ROWS {
         let label = table3_label(n, num);
@@ -972,10 +960,15 @@ fn table3_merge(
             let ys: Vec<f64> = e.iter().map(|p| p.eval_return).collect();
             let ma = moving_average(&ys, window);
             for (pt, m) in e.iter().zip(&ma) {
-                csv += &format!(
-                    "{n},{num},{seed},{},{},{:.2},{:.2}\n",
-                    pt.iteration, pt.env_steps, pt.eval_return, m
-                );
+                curves.push((
+                    n,
+                    num,
+                    seed,
+                    pt.iteration,
+                    pt.env_steps,
+                    Fixed::<2>(pt.eval_return),
+                    Fixed::<2>(*m),
+                ));
             }
             for (j, &c) in cols.iter().enumerate() {
                 at[j].push(ma.get(c).copied().unwrap_or(f64::NAN));
@@ -989,13 +982,39 @@ fn table3_merge(
             "| n = {n:02}, num = {num} | {:.0} | {:.0} | {:.0} | {:.0} / {:.0} / {:.0} |",
             m[0], m[1], m[2], p[0], p[1], p[2]
         ));
-        table += &format!(
-            "{n},{num},{:.2},{:.2},{:.2},{},{},{}\n",
-            m[0], m[1], m[2], p[0], p[1], p[2]
-        );
+        // The paper's values as written in TABLE3_ROWS (shortest form).
+        table.push((
+            n,
+            num,
+            [Fixed::<2>(m[0]), Fixed(m[1]), Fixed(m[2])],
+            p.map(|v| v.to_string()),
+        ));
     }
-    write_text(&o.out_dir.join("table3_curves.csv"), &csv, &mut r)?;
-    write_text(&o.out_dir.join("table3.csv"), &table, &mut r)?;
+    let curves_header = [
+        "n",
+        "num",
+        "seed",
+        "meta_iteration",
+        "env_steps",
+        "eval_return",
+        "moving_average",
+    ];
+    let table_header = [
+        "n",
+        "num",
+        "ma_at_0",
+        "ma_at_t10",
+        "ma_at_t",
+        "paper_0",
+        "paper_250",
+        "paper_2500",
+    ];
+    let curves_path = o.out_dir.join("table3_curves.csv");
+    r.files
+        .push(csvio::write(&curves_path, &curves_header, curves)?);
+    let table_path = o.out_dir.join("table3.csv");
+    r.files
+        .push(csvio::write(&table_path, &table_header, table)?);
     r.check(
         format!("moving-average return grew from iteration 0 to {t_iters} in {improved} of 6 configurations"),
         improved >= 5,
@@ -1013,7 +1032,6 @@ fn demo_plan(
     log: &mut dyn FnMut(&str),
     name: &'static str,
     configs: &[(String, usize, f64)],
-    title: &'static str,
 ) -> Result<Plan, ExperimentError> {
     let steps: u64 = if o.quick { 120_000 } else { 1_000_000 };
     let (mut ex, _) = expert(o, log)?;
@@ -1053,14 +1071,13 @@ fn demo_plan(
         name,
         runs,
         lines,
-        merge: Merge::Demos { steps, title },
+        merge: Merge::Demos { steps },
     })
 }
 
 fn demo_merge(
     p: &Plan,
     steps: u64,
-    title: &str,
     o: &Options,
     runs: &[RunRecord],
 ) -> Result<Report, ExperimentError> {
@@ -1078,13 +1095,7 @@ fn demo_merge(
         &by_steps,
         &mut r,
     )?;
-    png(
-        o.out_dir.join(format!("{name}_steps.png")),
-        title,
-        "env steps",
-        &by_steps,
-        &mut r,
-    )?;
+    png(o, name, CurveX::Steps, &mut r)?;
     r.lines.push(String::new());
     let s = summary(runs, &mut r);
     let best = s.iter().map(|v| v.2).fold(f64::MIN, f64::max);
@@ -1102,13 +1113,7 @@ fn fig13_plan(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Plan, Experiment
         .iter()
         .map(|&n| (format!("{n} trajectories"), n, 0.0))
         .collect();
-    demo_plan(
-        o,
-        log,
-        "fig13",
-        &configs,
-        "Fig. 13: number of expert trajectories",
-    )
+    demo_plan(o, log, "fig13", &configs)
 }
 
 fn fig14_plan(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Plan, ExperimentError> {
@@ -1121,13 +1126,7 @@ fn fig14_plan(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Plan, Experiment
         .iter()
         .map(|&s| (format!("action noise σ = {s}"), 100, s))
         .collect();
-    demo_plan(
-        o,
-        log,
-        "fig14",
-        &configs,
-        "Fig. 14: low-quality (noisy) expert trajectories",
-    )
+    demo_plan(o, log, "fig14", &configs)
 }
 
 /// States visited and actions taken by `policy` over `episodes` episodes.
@@ -1175,25 +1174,8 @@ fn fig9(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Report, ExperimentErro
     let (ps, pa, pret) = visit(&mut poor, episodes);
     let all: Vec<Vec<f64>> = gs.iter().chain(&ps).cloned().collect();
     let (mean, axes, frac) = pca(&all, 2);
-    let mut csv = String::from("policy,pc1,pc2,a_rear,a_front\n");
-    for (name, states, acts, ret, fig, file) in [
-        (
-            "good",
-            &gs,
-            &ga,
-            gret,
-            "Fig. 9: well-trained policy (PCA of states, arrows = actions)",
-            "fig9_good_pca.png",
-        ),
-        (
-            "poor",
-            &ps,
-            &pa,
-            pret,
-            "Fig. 10: poorly trained policy (PCA of states, arrows = actions)",
-            "fig10_poor_pca.png",
-        ),
-    ] {
+    let mut csv = Vec::new();
+    for (name, states, acts, ret) in [("good", &gs, &ga, gret), ("poor", &ps, &pa, pret)] {
         // About 400 arrows per figure.
         let stride = (states.len() / 400).max(1);
         let mut pts = Vec::new();
@@ -1202,18 +1184,14 @@ fn fig9(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Report, ExperimentErro
             let p = project(s, &mean, &axes);
             pts.push((p[0], p[1]));
             arr.push((a[0] as f64, a[1] as f64));
-            csv += &format!("{name},{:.5},{:.5},{:.4},{:.4}\n", p[0], p[1], a[0], a[1]);
+            csv.push((
+                name,
+                Fixed::<5>(p[0]),
+                Fixed::<5>(p[1]),
+                Fixed::<4>(a[0].into()),
+                Fixed::<4>(a[1].into()),
+            ));
         }
-        let scale = 0.08
-            * pts
-                .iter()
-                .map(|p| p.0.abs().max(p.1.abs()))
-                .fold(0.0, f64::max)
-                .max(1e-6);
-        let drawn: Vec<(f64, f64)> = arr.iter().map(|a| (a.0 * scale, a.1 * scale)).collect();
-        let path = o.out_dir.join(file);
-        quiver_plot(&path, fig, "PC 1", "PC 2", &pts, &drawn)?;
-        r.files.push(path);
         let coh = arrow_coherence(&pts, &arr, 8);
         r.lines.push(format!(
             "| {name} | {ret:.0} | {} | {coh:.3} |",
@@ -1227,7 +1205,22 @@ fn fig9(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Report, ExperimentErro
         100.0 * frac[0],
         100.0 * frac.get(1).copied().unwrap_or(0.0)
     ));
-    write_text(&o.out_dir.join("fig9_pca.csv"), &csv, &mut r)?;
+    let header = ["policy", "pc1", "pc2", "a_rear", "a_front"];
+    r.files.push(csvio::write(
+        &o.out_dir.join(replot::PCA_CSV),
+        &header,
+        csv,
+    )?);
+    let variance = frac
+        .iter()
+        .enumerate()
+        .map(|(i, f)| (i + 1, Fixed::<4>(*f)));
+    r.files.push(csvio::write(
+        &o.out_dir.join(replot::PCA_VARIANCE_CSV),
+        &["component", "explained_variance"],
+        variance,
+    )?);
+    r.files.extend(replot::pca(&o.out_dir)?);
     r.check(
         format!("the well-trained policy flies better than the poor one ({gret:.0} > {pret:.0})"),
         gret > pret,

@@ -35,10 +35,12 @@ use super::adapt::{
     adapt_and_evaluate, auto_demos, AdaptExperimentError, CHOOSE_EPISODES, CHOOSE_SEED,
     DEMO_EPISODES, EVAL_SEED,
 };
+use super::csvio::{self, CsvError, Fixed};
 use super::figures::{Options, Report};
 use super::meta_recipe::{train_meta, MetaRecipe, Net, RecipeError};
-use super::plot::{line_plot, PlotError, Series};
+use super::plot::PlotError;
 use super::recoverable::{excess, labels_path, LabelSet};
+use super::replot::{self, ReplotError};
 use super::stats::{mean_ci, wilson};
 use crate::learn::adapt::{choose, AdaptConfig, Choice};
 use crate::learn::demos::Demonstrator;
@@ -89,6 +91,12 @@ pub enum GeneraliseError {
     /// The figure could not be drawn.
     #[error(transparent)]
     Plot(#[from] PlotError),
+    /// A CSV file could not be written.
+    #[error(transparent)]
+    Csv(#[from] CsvError),
+    /// A figure could not be drawn from its CSV file.
+    #[error(transparent)]
+    Replot(#[from] ReplotError),
 }
 
 fn io_err(path: &Path, source: std::io::Error) -> GeneraliseError {
@@ -396,11 +404,8 @@ fn write_outputs(
 ) -> Result<Report, GeneraliseError> {
     let rev = env!("METAFLY_GIT_REV");
     let csv = o.out_dir.join("generalise.csv");
-    let mut text = String::from(
-        "scenario,method,train_seed,episodes,mean_return,pct_auto,failure_rate,\
-         excess_failures,labelled_episodes,excess_failure_rate,code_revision,recipe\n",
-    );
-    for r in rows {
+    let recipe_path = recipe.path.display().to_string();
+    let records = rows.iter().map(|r| {
         let (ef, le, er) = match r.excess {
             Some((f, l)) => (
                 f.to_string(),
@@ -410,22 +415,22 @@ fn write_outputs(
             ),
             None => (String::new(), String::new(), String::new()),
         };
-        text.push_str(&format!(
-            "{},{},{},{},{:.3},{:.3},{:.4},{ef},{le},{er},{rev},{}\n",
-            r.scenario,
-            r.method,
+        (
+            &r.scenario,
+            &r.method,
             r.train_seed,
             r.eval.episodes,
-            r.eval.mean_return,
-            r.pct(),
-            r.eval.failure_rate,
-            recipe.path.display()
-        ));
-    }
-    std::fs::write(&csv, text).map_err(|e| io_err(&csv, e))?;
+            Fixed::<3>(r.eval.mean_return),
+            Fixed::<3>(r.pct()),
+            Fixed::<4>(r.eval.failure_rate),
+            [ef, le, er],
+            rev,
+            &recipe_path,
+        )
+    });
     let mut report = Report {
         name: "generalise".into(),
-        files: vec![csv],
+        files: vec![csvio::write(&csv, &replot::GENERALISE_HEADER, records)?],
         ..Report::default()
     };
     let fmt = |c: (f64, f64, f64)| {
@@ -453,8 +458,7 @@ fn write_outputs(
         }
         v
     };
-    let mut by_k: Vec<Vec<(f64, f64, f64, f64)>> = vec![Vec::new(); 2 * scenarios.len()];
-    for (si, sc) in scenarios.iter().enumerate() {
+    for sc in &scenarios {
         for m in METHODS {
             let group: Vec<&Row> = rows
                 .iter()
@@ -470,36 +474,9 @@ fn write_outputs(
                 fmt(c[1]),
                 fmt(c[2])
             ));
-            if let Some(k) = m.strip_prefix("K = ").and_then(|k| k.parse::<f64>().ok()) {
-                by_k[2 * si].push((k, c[0].0, c[0].1, c[0].2));
-                by_k[2 * si + 1].push((k, c[1].0, c[1].1, c[1].2));
-            }
         }
     }
-    let series = |off: usize| -> Vec<Series> {
-        scenarios
-            .iter()
-            .enumerate()
-            .map(|(si, sc)| Series {
-                name: sc.clone(),
-                points: by_k[2 * si + off].clone(),
-            })
-            .collect()
-    };
-    for (off, file, y) in [
-        (0, "generalise_return.png", "return, % of AUTO's"),
-        (1, "generalise_failures.png", "failure rate, %"),
-    ] {
-        let p = o.out_dir.join(file);
-        line_plot(
-            &p,
-            &format!("meta-policy vs inner steps K ({seeds} training seed(s), 95 % CI)"),
-            "inner adaptation steps K",
-            y,
-            &series(off),
-        )?;
-        report.files.push(p);
-    }
+    report.files.extend(replot::generalise(&o.out_dir)?);
     let finite = rows
         .iter()
         .all(|r| r.eval.mean_return.is_finite() && r.eval.failure_rate.is_finite());

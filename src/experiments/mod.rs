@@ -18,13 +18,19 @@
 //! * [`meta_recipe`]: the shipped meta-policy's recipe file and its two
 //!   stages (DAgger distillation of AUTO into a history-aware student, then
 //!   Reptile + GAIL over the wide task distribution).
-//! * [`plot`]: PNG line plots with confidence bands and quiver plots.
+//! * [`plot`]: PNG line plots (bands, or markers at measured points),
+//!   quiver plots and `metafly demo`'s flight picture.
+//! * [`replot`]: every figure drawn from the CSV files beside it (`metafly
+//!   experiment replot`, and the experiments' own figures).
+//! * [`csvio`]: the CSV files, written and read with the `csv` crate.
 //! * [`stats`]: confidence intervals, resampling, moving averages, PCA.
 
 pub mod adapt;
+pub mod csvio;
 pub mod figures;
 pub mod generalise;
 pub mod meta_recipe;
 pub mod plot;
 pub mod recoverable;
+pub mod replot;
 pub mod stats;
