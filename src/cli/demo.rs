@@ -2,19 +2,19 @@
 //! in-process over loopback UDP (real sockets, real MAVLink; the vehicle
 //! and the companion are two tasks of one runtime), flies the shipped
 //! policy for a few episodes, prints a line per episode and a summary
-//! table, and writes a .tlog and a PNG plot of the trajectories and
-//! targets. `--fast` runs both sides in lockstep.
+//! table, and writes a .tlog and a PNG picture of the flights (paths,
+//! pitch and motor commands; drawn by the library's
+//! `experiments::plot::flight_plot`). `--fast` runs both sides in lockstep.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
 use clap::Args;
-#[cfg(feature = "plots")]
-use plotters::prelude::*;
 
 use metafly::companion::{Companion, CompanionConfig, Event};
+use metafly::experiments::plot::{flight_plot, Flight, FlightSample};
 use metafly::io::Note;
 use metafly::mav::proto::ARRIVAL_RADIUS_M;
 use metafly::mav::tlog::TlogWriter;
@@ -61,15 +61,6 @@ pub struct DemoArgs {
     pub realtime: super::common::RealtimeArgs,
 }
 
-/// One episode's path as the companion saw it over MAVLink.
-#[derive(Clone, Debug, Default)]
-pub struct Track {
-    /// (x north, altitude) (m) per answered state.
-    pub points: Vec<(f64, f64)>,
-    /// (x, altitude) of the target (m).
-    pub target: Option<(f64, f64)>,
-}
-
 pub fn run(a: DemoArgs) -> Result<ExitCode> {
     if let Some(d) = a.soak {
         return soak(a, d.0);
@@ -107,7 +98,7 @@ pub fn run(a: DemoArgs) -> Result<ExitCode> {
     let started = Instant::now();
     // Both sides are tasks of this thread's current-thread runtime.
     a.realtime.apply();
-    let (reports, tracks, records) = runtime()?.block_on(async {
+    let (reports, mut tracks, records) = runtime()?.block_on(async {
         let (mut cd, port) = super::loopback::companion_side(companion, Some(tlog)).await?;
         let mut vd = super::loopback::vehicle_side(vcfg, port).await?;
         println!(
@@ -142,19 +133,29 @@ pub fn run(a: DemoArgs) -> Result<ExitCode> {
                 _ => {}
             },
         );
-        let mut tracks: Vec<Track> = Vec::new();
+        let mut tracks: Vec<Flight> = Vec::new();
         let mut flying = false;
+        let mut t0_ms = 0u32;
         let companion = async {
             let r = cd
                 .run(std::future::pending(), |n, _| match n {
                     Note::Event(Event::EpisodeStarted(_)) => {
                         flying = true;
-                        tracks.push(Track::default());
+                        tracks.push(Flight::default());
                     }
                     Note::Event(Event::EpisodeEnded(_)) => flying = false,
                     Note::Event(Event::Step(s)) if flying => {
                         if let Some(t) = tracks.last_mut() {
-                            t.points.push((s.state.x, -s.state.z));
+                            if t.samples.is_empty() {
+                                t0_ms = s.time_boot_ms;
+                            }
+                            t.samples.push(FlightSample {
+                                t_s: f64::from(s.time_boot_ms.wrapping_sub(t0_ms)) / 1000.0,
+                                x_m: s.state.x,
+                                alt_m: -s.state.z,
+                                pitch_rad: s.state.pitch,
+                                thrust: s.thrust_setpoint.map(|u| u.map(f64::from)),
+                            });
                             t.target = Some((f64::from(s.target[0]), -f64::from(s.target[1])));
                         }
                     }
@@ -201,13 +202,19 @@ pub fn run(a: DemoArgs) -> Result<ExitCode> {
         started.elapsed().as_secs_f64()
     );
     println!("tlog {} ({records} records)", tlog_path.display());
-    match plot(&png_path, &tracks, [8.0, 8.0]) {
+    // The companion's episodes and the vehicle's reports are the same
+    // episodes in the same order.
+    for (t, (r, _)) in tracks.iter_mut().zip(&reports) {
+        t.seed = Some(r.seed);
+        t.ret = Some(r.ret);
+    }
+    match flight_plot(&png_path, &tracks, [8.0, 8.0]) {
         Ok(()) => println!(
-            "plot {} (box 8 x 8 m, 1 m grid; line = path, dot = start, cross = target, ring = end)",
+            "plot {} (paths in the 8 x 8 m box: dot = start, cross = target, ring = end; pitch and motor commands against time)",
             png_path.display()
         ),
         Err(e) if cfg!(not(feature = "plots")) => println!("plot: {e:#}"),
-        Err(e) => return Err(e),
+        Err(e) => return Err(e.into()),
     }
     Ok(if reports.len() == a.episodes as usize {
         ExitCode::SUCCESS
@@ -232,64 +239,4 @@ fn soak(a: DemoArgs, duration: std::time::Duration) -> Result<ExitCode> {
         hog: a.hog,
         realtime: a.realtime,
     })
-}
-
-/// Draws the flight box, a 1 m grid, and each track with its target. No
-/// text: the bitmap backend is built without a font renderer.
-#[cfg(feature = "plots")]
-pub fn plot(path: &Path, tracks: &[Track], box_m: [f64; 2]) -> Result<()> {
-    let draw = || -> Result<(), Box<dyn std::error::Error>> {
-        let root = BitMapBackend::new(path, (800, 800)).into_drawing_area();
-        root.fill(&WHITE)?;
-        let mut chart = ChartBuilder::on(&root)
-            .margin(24)
-            .build_cartesian_2d(0f64..box_m[0], 0f64..box_m[1])?;
-        let grid = RGBColor(225, 225, 225);
-        for i in 0..=box_m[0].floor() as i32 {
-            let x = f64::from(i);
-            chart.draw_series(LineSeries::new([(x, 0.0), (x, box_m[1])], grid))?;
-        }
-        for i in 0..=box_m[1].floor() as i32 {
-            let y = f64::from(i);
-            chart.draw_series(LineSeries::new([(0.0, y), (box_m[0], y)], grid))?;
-        }
-        chart.draw_series(LineSeries::new(
-            [
-                (0.0, 0.0),
-                (box_m[0], 0.0),
-                (box_m[0], box_m[1]),
-                (0.0, box_m[1]),
-                (0.0, 0.0),
-            ],
-            BLACK.stroke_width(2),
-        ))?;
-        for (i, t) in tracks.iter().enumerate() {
-            let color = Palette99::pick(i).to_rgba();
-            chart.draw_series(LineSeries::new(
-                t.points.iter().copied(),
-                color.stroke_width(2),
-            ))?;
-            if let Some(&p) = t.points.first() {
-                chart.draw_series([Circle::new(p, 5, color.filled())])?;
-            }
-            if let Some(&p) = t.points.last() {
-                chart.draw_series([Circle::new(p, 7, color.stroke_width(2))])?;
-            }
-            if let Some(p) = t.target {
-                chart.draw_series([Cross::new(p, 9, color.stroke_width(3))])?;
-            }
-        }
-        root.present()?;
-        Ok(())
-    };
-    draw().map_err(|e| anyhow::anyhow!("writing the plot {}: {e}", path.display()))
-}
-
-/// A build without the `plots` feature draws no plot.
-#[cfg(not(feature = "plots"))]
-pub fn plot(path: &Path, _tracks: &[Track], _box_m: [f64; 2]) -> Result<()> {
-    anyhow::bail!(
-        "{} not drawn: this metafly was built without plotting (cargo feature `plots`)",
-        path.display()
-    )
 }
