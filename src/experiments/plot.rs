@@ -161,6 +161,7 @@ mod draw {
     use std::path::Path;
     use std::sync::OnceLock;
 
+    use plotters::coord::types::RangedCoordf64;
     use plotters::coord::Shift;
     use plotters::prelude::*;
     use plotters::style::register_font;
@@ -544,6 +545,46 @@ mod draw {
         root.present().map_err(|e| err(path, e))
     }
 
+    type Panel<'a, 'b> =
+        ChartContext<'a, BitMapBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
+
+    /// A panel of [`flight_plot`] against the time since each episode's
+    /// first state, `0..t_end` s, with the y range `y`.
+    fn time_panel<'a, 'b>(
+        area: &'a DrawingArea<BitMapBackend<'b>, Shift>,
+        caption: &str,
+        y_label: &str,
+        t_end: f64,
+        y: (f64, f64),
+        text: bool,
+    ) -> Result<Panel<'a, 'b>, String> {
+        let mut b = ChartBuilder::on(area);
+        b.margin(12).margin_right(30);
+        if text {
+            b.x_label_area_size(44).y_label_area_size(56);
+            b.caption(caption, ("sans-serif", 16));
+        } else {
+            b.x_label_area_size(8).y_label_area_size(8);
+        }
+        let mut chart = b
+            .build_cartesian_2d(0f64..t_end, y.0..y.1)
+            .map_err(|e| e.to_string())?;
+        let fmt = |v: &f64| eng(*v);
+        let mut mesh = chart.configure_mesh();
+        mesh.light_line_style(RGBColor(240, 240, 240));
+        if text {
+            mesh.x_desc("time since the episode's first state (s)")
+                .y_desc(y_label)
+                .x_label_formatter(&fmt)
+                .y_label_formatter(&fmt)
+                .label_style(("sans-serif", 13));
+        } else {
+            mesh.disable_x_axis().disable_y_axis();
+        }
+        mesh.draw().map_err(|e| e.to_string())?;
+        Ok(chart)
+    }
+
     /// `metafly demo`'s picture: on the left the paths in the flight box
     /// (metres; dot = start, ring = end, cross = target; a legend entry
     /// per episode with its seed and return), on the right pitch and both
@@ -657,31 +698,9 @@ mod draw {
             )
             .unwrap_or((-10.0, 10.0));
             let pad = 0.05 * (p1 - p0).max(1.0);
-            let mut b = ChartBuilder::on(&top);
-            b.margin(12)
-                .margin_right(30)
-                .x_label_area_size(lx)
-                .y_label_area_size(ly);
-            if text {
-                b.caption("pitch", ("sans-serif", 16));
-            }
-            let mut chart = b
-                .build_cartesian_2d(0f64..t_end, (p0 - pad)..(p1 + pad))
-                .map_err(|x| e(x.to_string()))?;
-            {
-                let mut mesh = chart.configure_mesh();
-                mesh.light_line_style(RGBColor(240, 240, 240));
-                if text {
-                    mesh.x_desc("time since the episode's first state (s)")
-                        .y_desc("pitch (°, nose up +)")
-                        .x_label_formatter(&mfmt)
-                        .y_label_formatter(&mfmt)
-                        .label_style(("sans-serif", 13));
-                } else {
-                    mesh.disable_x_axis().disable_y_axis();
-                }
-                mesh.draw().map_err(|x| e(x.to_string()))?;
-            }
+            let y = ((p0 - pad), (p1 + pad));
+            let mut chart =
+                time_panel(&top, "pitch", "pitch (°, nose up +)", t_end, y, text).map_err(e)?;
             for (i, f) in flights.iter().enumerate() {
                 chart
                     .draw_series(LineSeries::new(
@@ -700,35 +719,16 @@ mod draw {
                     .flatten()
             };
             let (u0, u1) = finite_bounds(us()).unwrap_or((0.0, 1.0));
-            let (u0, u1) = (u0.min(0.0), u1.max(1.0));
-            let mut b = ChartBuilder::on(&bottom);
-            b.margin(12)
-                .margin_right(30)
-                .x_label_area_size(lx)
-                .y_label_area_size(ly);
-            if text {
-                b.caption(
-                    "motor commands sent (rear solid, front dashed)",
-                    ("sans-serif", 16),
-                );
-            }
-            let mut chart = b
-                .build_cartesian_2d(0f64..t_end, (u0 - 0.03)..(u1 + 0.03))
-                .map_err(|x| e(x.to_string()))?;
-            {
-                let mut mesh = chart.configure_mesh();
-                mesh.light_line_style(RGBColor(240, 240, 240));
-                if text {
-                    mesh.x_desc("time since the episode's first state (s)")
-                        .y_desc("normalised thrust u")
-                        .x_label_formatter(&mfmt)
-                        .y_label_formatter(&mfmt)
-                        .label_style(("sans-serif", 13));
-                } else {
-                    mesh.disable_x_axis().disable_y_axis();
-                }
-                mesh.draw().map_err(|x| e(x.to_string()))?;
-            }
+            let y = (u0.min(0.0) - 0.03, u1.max(1.0) + 0.03);
+            let mut chart = time_panel(
+                &bottom,
+                "motor commands sent (rear solid, front dashed)",
+                "normalised thrust u",
+                t_end,
+                y,
+                text,
+            )
+            .map_err(e)?;
             for (i, f) in flights.iter().enumerate() {
                 let c = color(i);
                 let motor = |m: usize| {
