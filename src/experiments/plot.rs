@@ -312,41 +312,16 @@ mod draw {
         let y1 = y1 + if text { headroom } else { 0.0 };
         let root = BitMapBackend::new(path, (900, 580)).into_drawing_area();
         let area = frame(&root, &c.title, &c.note, text).map_err(|e| err(path, e))?;
-        let mut b = ChartBuilder::on(&area);
-        b.margin(12).margin_right(36);
-        if text {
-            b.x_label_area_size(44).y_label_area_size(70);
-        } else {
-            b.x_label_area_size(8).y_label_area_size(8);
-        }
-        let mut chart = b
-            .build_cartesian_2d(x0..x1, y0..y1)
-            .map_err(|e| err(path, e))?;
-        let integer = c.measured_x;
-        let xfmt = |v: &f64| tick(*v, integer);
-        let yfmt = |v: &f64| eng(*v);
-        {
-            let mut mesh = chart.configure_mesh();
-            mesh.light_line_style(RGBColor(235, 235, 235));
-            if integer {
-                // One tick per whole number (plotters picks steps of 1)
-                // and no grid lines between them.
-                mesh.x_labels(((x1 - x0).floor() as usize + 1).clamp(2, 11))
-                    .x_max_light_lines(0);
-            } else {
-                mesh.x_labels(10);
-            }
-            if text {
-                mesh.x_desc(&c.x_label)
-                    .y_desc(&c.y_label)
-                    .x_label_formatter(&xfmt)
-                    .y_label_formatter(&yfmt)
-                    .label_style(("sans-serif", 14));
-            } else {
-                mesh.disable_x_axis().disable_y_axis();
-            }
-            mesh.draw().map_err(|e| err(path, e))?;
-        }
+        let axes = Axes {
+            x: (x0, x1),
+            y: (y0, y1),
+            x_label: &c.x_label,
+            y_label: &c.y_label,
+            caption: "",
+            integer_x: c.measured_x,
+            y_label_px: 70,
+        };
+        let mut chart = panel(&area, &axes, text).map_err(|e| err(path, e))?;
         let n = series.len();
         for (i, s) in series.iter().enumerate() {
             let col = COLORS[i % COLORS.len()];
@@ -435,14 +410,7 @@ mod draw {
             }
         }
         if text {
-            chart
-                .configure_series_labels()
-                .position(legend_at)
-                .background_style(WHITE.mix(0.85))
-                .border_style(BLACK)
-                .label_font(("sans-serif", 14))
-                .draw()
-                .map_err(|e| err(path, e))?;
+            draw_legend(&mut chart, legend_at).map_err(|e| err(path, e))?;
         }
         root.present().map_err(|e| err(path, e))
     }
@@ -469,31 +437,16 @@ mod draw {
         let y1 = y1 + if text { headroom } else { 0.0 };
         let root = BitMapBackend::new(path, (760, 720)).into_drawing_area();
         let area = frame(&root, &c.title, &c.note, text).map_err(|e| err(path, e))?;
-        let mut b = ChartBuilder::on(&area);
-        b.margin(12).margin_right(30);
-        if text {
-            b.x_label_area_size(44).y_label_area_size(60);
-        } else {
-            b.x_label_area_size(8).y_label_area_size(8);
-        }
-        let mut chart = b
-            .build_cartesian_2d(x0..x1, y0..y1)
-            .map_err(|e| err(path, e))?;
-        let fmt = |v: &f64| eng(*v);
-        {
-            let mut mesh = chart.configure_mesh();
-            mesh.light_line_style(RGBColor(235, 235, 235));
-            if text {
-                mesh.x_desc(&c.x_label)
-                    .y_desc(&c.y_label)
-                    .x_label_formatter(&fmt)
-                    .y_label_formatter(&fmt)
-                    .label_style(("sans-serif", 14));
-            } else {
-                mesh.disable_x_axis().disable_y_axis();
-            }
-            mesh.draw().map_err(|e| err(path, e))?;
-        }
+        let axes = Axes {
+            x: (x0, x1),
+            y: (y0, y1),
+            x_label: &c.x_label,
+            y_label: &c.y_label,
+            caption: "",
+            integer_x: false,
+            y_label_px: 60,
+        };
+        let mut chart = panel(&area, &axes, text).map_err(|e| err(path, e))?;
         let (pc, ac) = (COLORS[1].mix(0.6), COLORS[0]);
         let dots = chart
             .draw_series(points.iter().map(|p| Circle::new(*p, 2, pc.filled())))
@@ -533,14 +486,7 @@ mod draw {
                     ac.stroke_width(1),
                 )
             });
-            chart
-                .configure_series_labels()
-                .position(legend_at)
-                .background_style(WHITE.mix(0.85))
-                .border_style(BLACK)
-                .label_font(("sans-serif", 14))
-                .draw()
-                .map_err(|e| err(path, e))?;
+            draw_legend(&mut chart, legend_at).map_err(|e| err(path, e))?;
         }
         root.present().map_err(|e| err(path, e))
     }
@@ -548,41 +494,94 @@ mod draw {
     type Panel<'a, 'b> =
         ChartContext<'a, BitMapBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
 
-    /// A panel of [`flight_plot`] against the time since each episode's
-    /// first state, `0..t_end` s, with the y range `y`.
-    fn time_panel<'a, 'b>(
-        area: &'a DrawingArea<BitMapBackend<'b>, Shift>,
-        caption: &str,
-        y_label: &str,
-        t_end: f64,
+    /// The axes of a panel: what [`panel`] builds.
+    struct Axes<'s> {
+        x: (f64, f64),
         y: (f64, f64),
+        x_label: &'s str,
+        y_label: &'s str,
+        /// A caption above the panel (16 px), if not empty.
+        caption: &'s str,
+        /// Whole-number x ticks only, one per whole number.
+        integer_x: bool,
+        /// Width of the y tick labels' area (px).
+        y_label_px: u32,
+    }
+
+    /// A chart on `area` with `a`'s ranges, labels and engineering-notation
+    /// ticks, its grid drawn (no text when `text` is false). The right
+    /// margin keeps the last x tick label whole.
+    fn panel<'a, 'b>(
+        area: &'a DrawingArea<BitMapBackend<'b>, Shift>,
+        a: &Axes,
         text: bool,
     ) -> Result<Panel<'a, 'b>, String> {
         let mut b = ChartBuilder::on(area);
-        b.margin(12).margin_right(30);
+        b.margin(12).margin_right(36);
         if text {
-            b.x_label_area_size(44).y_label_area_size(56);
-            b.caption(caption, ("sans-serif", 16));
+            b.x_label_area_size(44).y_label_area_size(a.y_label_px);
+            if !a.caption.is_empty() {
+                b.caption(a.caption, ("sans-serif", 16));
+            }
         } else {
             b.x_label_area_size(8).y_label_area_size(8);
         }
         let mut chart = b
-            .build_cartesian_2d(0f64..t_end, y.0..y.1)
+            .build_cartesian_2d(a.x.0..a.x.1, a.y.0..a.y.1)
             .map_err(|e| e.to_string())?;
-        let fmt = |v: &f64| eng(*v);
+        let integer = a.integer_x;
+        let xfmt = |v: &f64| tick(*v, integer);
+        let yfmt = |v: &f64| eng(*v);
         let mut mesh = chart.configure_mesh();
-        mesh.light_line_style(RGBColor(240, 240, 240));
+        mesh.light_line_style(RGBColor(235, 235, 235));
+        if integer {
+            // One tick per whole number (plotters picks steps of 1) and no
+            // grid lines between them.
+            mesh.x_labels(((a.x.1 - a.x.0).floor() as usize + 1).clamp(2, 11))
+                .x_max_light_lines(0);
+        } else {
+            mesh.x_labels(10);
+        }
         if text {
-            mesh.x_desc("time since the episode's first state (s)")
-                .y_desc(y_label)
-                .x_label_formatter(&fmt)
-                .y_label_formatter(&fmt)
-                .label_style(("sans-serif", 13));
+            mesh.x_desc(a.x_label)
+                .y_desc(a.y_label)
+                .x_label_formatter(&xfmt)
+                .y_label_formatter(&yfmt)
+                .label_style(("sans-serif", 14));
         } else {
             mesh.disable_x_axis().disable_y_axis();
         }
         mesh.draw().map_err(|e| e.to_string())?;
         Ok(chart)
+    }
+
+    /// The axes of a [`flight_plot`] panel against the time since each
+    /// episode's first state, `0..t_end` s.
+    fn against_time<'s>(t_end: f64, y: (f64, f64), y_label: &'s str, caption: &'s str) -> Axes<'s> {
+        Axes {
+            x: (0.0, t_end),
+            y,
+            x_label: "time since the episode's first state (s)",
+            y_label,
+            caption,
+            integer_x: false,
+            y_label_px: 56,
+        }
+    }
+
+    /// Draws the legend of the labelled series at `at`.
+    fn draw_legend<'a, 'b: 'a>(
+        chart: &mut Panel<'a, 'b>,
+        at: SeriesLabelPosition,
+    ) -> Result<(), String> {
+        chart
+            .configure_series_labels()
+            .position(at)
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 14))
+            .draw()
+            .map_err(|e| e.to_string())
     }
 
     /// `metafly demo`'s picture: on the left the paths in the flight box
@@ -603,41 +602,18 @@ mod draw {
         let (left, right) = area.split_horizontally(720);
         let (top, bottom) = right.split_vertically(360);
         let color = |i: usize| COLORS[i % COLORS.len()];
-        let mfmt = |v: &f64| eng(*v);
-        let (lx, ly) = if text { (44, 56) } else { (8, 8) };
         // Paths in the box.
         {
-            let mut b = ChartBuilder::on(&left);
-            b.margin(12)
-                .margin_right(24)
-                .x_label_area_size(lx)
-                .y_label_area_size(ly);
-            if text {
-                b.caption(
-                    "paths (dot = start, ring = end, cross = target)",
-                    ("sans-serif", 16),
-                );
-            }
-            let mut chart = b
-                .build_cartesian_2d(0f64..box_m[0], 0f64..box_m[1])
-                .map_err(|x| e(x.to_string()))?;
-            {
-                let mut mesh = chart.configure_mesh();
-                mesh.light_line_style(RGBColor(240, 240, 240))
-                    .bold_line_style(RGBColor(215, 215, 215))
-                    .x_labels(box_m[0].floor() as usize + 1)
-                    .y_labels(box_m[1].floor() as usize + 1);
-                if text {
-                    mesh.x_desc("x north (m)")
-                        .y_desc("altitude (m)")
-                        .x_label_formatter(&mfmt)
-                        .y_label_formatter(&mfmt)
-                        .label_style(("sans-serif", 14));
-                } else {
-                    mesh.disable_x_axis().disable_y_axis();
-                }
-                mesh.draw().map_err(|x| e(x.to_string()))?;
-            }
+            let axes = Axes {
+                x: (0.0, box_m[0]),
+                y: (0.0, box_m[1]),
+                x_label: "x north (m)",
+                y_label: "altitude (m)",
+                caption: "paths (dot = start, ring = end, cross = target)",
+                integer_x: true,
+                y_label_px: 56,
+            };
+            let mut chart = panel(&left, &axes, text).map_err(e)?;
             for (i, f) in flights.iter().enumerate() {
                 let c = color(i);
                 let pts: Vec<(f64, f64)> = f.samples.iter().map(|s| (s.x_m, s.alt_m)).collect();
@@ -674,14 +650,7 @@ mod draw {
                 // emptiest corner but never moves the box.
                 let (at, _) =
                     legend_place(&pts, (0.0, box_m[0]), (0.0, box_m[1]), flights.len(), 640.0);
-                chart
-                    .configure_series_labels()
-                    .position(at)
-                    .background_style(WHITE.mix(0.85))
-                    .border_style(BLACK)
-                    .label_font(("sans-serif", 14))
-                    .draw()
-                    .map_err(|x| e(x.to_string()))?;
+                draw_legend(&mut chart, at).map_err(e)?;
             }
         }
         let t_end = flights
@@ -699,8 +668,8 @@ mod draw {
             .unwrap_or((-10.0, 10.0));
             let pad = 0.05 * (p1 - p0).max(1.0);
             let y = ((p0 - pad), (p1 + pad));
-            let mut chart =
-                time_panel(&top, "pitch", "pitch (°, nose up +)", t_end, y, text).map_err(e)?;
+            let axes = against_time(t_end, y, "pitch (°, nose up +)", "pitch");
+            let mut chart = panel(&top, &axes, text).map_err(e)?;
             for (i, f) in flights.iter().enumerate() {
                 chart
                     .draw_series(LineSeries::new(
@@ -720,15 +689,13 @@ mod draw {
             };
             let (u0, u1) = finite_bounds(us()).unwrap_or((0.0, 1.0));
             let y = (u0.min(0.0) - 0.03, u1.max(1.0) + 0.03);
-            let mut chart = time_panel(
-                &bottom,
-                "motor commands sent (rear solid, front dashed)",
-                "normalised thrust u",
+            let axes = against_time(
                 t_end,
                 y,
-                text,
-            )
-            .map_err(e)?;
+                "normalised thrust u",
+                "motor commands sent (rear solid, front dashed)",
+            );
+            let mut chart = panel(&bottom, &axes, text).map_err(e)?;
             for (i, f) in flights.iter().enumerate() {
                 let c = color(i);
                 let motor = |m: usize| {
