@@ -197,3 +197,55 @@ fn error_chains_print_each_cause_once() {
         assert!(!err.contains("panicked"), "{args:?}: {err}");
     }
 }
+
+/// `eval --guard`: the guarded policy flies the same episodes with AUTO's
+/// planner on the model flying its recoveries (seed 1009 of heavy is a
+/// throw the meta-policy crashes alone and survives guarded); a guard on a
+/// randomized scenario, on AUTO itself or on an unknown scenario is refused
+/// by `eval` and `fly` alike, before anything flies.
+#[test]
+fn a_guard_saves_a_throw_and_bad_guards_are_refused() {
+    let _machine = shared();
+    let args = ["--scenario", "heavy", "--episodes", "2", "--seed", "1009"];
+    let mut alone = vec!["--policy", "policies/meta.json"];
+    alone.extend_from_slice(&args);
+    let a = eval_json(&alone);
+    let mut guarded = alone.clone();
+    guarded.extend_from_slice(&["--guard", "heavy"]);
+    let g = eval_json(&guarded);
+    assert_eq!(a["failed_seeds"], serde_json::json!([1009]), "{a}");
+    assert_eq!(g["failed_seeds"], serde_json::json!([]), "{g}");
+    assert_eq!(g["guard"], "heavy");
+    assert!(a["guard"].is_null(), "{a}");
+
+    for (cmd, guard, policy, needle) in [
+        ("eval", "randomized", "policies/meta.json", "one vehicle"),
+        ("eval", "heavy", "auto", "guards a policy file"),
+        (
+            "eval",
+            "no-such-scenario",
+            "policies/meta.json",
+            "no-such-scenario",
+        ),
+        ("fly", "randomized", "policies/meta.json", "one vehicle"),
+    ] {
+        let out = metafly()
+            .current_dir(root())
+            .args([cmd, "--policy", policy, "--guard", guard])
+            .args(
+                ["--connect", "udpout:127.0.0.1:9"]
+                    .iter()
+                    .filter(|_| cmd == "fly"),
+            )
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{cmd} --guard {guard}: {err}");
+        assert!(
+            err.contains("--guard") || cmd == "eval" && guard == "heavy",
+            "{err}"
+        );
+        assert!(err.contains(needle), "{cmd} --guard {guard}: {err}");
+        assert!(!err.contains("panicked"), "{err}");
+    }
+}

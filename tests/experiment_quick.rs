@@ -1,6 +1,6 @@
 //! Runs one `--quick` experiment through the real binary: Fig. 9/10 (PCA of
 //! visited states), with no expert file so that it also trains its own;
-//! and `experiment replot` on shipped CSV files.
+//! `experiment replot` on shipped CSV files; and `experiment identify`.
 
 use crate::helpers::{self, shared};
 
@@ -79,4 +79,51 @@ fn replot_draws_from_the_shipped_csvs_and_names_a_bad_file() {
     assert!(!o.status.success());
     assert!(stderr.contains("fig13_runs.csv"), "{stderr}");
     assert!(!stderr.contains("panicked"), "{stderr}");
+}
+
+/// `metafly experiment identify --quick` through the binary: the shipped
+/// meta-policy's flight identifies the heavy drone, and AUTO on the
+/// identified model and the guarded policy are reported beside AUTO on the
+/// true and on the nominal dynamics; `eval --policy auto-nominal` is the
+/// nominal column's controller.
+#[test]
+fn quick_identify_learns_the_heavy_drone_from_the_policys_flight() {
+    let _machine = shared();
+    let dir = helpers::tempdir();
+    let o = helpers::metafly()
+        .args(["experiment", "identify", "--quick", "--out"])
+        .arg(dir.path())
+        .output()
+        .expect("running metafly");
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(
+        stdout.contains("[ok] heavy: 60 s of flight identify"),
+        "{stdout}"
+    );
+    let csv = std::fs::read_to_string(dir.path().join("identify.csv")).unwrap();
+    let mut lines = csv.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    assert_eq!(rows.len(), 2, "12 s and 60 s of flight");
+    let col = |name: &str| header.iter().position(|h| *h == name).unwrap();
+    for r in &rows {
+        assert_eq!(r[0], "heavy");
+        let id: f64 = r[col("id_thrust0_per_mass")].parse().unwrap();
+        assert!((id - 1.0 / 1.3).abs() < 0.02, "{id}");
+    }
+    // The nominal column is what `eval --policy auto-nominal` flies.
+    let nominal = helpers::metafly()
+        .args(["eval", "--policy", "auto-nominal", "--scenario", "heavy"])
+        .args(["--episodes", "20", "--seed", "1000", "--json"])
+        .output()
+        .expect("running metafly");
+    let v: serde_json::Value = serde_json::from_slice(&nominal.stdout).unwrap();
+    let csv_mean: f64 = rows[0][col("auto_nominal_mean_return")].parse().unwrap();
+    assert!((v["mean_return"].as_f64().unwrap() - csv_mean).abs() < 1e-3);
+    assert_eq!(v["policy"], "auto-nominal");
 }

@@ -184,3 +184,43 @@ fn a_history_policy_flies_the_sitl_in_lockstep() {
         assert!(e["final_distance_m"].as_f64().unwrap() < 0.15, "{s}");
     }
 }
+
+/// `fly --guard heavy`: on a throw of the heavy SITL that the shipped
+/// meta-policy crashes alone (seed 1009, as `metafly eval` has it), AUTO's
+/// planner on the heavy model flies the recovery over MAVLink and the
+/// flight reaches its target.
+#[test]
+fn a_guarded_policy_survives_over_mavlink_a_throw_it_crashes_alone() {
+    let _machine = shared();
+    let policy = root().join("policies/meta.json");
+    let mut reasons = Vec::new();
+    for guard in [&[][..], &["--guard", "heavy"][..]] {
+        let port = free_udp_port();
+        let connect = format!("udpin:127.0.0.1:{port}");
+        let mut args = vec!["--connect", &connect, "--lockstep", "--json"];
+        args.extend_from_slice(guard);
+        let mut fly = fly_policy(&policy, &args);
+        let mut sitl = sitl(&[
+            "--connect",
+            &format!("udpout:127.0.0.1:{port}"),
+            "--lockstep",
+            "--episodes",
+            "1",
+            "--scenario",
+            "heavy",
+            "--seed",
+            "1009",
+        ]);
+        let status = fly.wait(LONG);
+        assert!(status.success(), "{status}: {}", fly.stderr());
+        let ep = json_lines(&mut sitl, 1, LONG).remove(0);
+        assert!(sitl.wait(LONG).success(), "{}", sitl.stderr());
+        let s = last_json(&mut fly);
+        let named = s["guard"].as_str();
+        assert_eq!(named, guard.get(1).copied(), "{s}");
+        reasons.push((ep["reason"].clone(), ep["final_distance_m"].clone()));
+    }
+    assert_eq!(reasons[0].0, "crash", "{reasons:?}");
+    assert_eq!(reasons[1].0, "time_limit", "{reasons:?}");
+    assert!(reasons[1].1.as_f64().unwrap() <= 0.5, "{reasons:?}");
+}

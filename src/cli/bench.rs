@@ -76,6 +76,24 @@ pub enum BenchCommand {
     },
     /// Network kernels: single-observation inference latency, batched GFLOP/s, a PPO minibatch.
     Nn,
+    /// Compute per control step of a policy guarded by AUTO's recovery planner, beside the policy alone and AUTO.
+    Guard {
+        /// Policy file the guard wraps.
+        #[arg(long, default_value = "policies/meta.json")]
+        policy: std::path::PathBuf,
+        /// Scenario: a shipped name or a path to a .toml file.
+        #[arg(long, default_value = "heavy")]
+        scenario: String,
+        /// Episodes per controller.
+        #[arg(long, default_value_t = 50)]
+        episodes: usize,
+        /// First episode seed.
+        #[arg(long, default_value_t = 5000)]
+        seed: u64,
+        /// Print the report as JSON instead of text.
+        #[arg(long)]
+        json: bool,
+    },
     /// On-site adaptation compute for K inner steps (issue 6 budget: 10 s for K = 5).
     Adapt {
         /// Policy file to adapt.
@@ -229,6 +247,28 @@ pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
                 "{}",
                 metafly::bench::adapt::run(&p, &scenario_arg(&scenario)?, &cfg, repeats)?
             );
+            Ok(ExitCode::SUCCESS)
+        }
+        BenchCommand::Guard {
+            policy,
+            scenario,
+            episodes,
+            seed,
+            json,
+        } => {
+            anyhow::ensure!(
+                (1..=10_000).contains(&episodes),
+                "--episodes must be in 1..=10000, got {episodes}"
+            );
+            let p = metafly::policy::PolicyFile::load(&policy).context("--policy")?;
+            let sc = scenario_arg(&scenario)?;
+            let report =
+                metafly::bench::guard::run(&p, &policy.display().to_string(), &sc, seed, episodes);
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                print!("{report}");
+            }
             Ok(ExitCode::SUCCESS)
         }
         BenchCommand::Nn => {

@@ -5,10 +5,12 @@ use std::process::ExitCode;
 use anyhow::{Context, Result};
 use clap::Args;
 
+use metafly::control::guarded::Guarded;
+use metafly::learn::demos::Demonstrator;
 use metafly::learn::eval::evaluate_demonstrator;
 
 use super::bench::scenario_arg;
-use super::demos::ExpertArg;
+use super::demos::{ExpertArg, LoadedExpert};
 
 #[derive(Args, Debug)]
 pub struct EvalArgs {
@@ -34,14 +36,32 @@ pub struct EvalArgs {
     /// when it exists.
     #[arg(long)]
     pub labels: Option<std::path::PathBuf>,
+    /// Guard the policy file: AUTO's planner on this vehicle model (a
+    /// shipped scenario name or a .toml file of one vehicle) flies its
+    /// recoveries, as `metafly fly --guard` does.
+    #[arg(long)]
+    pub guard: Option<String>,
 }
 
 pub fn run(a: EvalArgs) -> Result<ExitCode> {
     anyhow::ensure!(a.episodes > 0, "--episodes must be positive");
     let mut expert = a.policy.load()?;
     let scenario = scenario_arg(&a.scenario).context("loading the scenario")?;
-    let (s, outcomes) =
-        evaluate_demonstrator(&mut expert.demonstrator(), &scenario, a.seed, a.episodes);
+    let guard = a
+        .guard
+        .as_deref()
+        .map(|g| super::fly::guard_arg(g, scenario.params.mdp.box_size))
+        .transpose()?;
+    let mut guarded;
+    let mut demonstrator = match (&guard, &mut expert) {
+        (None, e) => e.demonstrator(),
+        (Some((_, model)), LoadedExpert::Policy(p)) => {
+            guarded = Guarded::new((**p).clone(), model);
+            Demonstrator::Policy(&mut guarded)
+        }
+        (Some(_), _) => anyhow::bail!("--guard guards a policy file, not {}", a.policy),
+    };
+    let (s, outcomes) = evaluate_demonstrator(&mut demonstrator, &scenario, a.seed, a.episodes);
     let failed: Vec<u64> = outcomes
         .iter()
         .filter(|o| o.failure.is_some())
@@ -54,12 +74,16 @@ pub fn run(a: EvalArgs) -> Result<ExitCode> {
         v["failed_seeds"] = failed.clone().into();
         excess.add_json(&mut v);
         v["policy"] = a.policy.to_string().into();
+        v["guard"] = guard.as_ref().map(|(name, _)| name.clone()).into();
         v["scenario"] = scenario.name.clone().into();
         println!("{v}");
     } else {
         println!(
-            "policy {} on scenario {} (seeds {}..{})",
+            "policy {}{} on scenario {} (seeds {}..{})",
             a.policy,
+            guard.as_ref().map_or(String::new(), |(name, _)| format!(
+                " guarded on model {name}"
+            )),
             scenario.name,
             a.seed,
             a.seed + a.episodes as u64 - 1

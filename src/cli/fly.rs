@@ -22,13 +22,15 @@ use anyhow::{Context, Result};
 use clap::Args;
 
 use metafly::companion::{Companion, CompanionConfig, DoneReason, Event, Request, Step};
+use metafly::control::guarded::{guard_model, Guarded};
 use metafly::io::url::DEFAULT_COMPANION;
 use metafly::io::usage::{Usage, UsageSummary};
 use metafly::io::{Connection, IoError, Link, Note};
 use metafly::mav::proto::{AckResult, Mode};
 use metafly::mav::tlog::TlogWriter;
 use metafly::mav::LinkStats;
-use metafly::policy::PolicyFile;
+use metafly::policy::{Policy, PolicyFile};
+use metafly::sim::params::TaskParams;
 
 use super::link_opts::{self, LinkSigning, SigningArgs};
 
@@ -68,6 +70,10 @@ pub struct FlyArgs {
     /// Policy file to fly.
     #[arg(long)]
     pub policy: PathBuf,
+    /// Fly the policy's recoveries with AUTO's planner on this vehicle model:
+    /// a shipped scenario name or a .toml file of one vehicle (not randomized).
+    #[arg(long)]
+    pub guard: Option<String>,
     /// Fly to this target X,Z (m) (z down) instead of the vehicle's.
     #[arg(long, allow_hyphen_values = true)]
     pub target: Option<TargetArg>,
@@ -112,6 +118,8 @@ pub struct FlyConfig {
     pub connect: Connection,
     pub policy_path: PathBuf,
     pub policy: PolicyFile,
+    /// The guard's model: its scenario name and parameters.
+    pub guard: Option<(String, TaskParams)>,
     pub companion: CompanionConfig,
     pub duration: Option<Duration>,
     pub tlog: Option<(PathBuf, TlogWriter<std::fs::File>)>,
@@ -120,6 +128,14 @@ pub struct FlyConfig {
     pub quiet: bool,
     pub verbose: bool,
     pub signing: Option<LinkSigning>,
+}
+
+/// `--guard`: a fixed scenario (name or file) in the flight box `box_size`
+/// \[px\], as its name and the model's parameters.
+pub fn guard_arg(g: &str, box_size: [f64; 2]) -> Result<(String, TaskParams)> {
+    let sc = super::bench::scenario_arg(g).context("--guard")?;
+    let model = guard_model(&sc, box_size).context("--guard")?;
+    Ok((sc.name, model))
 }
 
 /// A positive, finite number of seconds.
@@ -150,6 +166,11 @@ impl FlyConfig {
             ..CompanionConfig::default()
         };
         companion.validate().context("--target")?;
+        let guard = a
+            .guard
+            .as_deref()
+            .map(|g| guard_arg(g, companion.box_size_px))
+            .transpose()?;
         let duration = a.duration.map(|d| seconds("--duration", d)).transpose()?;
         let timeout = seconds("--timeout", a.timeout)?;
         let signing = a.signing.to_config()?;
@@ -164,6 +185,7 @@ impl FlyConfig {
             connect: a.connect,
             policy_path: a.policy,
             policy,
+            guard,
             companion,
             duration,
             tlog,
@@ -225,6 +247,8 @@ struct EpisodeSeen {
 struct Summary<'a> {
     connect: String,
     policy: String,
+    /// The `--guard` model's scenario name.
+    guard: Option<&'a str>,
     done: &'a str,
     episodes_flown: u32,
     episodes: &'a [EpisodeSeen],
@@ -269,6 +293,7 @@ async fn fly(cfg: FlyConfig) -> Result<ExitCode> {
         connect,
         policy_path,
         policy,
+        guard,
         companion: ccfg,
         duration,
         tlog,
@@ -280,14 +305,21 @@ async fn fly(cfg: FlyConfig) -> Result<ExitCode> {
     } = cfg;
     let episodes = ccfg.episodes;
     let own_sysid = ccfg.vehicle_sysid.unwrap_or(1);
-    let companion = Companion::new(ccfg, Box::new(policy.policy())).context("companion")?;
+    let flown: Box<dyn Policy> = match &guard {
+        Some((_, model)) => Box::new(Guarded::new(policy.policy(), model)),
+        None => Box::new(policy.policy()),
+    };
+    let companion = Companion::new(ccfg, flown).context("companion")?;
     let link = Link::open(&connect).await?;
     let bound = link
         .local_addr()
         .map_or(String::new(), |a| format!(" (local {a})"));
     eprintln!(
-        "metafly fly: {connect}{bound}, policy {}, {episodes} episode{}{}",
+        "metafly fly: {connect}{bound}, policy {}{}, {episodes} episode{}{}",
         policy_path.display(),
+        guard.as_ref().map_or(String::new(), |(name, _)| format!(
+            " guarded on model {name}"
+        )),
         if episodes == 1 { "" } else { "s" },
         signing_text(signing.as_ref())
     );
@@ -435,6 +467,7 @@ async fn fly(cfg: FlyConfig) -> Result<ExitCode> {
         let s = Summary {
             connect: connect.to_string(),
             policy: policy_path.display().to_string(),
+            guard: guard.as_ref().map(|(name, _)| name.as_str()),
             done: done_text,
             episodes_flown: seen.len() as u32,
             episodes: &seen,

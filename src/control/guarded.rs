@@ -2,15 +2,57 @@
 //! planner while the planner, shadowing every step on a dynamics model,
 //! judges the drone in need of a recovery, and takes them back after.
 //!
-//! This measures what a recovery planner on an *identified* model
-//! ([`super::identify`]) would add to the learned policy in flight; it is
-//! an evaluation tool, not yet something the companion flies.
+//! The model is one vehicle's dynamics: the true ones in evaluation, an
+//! *identified* one ([`super::identify`]) after a flight, or a scenario
+//! file the operator trusts. `metafly eval --guard MODEL` measures what it
+//! adds; `metafly fly --guard MODEL` flies it on a vehicle (the companion
+//! sees only observations, as [`ObsPilot`] does); `metafly bench guard`
+//! prints its compute per step.
 
 use super::ObsPilot;
 use crate::nn::clip_unit;
 use crate::policy::{MlpPolicy, Policy};
 use crate::sim::params::TaskParams;
+use crate::sim::scenario::Scenario;
 use crate::sim::{Action, Obs};
+
+/// Why a scenario cannot be a guard's model.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum GuardModelError {
+    /// A randomized scenario is a distribution of vehicles, not one.
+    #[error(
+        "scenario {0:?} randomizes its parameters: a guard plans on one vehicle's model (use a fixed scenario)"
+    )]
+    Randomized(String),
+    /// The model's flight box differs from the one observations are built in.
+    #[error(
+        "scenario {name:?} has a {model:?} px flight box, the observations a {flown:?} px one"
+    )]
+    BoxMismatch {
+        /// Scenario name.
+        name: String,
+        /// The scenario's box \[px\].
+        model: [f64; 2],
+        /// The flight's box \[px\].
+        flown: [f64; 2],
+    },
+}
+
+/// The model a guard plans on from a fixed scenario whose flight box is
+/// `box_size` \[px\], the box the flown observations are built in.
+pub fn guard_model(sc: &Scenario, box_size: [f64; 2]) -> Result<TaskParams, GuardModelError> {
+    if sc.is_randomized() {
+        return Err(GuardModelError::Randomized(sc.name.clone()));
+    }
+    if sc.params.mdp.box_size != box_size {
+        return Err(GuardModelError::BoxMismatch {
+            name: sc.name.clone(),
+            model: sc.params.mdp.box_size,
+            flown: box_size,
+        });
+    }
+    Ok(sc.params)
+}
 
 /// The learned policy, with AUTO's planner on `model` flying its recoveries.
 pub struct Guarded {
@@ -88,5 +130,17 @@ mod tests {
         // The policy alone flies other actions on the same episodes.
         let (alone, _) = evaluate(&mut file.policy(), |q| sc.episode_params(q), 1000, 6);
         assert_ne!(alone.mean_return, s.mean_return);
+    }
+
+    #[test]
+    fn a_guard_model_is_one_vehicle_in_the_flown_box() {
+        let heavy = Scenario::shipped("heavy").unwrap();
+        let b = heavy.params.mdp.box_size;
+        assert_eq!(guard_model(&heavy, b).unwrap(), heavy.params);
+        let r = Scenario::shipped("randomized").unwrap();
+        let e = guard_model(&r, b).unwrap_err();
+        assert!(e.to_string().contains("one vehicle"), "{e}");
+        let e = guard_model(&heavy, [400.0, 800.0]).unwrap_err();
+        assert!(matches!(e, GuardModelError::BoxMismatch { .. }), "{e}");
     }
 }
