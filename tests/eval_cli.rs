@@ -249,3 +249,83 @@ fn a_guard_saves_a_throw_and_bad_guards_are_refused() {
         assert!(!err.contains("panicked"), "{err}");
     }
 }
+
+/// A file `metafly adapt` guarded flies guarded in `eval` (as in `fly`),
+/// alone with `--no-guard`; `--guard` and `--no-guard` together are refused.
+#[test]
+fn an_adapted_file_flies_with_its_guard_unless_told_not_to() {
+    let _machine = shared();
+    let dir = helpers::tempdir();
+    let demos = dir.path().join("heavy.jsonl");
+    let adapted = dir.path().join("adapted.json");
+    let run = |args: &[&str]| {
+        let out = metafly().current_dir(root()).args(args).output().unwrap();
+        assert!(
+            out.status.success(),
+            "{args:?}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        out
+    };
+    let d = demos.to_str().unwrap();
+    run(&[
+        "demos",
+        "--expert",
+        "auto",
+        "--scenario",
+        "heavy",
+        "--pairs",
+        "1500",
+        "--seed",
+        "700000",
+        "--out",
+        d,
+    ]);
+    let out = run(&[
+        "adapt",
+        "--offline",
+        "--scenario",
+        "heavy",
+        "--policy",
+        "policies/meta.json",
+        "--demos",
+        d,
+        "--steps",
+        "2",
+        "--flight-seconds-per-step",
+        "10",
+        "--eval-flights",
+        "2",
+        "--out",
+        adapted.to_str().unwrap(),
+        "--json",
+        "-q",
+    ]);
+    let s: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(s["guard"]["dynamics"]["motor_gain"].is_array(), "{s}");
+    let p = adapted.to_str().unwrap();
+    let base = [
+        "--policy",
+        p,
+        "--scenario",
+        "heavy",
+        "--episodes",
+        "3",
+        "--seed",
+        "1009",
+    ];
+    assert_eq!(eval_json(&base)["guard"], "policy file");
+    let mut alone = base.to_vec();
+    alone.push("--no-guard");
+    assert!(eval_json(&alone)["guard"].is_null());
+    let mut both = alone.clone();
+    both.extend_from_slice(&["--guard", "heavy"]);
+    let out = metafly()
+        .current_dir(root())
+        .arg("eval")
+        .args(&both)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--no-guard"));
+}

@@ -127,3 +127,42 @@ fn quick_identify_learns_the_heavy_drone_from_the_policys_flight() {
     assert!((v["mean_return"].as_f64().unwrap() - csv_mean).abs() < 1e-3);
     assert_eq!(v["policy"], "auto-nominal");
 }
+
+/// `metafly experiment adapt-guard --quick` through the binary: the
+/// meta-policy adapted on heavy, the vehicle identified from the same
+/// flight, and the guarded file scored beside AUTO, the unadapted policy and
+/// the adapted network alone.
+#[test]
+fn quick_adapt_guard_identifies_and_guards_the_adapted_policy() {
+    let _machine = shared();
+    let dir = helpers::tempdir();
+    let o = helpers::metafly()
+        .args(["experiment", "adapt-guard", "--quick", "--out"])
+        .arg(dir.path())
+        .output()
+        .expect("running metafly");
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(
+        stdout.contains("[ok] heavy: adapted + guard fails"),
+        "{stdout}"
+    );
+    let csv = std::fs::read_to_string(dir.path().join("adapt_guard.csv")).unwrap();
+    let mut lines = csv.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let row: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let col = |name: &str| {
+        let i = header.iter().position(|h| *h == name).unwrap();
+        row[i].parse::<f64>().unwrap()
+    };
+    assert!((col("id_thrust0_per_mass") * 1.3 - 1.0).abs() < 0.03);
+    for c in ["auto", "policy", "adapted", "adapted_guarded"] {
+        let f = col(&format!("{c}_failure_rate"));
+        assert!((0.0..=1.0).contains(&f), "{c}: {f}");
+    }
+    assert!(col("guarded_planner_share") > 0.0);
+}

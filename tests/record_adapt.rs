@@ -242,6 +242,16 @@ fn adapt_in_lockstep_in_the_wind_improves_the_return() {
     let kept = PolicyFile::load(&out).unwrap();
     let prov = serde_json::to_value(&kept.provenance).unwrap();
     assert!(prov.to_string().contains("adaptation"), "{prov}");
+    // The vehicle was identified from the flight over MAVLink, and the
+    // kept file is guarded with the estimate: the wind of windy.toml,
+    // (150, -25) per unit mass, and nominal motors.
+    eprintln!("guard: {}", s["guard"]);
+    let d = &s["guard"]["dynamics"];
+    let per_mass = |v: &serde_json::Value| v.as_f64().unwrap() / d["mass_scale"].as_f64().unwrap();
+    assert!((per_mass(&d["wind"][0]) - 150.0).abs() < 10.0, "{s}");
+    assert!((per_mass(&d["motor_gain"][0]) - 1.0).abs() < 0.05, "{s}");
+    let g = kept.guard().expect("the kept file carries the guard");
+    assert!(g.source.contains("identified by metafly adapt"), "{g:?}");
 }
 
 #[test]
@@ -284,7 +294,11 @@ fn adapt_against_the_pymavlink_vehicle_end_to_end() {
     let s = last_json(&mut ad);
     assert_eq!(s["inner_steps"].as_array().unwrap().len(), 2, "{s}");
     assert!(s["adaptation_pairs"].as_u64().unwrap() >= 300, "{s}");
-    PolicyFile::load(&out).unwrap();
+    // Its rigid-body model is not drone2d's (it turns faster than the
+    // model's point masses allow), so no guard is built on it.
+    let refused = s["guard"]["refused"].as_str().unwrap_or_default();
+    assert!(refused.contains("rigid-body model"), "{s}");
+    assert!(PolicyFile::load(&out).unwrap().guard().is_none());
     drop(sim);
 }
 

@@ -4,7 +4,7 @@
 //! It is a thin layer over the `metafly` library: the single env
 //! ([`CoreEnv`], one [`Env`]), the batched env ([`CoreVecEnv`], one
 //! [`VecEnv`] with Gymnasium's next-step or same-step autoreset), the
-//! flight policy ([`CorePolicy`], a [`PolicyFile`]'s [`MlpPolicy`]), the
+//! flight policy ([`CorePolicy`], a [`PolicyFile`] as `metafly fly` flies it), the
 //! evaluation behind `metafly eval --json`, and the run-by-run split of the
 //! experiments (`plan` / `run_planned` / `merge`) that `metafly.sweep`
 //! fans out over Ray. The Gymnasium classes themselves are Python
@@ -21,6 +21,7 @@ use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
+use metafly::control::guarded::{flier, guard_params, GuardChoice, Guarded};
 use metafly::experiments::figures::{self, Options, RunRecord};
 use metafly::experiments::recoverable::EvalLabels;
 use metafly::learn::demos::Demonstrator;
@@ -493,11 +494,26 @@ impl CoreVecEnv {
 }
 
 /// A deterministic flight policy loaded from a policy file (version 1, or
-/// version 2 with a history that `act_one` keeps step by step).
+/// version 2 with a history that `act_one` keeps step by step), flown as
+/// `metafly fly` flies it: guarded by AUTO's planner on the file's model
+/// when it carries one.
 #[pyclass(module = "metafly._metafly")]
 struct CorePolicy {
+    file: PolicyFile,
     policy: MlpPolicy,
+    /// What flies when the file carries a guard model.
+    guarded: Option<Guarded>,
     path: String,
+}
+
+impl CorePolicy {
+    /// What flies: the guarded policy, else the network.
+    fn flier(&mut self) -> &mut dyn Policy {
+        match &mut self.guarded {
+            Some(g) => g,
+            None => &mut self.policy,
+        }
+    }
 }
 
 fn check_obs_row(row: &[f64], k: usize) -> PyResult<Obs> {
@@ -520,6 +536,8 @@ impl CorePolicy {
         })?;
         Ok(CorePolicy {
             policy: f.policy(),
+            guarded: f.guard().map(|g| Guarded::new(f.policy(), &guard_params(g))),
+            file: f,
             path: path.display().to_string(),
         })
     }
@@ -538,14 +556,21 @@ impl CorePolicy {
 
     /// Forgets the history (call at each episode start).
     fn reset(&mut self) {
-        self.policy.reset();
+        self.flier().reset();
+    }
+
+    /// Whether AUTO's planner on the file's vehicle model flies the
+    /// recoveries (a file `metafly adapt` guarded).
+    #[getter]
+    fn guarded(&self) -> bool {
+        self.file.guard().is_some()
     }
 
     /// Forgets the history after an episode's first step, which in the env
     /// spans the throw and the motor-off fall (what `metafly eval` and the
     /// companion do); a no-op for a memoryless policy.
     fn history_break(&mut self) {
-        self.policy.history_break();
+        self.flier().history_break();
     }
 
     /// The action (2,) float32 for one observation (8,).
@@ -563,7 +588,7 @@ impl CorePolicy {
         }
         let row: Vec<f64> = v.iter().copied().collect();
         let o = check_obs_row(&row, 0)?;
-        Ok(PyArray1::from_slice(py, &self.policy.act(&o)))
+        Ok(PyArray1::from_slice(py, &self.flier().act(&o)))
     }
 
     /// Actions (n, 2) float32 for observations (n, 8).
@@ -577,6 +602,13 @@ impl CorePolicy {
             return Err(PyValueError::new_err(format!(
                 "observations must have shape (n, 8), got {:?}",
                 v.shape()
+            )));
+        }
+        if self.file.guard().is_some() {
+            // The guard keeps a plan and a motor filter between steps.
+            return Err(PyValueError::new_err(format!(
+                "{}: the policy is guarded by AUTO's planner, which keeps a plan between steps; act on one observation per step (and reset() at each episode start), not on a batch",
+                self.path
             )));
         }
         let history = self.policy.history_spec().len;
@@ -622,18 +654,19 @@ fn evaluate_json(
         return Err(PyValueError::new_err("episodes must be positive"));
     }
     let scenario = scenario_arg(scenario)?;
-    let mut owned: Option<MlpPolicy> = match &loaded {
-        Some(p) => Some(p.policy.clone()),
+    let file = match &loaded {
+        Some(p) => Some(p.file.clone()),
         None if policy == "auto" => None,
         None => Some(
             PolicyFile::load(policy)
-                .map_err(|e| PyValueError::new_err(format!("policy {policy}: {}", chain(&e))))?
-                .policy(),
+                .map_err(|e| PyValueError::new_err(format!("policy {policy}: {}", chain(&e))))?,
         ),
     };
+    let guarded = file.as_ref().is_some_and(|f| f.guard().is_some());
+    let mut owned: Option<Box<dyn Policy>> = file.as_ref().map(|f| flier(f, GuardChoice::FromFile));
     let (s, outcomes) = py.detach(|| {
         let mut d = match &mut owned {
-            Some(p) => Demonstrator::Policy(p),
+            Some(p) => Demonstrator::Policy(&mut **p),
             None => Demonstrator::Auto,
         };
         evaluate_demonstrator(&mut d, &scenario, seed, episodes)
@@ -655,6 +688,7 @@ fn evaluate_json(
     marks.add_json(&mut v);
     v["_notes"] = marks.notes.clone().into();
     v["policy"] = policy.into();
+    v["guard"] = guarded.then_some("policy file").into();
     v["scenario"] = scenario.name.clone().into();
     Ok(v.to_string())
 }

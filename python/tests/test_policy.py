@@ -149,3 +149,23 @@ def test_a_history_policy_keeps_its_past_and_refuses_batches(root: Path) -> None
     assert np.array_equal(p.act(obs), fresh.act(obs))
     with pytest.raises(ValueError, match="history of 8 past steps"):
         p.act(np.zeros((3, 8)))
+
+
+def test_a_guarded_file_flies_guarded_as_the_cli_flies_it(metafly_bin: Path, root: Path, tmp_path: Path) -> None:
+    doc = json.loads((root / "policies" / "meta.json").read_text())
+    doc["guard"] = {
+        "dynamics": {"mass_scale": 1.3, "inertia_scale": 1.3, "motor_gain": [1.0, 1.0], "motor_lag_s": 0.0, "wind": [0.0, 0.0]},
+        "source": "the heavy scenario's dynamics, written by test_policy.py",
+    }
+    path = tmp_path / "guarded.json"
+    path.write_text(json.dumps(doc))
+    p = Policy.load(path)
+    assert p.guarded and not Policy.load(root / "policies" / "meta.json").guarded
+    # Seed 1009 of heavy: the meta-policy crashes alone, survives guarded.
+    want = _cli(metafly_bin, root, "--policy", str(path), "--scenario", "heavy", "--episodes", "3", "--seed", "1009")
+    got = metafly.evaluate(str(path), scenario="heavy", episodes=3, seed=1009, results_dir=root / "docs" / "results")
+    assert got["guard"] == want["guard"] == "policy file"
+    assert got["failed_seeds"] == want["failed_seeds"] == []
+    assert got["mean_return"] == want["mean_return"]
+    with pytest.raises(ValueError, match="guarded"):
+        p.act(np.zeros((3, 8)))

@@ -107,6 +107,7 @@ pub fn run(
             steps_per_inner: FLIGHT_STEPS_PER_INNER,
             eval_flights: 0,
             seed: rep,
+            identify: true,
         };
         let t0 = Instant::now();
         let mut s = Session::new(policy, &demos, cfg.clone(), session_cfg)?;

@@ -82,6 +82,10 @@ pub struct AdaptArgs {
     /// Seed of the sampler noise and the learner.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Adapt the network only: do not identify the vehicle from the flight
+    /// and guard the adapted policy with the estimate.
+    #[arg(long)]
+    pub no_guard: bool,
     /// Mark setpoints LOCKSTEP (for vehicles stepping on each setpoint).
     #[arg(long)]
     pub lockstep: bool,
@@ -247,6 +251,39 @@ struct Summary<'a> {
     stopped: &'a str,
     envelope_trips: u64,
     link: Option<LinkStats>,
+    /// The vehicle model identified from the flight (the adapted file's
+    /// guard), why there is none, or null without identification.
+    guard: serde_json::Value,
+}
+
+/// The identification of a finished session: a status line and its JSON.
+fn guard_report(f: &Finished) -> (Option<String>, serde_json::Value) {
+    match &f.identified {
+        None => (None, serde_json::Value::Null),
+        Some(Ok(id)) => {
+            let d = &id.dynamics;
+            let line = format!(
+                "vehicle identified from {} steps of the flight: thrust/mass rear {:.3} front {:.3} (nominal 1), wind/mass ({:.1}, {:.1}), motor lag {:.1} ms, residual {:.5}; the adapted file is guarded with it",
+                id.samples,
+                d.motor_gain[0] / d.mass_scale,
+                d.motor_gain[1] / d.mass_scale,
+                d.wind[0] / d.mass_scale,
+                d.wind[1] / d.mass_scale,
+                1e3 * d.motor_lag_s,
+                id.residual
+            );
+            let v = serde_json::json!({
+                "dynamics": d,
+                "samples": id.samples,
+                "residual": id.residual,
+            });
+            (Some(line), v)
+        }
+        Some(Err(e)) => (
+            Some(format!("no new guard: {e}")),
+            serde_json::json!({ "refused": e.to_string() }),
+        ),
+    }
 }
 
 fn print_table(rows: &[Row], flight_s: f64, pairs: u64, compute_s: f64, steps: usize) {
@@ -339,6 +376,7 @@ fn session_config(a: &AdaptArgs, s: &Setup) -> SessionConfig {
         steps_per_inner: s.steps_per_inner,
         eval_flights: a.eval_flights,
         seed: a.seed,
+        identify: !a.no_guard,
     }
 }
 
@@ -349,6 +387,9 @@ fn conclude(s: &Setup, f: &Finished, on: &str) -> Result<(Vec<Row>, Choice)> {
     else {
         anyhow::bail!("the adaptation session ended without its evaluation");
     };
+    if let Some(line) = guard_report(f).0 {
+        eprintln!("{line}");
+    }
     let rows = vec![
         Row::new("original", before, f.eval_steps[0]),
         Row::new("adapted", after, f.eval_steps[1]),
@@ -399,6 +440,7 @@ fn print_json(
         stopped: "done",
         envelope_trips,
         link,
+        guard: guard_report(f).1,
     };
     println!("{}", serde_json::to_string(&sum)?);
     Ok(())
@@ -764,6 +806,7 @@ mod tests {
             flight_seconds_per_step: 1.0,
             eval_flights: 1,
             seed: 0,
+            no_guard: false,
             lockstep: false,
             envelope_margin: 0.3,
             tilt_limit_deg: 75.0,

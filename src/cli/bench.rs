@@ -155,7 +155,12 @@ pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
             };
             let cfg = bench_link::LinkBenchConfig {
                 samples,
-                policy: Box::new(move || Box::new(file.policy())),
+                policy: Box::new(move || {
+                    metafly::control::guarded::flier(
+                        &file,
+                        metafly::control::guarded::GuardChoice::FromFile,
+                    )
+                }),
                 python,
                 fly: Some((std::env::current_exe()?, policy)),
                 fly_seconds,

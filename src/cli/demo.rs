@@ -94,7 +94,10 @@ pub fn run(a: DemoArgs) -> Result<ExitCode> {
         step_events: true,
         ..CompanionConfig::default()
     };
-    let companion = Companion::new(ccfg, Box::new(policy.policy()))?;
+    let companion = Companion::new(
+        ccfg,
+        metafly::control::guarded::flier(&policy, metafly::control::guarded::GuardChoice::FromFile),
+    )?;
     let started = Instant::now();
     // Both sides are tasks of this thread's current-thread runtime.
     a.realtime.apply();

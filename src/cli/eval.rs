@@ -5,12 +5,13 @@ use std::process::ExitCode;
 use anyhow::{Context, Result};
 use clap::Args;
 
-use metafly::control::guarded::Guarded;
+use metafly::control::guarded::{flier, GuardChoice};
 use metafly::learn::demos::Demonstrator;
 use metafly::learn::eval::evaluate_demonstrator;
+use metafly::policy::PolicyFile;
 
 use super::bench::scenario_arg;
-use super::demos::{ExpertArg, LoadedExpert};
+use super::demos::ExpertArg;
 
 #[derive(Args, Debug)]
 pub struct EvalArgs {
@@ -39,27 +40,44 @@ pub struct EvalArgs {
     /// Guard the policy file: AUTO's planner on this vehicle model (a
     /// shipped scenario name or a .toml file of one vehicle) flies its
     /// recoveries, as `metafly fly --guard` does.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "no_guard")]
     pub guard: Option<String>,
+    /// Fly the network alone, without the guard model the policy file carries.
+    #[arg(long)]
+    pub no_guard: bool,
 }
 
 pub fn run(a: EvalArgs) -> Result<ExitCode> {
     anyhow::ensure!(a.episodes > 0, "--episodes must be positive");
-    let mut expert = a.policy.load()?;
     let scenario = scenario_arg(&a.scenario).context("loading the scenario")?;
-    let guard = a
-        .guard
-        .as_deref()
-        .map(|g| super::fly::guard_arg(g, scenario.params.mdp.box_size))
-        .transpose()?;
-    let mut guarded;
-    let mut demonstrator = match (&guard, &mut expert) {
-        (None, e) => e.demonstrator(),
-        (Some((_, model)), LoadedExpert::Policy(p)) => {
-            guarded = Guarded::new((**p).clone(), model);
-            Demonstrator::Policy(&mut guarded)
+    let box_size = scenario.params.mdp.box_size;
+    // A policy file flies as `fly` flies it: guarded by `--guard`, else by
+    // the file's own model unless `--no-guard`.
+    let (mut expert, mut flown, guard) = match &a.policy {
+        ExpertArg::File(p) => {
+            let file = PolicyFile::load(p)?;
+            let guard = match a.guard.as_deref() {
+                Some(g) => Some(super::fly::guard_arg(g, box_size)?),
+                None if a.no_guard => None,
+                None => super::fly::file_guard(&file, box_size)?,
+            };
+            let choice = guard
+                .as_ref()
+                .map_or(GuardChoice::Off, |(_, m)| GuardChoice::Model(m));
+            (None, Some(flier(&file, choice)), guard)
         }
-        (Some(_), _) => anyhow::bail!("--guard guards a policy file, not {}", a.policy),
+        other => {
+            anyhow::ensure!(
+                a.guard.is_none(),
+                "--guard guards a policy file, not {other}"
+            );
+            (Some(other.load()?), None, None)
+        }
+    };
+    let mut demonstrator = match (&mut expert, &mut flown) {
+        (_, Some(p)) => Demonstrator::Policy(&mut **p),
+        (Some(e), None) => e.demonstrator(),
+        (None, None) => anyhow::bail!("nothing to evaluate"),
     };
     let (s, outcomes) = evaluate_demonstrator(&mut demonstrator, &scenario, a.seed, a.episodes);
     let failed: Vec<u64> = outcomes

@@ -16,7 +16,7 @@ use metafly::experiments::figures::{self, Options, NAMES};
 
 #[derive(Args, Debug)]
 pub struct ExperimentArgs {
-    /// fig9 (with fig10), fig11, fig12, table3, fig13, fig14, adapt, generalise, identify, recoverable, all (the paper's), or replot (every figure in --out redrawn from its CSV files, no training).
+    /// fig9 (with fig10), fig11, fig12, table3, fig13, fig14, adapt, generalise, identify, adapt-guard, recoverable, all (the paper's), or replot (every figure in --out redrawn from its CSV files, no training).
     pub name: String,
     /// Tiny budgets (all experiments together in under two minutes); assert learning.
     #[arg(long)]
@@ -30,7 +30,7 @@ pub struct ExperimentArgs {
     /// The expert policy file for demonstrations (trained with PPO if missing).
     #[arg(long, default_value = "policies/expert.json")]
     pub expert: PathBuf,
-    /// Fig. 9's well-trained policy, the meta-policy of `experiment adapt` (default for both: policies/meta-default.json, the memoryless paper reproduction those docs report) and the flying policy of `identify` (default: policies/meta.json); `generalise` trains its own.
+    /// Fig. 9's well-trained policy, the meta-policy of `experiment adapt` (default for both: policies/meta-default.json, the memoryless paper reproduction those docs report) and the flying policy of `identify` and `adapt-guard` (default: policies/meta.json); `generalise` trains its own.
     #[arg(long)]
     pub policy: Option<PathBuf>,
     /// Env threads per run.
@@ -78,7 +78,7 @@ pub fn run(a: ExperimentArgs) -> Result<ExitCode> {
         out_dir: out.clone(),
         expert: a.expert.clone(),
         policy: Some(a.policy.clone().unwrap_or_else(|| {
-            PathBuf::from(if a.name == "identify" {
+            PathBuf::from(if a.name == "identify" || a.name == "adapt-guard" {
                 "policies/meta.json"
             } else {
                 "policies/meta-default.json"
@@ -115,6 +115,8 @@ pub fn run(a: ExperimentArgs) -> Result<ExitCode> {
             metafly::experiments::adapt::run(&o, &mut log)?
         } else if name == "identify" {
             metafly::experiments::identify::run(&o, &mut log)?
+        } else if name == "adapt-guard" {
+            metafly::experiments::adapt_guard::run(&o, &mut log)?
         } else if name == "generalise" {
             metafly::experiments::generalise::run(&o, &a.recipe, &mut log)?
         } else {

@@ -22,14 +22,14 @@ use anyhow::{Context, Result};
 use clap::Args;
 
 use metafly::companion::{Companion, CompanionConfig, DoneReason, Event, Request, Step};
-use metafly::control::guarded::{guard_model, Guarded};
+use metafly::control::guarded::{flier, guard_model, guard_params, GuardChoice};
 use metafly::io::url::DEFAULT_COMPANION;
 use metafly::io::usage::{Usage, UsageSummary};
 use metafly::io::{Connection, IoError, Link, Note};
 use metafly::mav::proto::{AckResult, Mode};
 use metafly::mav::tlog::TlogWriter;
 use metafly::mav::LinkStats;
-use metafly::policy::{Policy, PolicyFile};
+use metafly::policy::PolicyFile;
 use metafly::sim::params::TaskParams;
 
 use super::link_opts::{self, LinkSigning, SigningArgs};
@@ -72,8 +72,11 @@ pub struct FlyArgs {
     pub policy: PathBuf,
     /// Fly the policy's recoveries with AUTO's planner on this vehicle model:
     /// a shipped scenario name or a .toml file of one vehicle (not randomized).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "no_guard")]
     pub guard: Option<String>,
+    /// Fly the network alone, without the guard model the policy file carries.
+    #[arg(long)]
+    pub no_guard: bool,
     /// Fly to this target X,Z (m) (z down) instead of the vehicle's.
     #[arg(long, allow_hyphen_values = true)]
     pub target: Option<TargetArg>,
@@ -118,7 +121,8 @@ pub struct FlyConfig {
     pub connect: Connection,
     pub policy_path: PathBuf,
     pub policy: PolicyFile,
-    /// The guard's model: its scenario name and parameters.
+    /// The guard's model: its name and parameters (`--guard`, else the
+    /// file's unless `--no-guard`).
     pub guard: Option<(String, TaskParams)>,
     pub companion: CompanionConfig,
     pub duration: Option<Duration>,
@@ -136,6 +140,21 @@ pub fn guard_arg(g: &str, box_size: [f64; 2]) -> Result<(String, TaskParams)> {
     let sc = super::bench::scenario_arg(g).context("--guard")?;
     let model = guard_model(&sc, box_size).context("--guard")?;
     Ok((sc.name, model))
+}
+
+/// The guard model `file` carries, named `policy file`, if any; it must
+/// plan in the flight box `box_size` \[px\] the observations are built in.
+pub fn file_guard(file: &PolicyFile, box_size: [f64; 2]) -> Result<Option<(String, TaskParams)>> {
+    let Some(g) = file.guard() else {
+        return Ok(None);
+    };
+    let model = guard_params(g);
+    anyhow::ensure!(
+        model.mdp.box_size == box_size,
+        "--policy: its guard model plans in a {:?} px flight box, the observations are built in a {box_size:?} px one (fly with --no-guard)",
+        model.mdp.box_size
+    );
+    Ok(Some(("policy file".into(), model)))
 }
 
 /// A positive, finite number of seconds.
@@ -166,11 +185,11 @@ impl FlyConfig {
             ..CompanionConfig::default()
         };
         companion.validate().context("--target")?;
-        let guard = a
-            .guard
-            .as_deref()
-            .map(|g| guard_arg(g, companion.box_size_px))
-            .transpose()?;
+        let guard = match a.guard.as_deref() {
+            Some(g) => Some(guard_arg(g, companion.box_size_px)?),
+            None if a.no_guard => None,
+            None => file_guard(&policy, companion.box_size_px)?,
+        };
         let duration = a.duration.map(|d| seconds("--duration", d)).transpose()?;
         let timeout = seconds("--timeout", a.timeout)?;
         let signing = a.signing.to_config()?;
@@ -305,10 +324,12 @@ async fn fly(cfg: FlyConfig) -> Result<ExitCode> {
     } = cfg;
     let episodes = ccfg.episodes;
     let own_sysid = ccfg.vehicle_sysid.unwrap_or(1);
-    let flown: Box<dyn Policy> = match &guard {
-        Some((_, model)) => Box::new(Guarded::new(policy.policy(), model)),
-        None => Box::new(policy.policy()),
-    };
+    let flown = flier(
+        &policy,
+        guard
+            .as_ref()
+            .map_or(GuardChoice::Off, |(_, m)| GuardChoice::Model(m)),
+    );
     let companion = Companion::new(ccfg, flown).context("companion")?;
     let link = Link::open(&connect).await?;
     let bound = link

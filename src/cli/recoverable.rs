@@ -93,7 +93,15 @@ pub fn run(a: RecoverableArgs<'_>) -> Result<ExitCode> {
     let make = || -> Vec<(String, Box<dyn Policy>)> {
         files
             .iter()
-            .map(|(n, f)| (n.clone(), Box::new(f.policy()) as Box<dyn Policy>))
+            .map(|(n, f)| {
+                (
+                    n.clone(),
+                    metafly::control::guarded::flier(
+                        f,
+                        metafly::control::guarded::GuardChoice::FromFile,
+                    ),
+                )
+            })
             .collect()
     };
     let seeds: Vec<u64> = (0..a.episodes as u64).map(|i| a.seed + i).collect();

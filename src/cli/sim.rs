@@ -105,14 +105,19 @@ fn sim_run(
     anyhow::ensure!(episodes > 0, "--episodes must be positive");
     let (name, file) = policy_or_default(policy.as_deref())?;
     let scenario = super::bench::scenario_arg(scenario).context("loading the scenario")?;
-    let mut policy = file.policy();
+    let mut policy =
+        metafly::control::guarded::flier(&file, metafly::control::guarded::GuardChoice::FromFile);
     println!("policy {name} on scenario {}", scenario.name);
     println!(
         "{:>6} {:>9} {:>7} {:>11} {:>10}",
         "seed", "return", "steps", "end", "final m"
     );
-    let (summary, outcomes) =
-        metafly::learn::eval::evaluate(&mut policy, |s| scenario.episode_params(s), seed, episodes);
+    let (summary, outcomes) = metafly::learn::eval::evaluate(
+        &mut *policy,
+        |s| scenario.episode_params(s),
+        seed,
+        episodes,
+    );
     for o in &outcomes {
         let end = o.failure.map_or("time_limit".to_string(), |f| {
             format!("{f:?}").to_lowercase()

@@ -167,7 +167,13 @@ pub fn run(plan: SoakPlan) -> Result<ExitCode> {
         step_events: true,
         ..CompanionConfig::default()
     };
-    let companion = Companion::new(ccfg, Box::new(plan.policy.policy()))?;
+    let companion = Companion::new(
+        ccfg,
+        metafly::control::guarded::flier(
+            &plan.policy,
+            metafly::control::guarded::GuardChoice::FromFile,
+        ),
+    )?;
     let _hog = Hog::start(plan.hog)?;
     if plan.hog > 0 {
         println!("cpu hog: {} busy-loop processes until the end", plan.hog);

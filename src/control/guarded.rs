@@ -11,7 +11,7 @@
 
 use super::ObsPilot;
 use crate::nn::clip_unit;
-use crate::policy::{MlpPolicy, Policy};
+use crate::policy::{GuardModel, MlpPolicy, Policy, PolicyFile};
 use crate::sim::params::TaskParams;
 use crate::sim::scenario::Scenario;
 use crate::sim::{Action, Obs};
@@ -52,6 +52,42 @@ pub fn guard_model(sc: &Scenario, box_size: [f64; 2]) -> Result<TaskParams, Guar
         });
     }
     Ok(sc.params)
+}
+
+/// The planning model of a policy file's [`GuardModel`]: its dynamics in
+/// the reference task (flight box, sensing and targets as the reference
+/// env has them).
+pub fn guard_params(g: &GuardModel) -> TaskParams {
+    TaskParams {
+        dynamics: g.dynamics,
+        ..TaskParams::default()
+    }
+}
+
+/// How to fly a policy file.
+#[derive(Clone, Copy, Debug)]
+pub enum GuardChoice<'a> {
+    /// Guarded by the file's own model if it carries one, else alone.
+    FromFile,
+    /// Guarded by this model, whatever the file carries.
+    Model(&'a TaskParams),
+    /// The network alone.
+    Off,
+}
+
+/// The flight controller of `file`: its deterministic policy, guarded as
+/// `choice` says. What `metafly fly`, `metafly eval` and adaptation's
+/// evaluation flights fly.
+pub fn flier(file: &PolicyFile, choice: GuardChoice<'_>) -> Box<dyn Policy> {
+    let model = match choice {
+        GuardChoice::FromFile => file.guard().map(guard_params),
+        GuardChoice::Model(m) => Some(*m),
+        GuardChoice::Off => None,
+    };
+    match model {
+        Some(m) => Box::new(Guarded::new(file.policy(), &m)),
+        None => Box::new(file.policy()),
+    }
 }
 
 /// The learned policy, with AUTO's planner on `model` flying its recoveries.

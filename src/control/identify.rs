@@ -36,7 +36,8 @@ use crate::sim::{Action, Obs};
 /// thrust at zero): `before` drove the motors from rest before `obs[0]` was
 /// seen (the env's first `step` applies its action right after the fall,
 /// unobserved), then `obs[t]` seen, `actions[t]` applied, `obs[t + 1]` seen
-/// after it. `obs` has one more entry than `actions`.
+/// after it. `obs` has one more entry than `actions`. The first `skip`
+/// steps drive the motor filter but are not fitted.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Flight {
     /// Actions applied from rest before the first observation.
@@ -45,6 +46,29 @@ pub struct Flight {
     pub obs: Vec<Obs>,
     /// Applied actions, one per step.
     pub actions: Vec<Action>,
+    /// Leading steps left out of the fit.
+    pub skip: usize,
+}
+
+/// Steps a [`Flight::unknown_start`] flies before its steps are fitted:
+/// half a second, after which a first-order motor even at the slowest time
+/// constant tried (200 ms) keeps under 9 % of a wrong starting state, and
+/// one at 80 ms under 0.2 %.
+pub const SETTLE_STEPS: usize = 30;
+
+impl Flight {
+    /// A piece of flight whose motors' state at its start is unknown (it
+    /// continues an earlier one, or starts right after a throw the
+    /// observations do not show): the filter starts at the first action's
+    /// steady state and the first [`SETTLE_STEPS`] steps are not fitted.
+    pub fn unknown_start(obs: Vec<Obs>, actions: Vec<Action>) -> Flight {
+        Flight {
+            before: actions.first().map_or_else(Vec::new, |a| vec![*a; 600]),
+            obs,
+            actions,
+            skip: SETTLE_STEPS,
+        }
+    }
 }
 
 /// An estimate of a task's dynamics.
@@ -72,6 +96,12 @@ pub enum IdentifyError {
         /// Actions.
         actions: usize,
     },
+    /// The best fit is no rigid body of this model.
+    #[error("the flight does not fit the planar rigid-body model: {what}")]
+    Unphysical {
+        /// What does not fit.
+        what: String,
+    },
     /// Too few usable steps, or steps that do not excite both motors.
     #[error("{samples} usable steps do not determine the dynamics (need at least {MIN_SAMPLES} with both motors exercised)")]
     Underdetermined {
@@ -79,6 +109,10 @@ pub enum IdentifyError {
         samples: usize,
     },
 }
+
+/// Smallest inertia scale [`identify`] reports: below it the flight is not
+/// this model's rigid body.
+pub const INERTIA_SCALE_MIN: f64 = 0.05;
 
 /// Fewest usable steps [`identify`] accepts.
 pub const MIN_SAMPLES: usize = 60;
@@ -129,7 +163,7 @@ impl Normal {
             for (t, a) in f.actions.iter().enumerate() {
                 filter(&mut c, a);
                 let (o0, o1) = (&f.obs[t], &f.obs[t + 1]);
-                if !unclipped(o0) || !unclipped(o1) {
+                if t < f.skip || !unclipped(o0) || !unclipped(o1) {
                     continue;
                 }
                 let (s0, _) = state_from_obs(o0, box_size);
@@ -233,7 +267,17 @@ pub fn identify(flights: &[Flight], box_size: [f64; 2]) -> Result<Identified, Id
     // Both motors give an inertia estimate; weigh them by their gains.
     let inertia = ARM * (gain[0] + gain[1]) / (r[0] + r[1]);
     let point = (MASSES[1] + MASSES[2]) * ARM * ARM;
-    let inertia_scale = ((inertia - point) / MOMENTS.iter().sum::<f64>()).max(1e-3);
+    let inertia_scale = (inertia - point) / MOMENTS.iter().sum::<f64>();
+    if inertia_scale.is_nan() || inertia_scale < INERTIA_SCALE_MIN {
+        // Turning faster than the rotors' point masses alone allow: the
+        // vehicle is not this model's rigid body.
+        return Err(IdentifyError::Unphysical {
+            what: format!(
+                "its rotation answers the motors as an inertia of {:.3} × the reference would (at least {INERTIA_SCALE_MIN} is modelled)",
+                inertia_scale
+            ),
+        });
+    }
     Ok(Identified {
         dynamics: DynamicsParams {
             mass_scale: 1.0,
@@ -267,9 +311,8 @@ mod tests {
                 let mut o = env.true_obs();
                 let mut pilot = ObsPilot::new(p);
                 let mut f = Flight {
-                    before: vec![],
                     obs: vec![o],
-                    actions: vec![],
+                    ..Flight::default()
                 };
                 for _ in 0..300 {
                     let a = pilot.act(&o);
@@ -334,12 +377,42 @@ mod tests {
         }
     }
 
+    /// Pieces cut from the middle of flights, their motors spinning at an
+    /// unknown speed when they start, identify a laggy vehicle as whole
+    /// flights do; taken as if from rest, they do not.
+    #[test]
+    fn pieces_of_unknown_start_identify_the_motor_lag() {
+        let mut p = TaskParams::default();
+        p.dynamics.motor_lag_s = 0.08;
+        p.dynamics.mass_scale = 1.3;
+        let pieces: Vec<Flight> = fly(&p, 6)
+            .into_iter()
+            .filter(|f| f.actions.len() > 150)
+            .map(|f| Flight::unknown_start(f.obs[60..].to_vec(), f.actions[60..].to_vec()))
+            .collect();
+        assert!(pieces.len() >= 3);
+        let id = identify(&pieces, p.mdp.box_size).unwrap();
+        assert_eq!(id.dynamics.motor_lag_s, 0.08, "{id:?}");
+        let g = id.dynamics.motor_gain[0] / id.dynamics.mass_scale;
+        assert!((g * 1.3 - 1.0).abs() < 0.01, "{id:?}");
+        let from_rest: Vec<Flight> = pieces
+            .iter()
+            .map(|f| Flight {
+                before: vec![],
+                skip: 0,
+                ..f.clone()
+            })
+            .collect();
+        let naive = identify(&from_rest, p.mdp.box_size).unwrap();
+        assert!(naive.residual > id.residual, "{naive:?} vs {id:?}");
+    }
+
     #[test]
     fn mismatched_and_empty_flights_are_refused() {
         let bad = Flight {
-            before: vec![],
             obs: vec![[0.0; 8]; 3],
             actions: vec![[0.0; 2]; 3],
+            ..Flight::default()
         };
         assert!(matches!(
             identify(&[bad], [800.0, 800.0]),
@@ -351,9 +424,9 @@ mod tests {
         ));
         // Hovering at one command cannot tell the two motors apart.
         let still = Flight {
-            before: vec![],
             obs: vec![[0.0; 8]; 201],
             actions: vec![[0.0; 2]; 200],
+            ..Flight::default()
         };
         assert!(identify(&[still], [800.0, 800.0]).is_err());
     }

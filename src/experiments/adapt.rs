@@ -192,6 +192,9 @@ pub fn adapt_and_evaluate(
         steps_per_inner: FLIGHT_STEPS_PER_INNER,
         eval_flights: 0,
         seed,
+        // What this experiment measures is the network's adaptation; the
+        // guard is measured by `experiment identify`.
+        identify: false,
     };
     let mut session = Session::new(meta, demos, cfg.clone(), session_cfg)?;
     let mut out = Vec::new();

@@ -92,7 +92,7 @@ pub fn fly(policy: &mut dyn Policy, sc: &Scenario, first: u64, steps: usize) -> 
         let mut f = Flight {
             before: vec![a],
             obs: vec![r.obs],
-            actions: vec![],
+            ..Flight::default()
         };
         obs = r.obs;
         let mut done = r.done;

@@ -18,6 +18,9 @@
 //! * [`identify`]: AUTO planning with the dynamics identified from 12 s and
 //!   60 s of the learned policy's flight, against AUTO on the true and on
 //!   the nominal dynamics (issue 11).
+//! * [`adapt_guard`]: on-site adaptation as `metafly adapt` runs it, the
+//!   network adapted and the vehicle identified from the same flight, the
+//!   adapted file guarded by AUTO's planner on the estimate (issue 11).
 //! * [`meta_recipe`]: the shipped meta-policy's recipe file and its two
 //!   stages (DAgger distillation of AUTO into a history-aware student, then
 //!   Reptile + GAIL over the wide task distribution).
@@ -29,6 +32,7 @@
 //! * [`stats`]: confidence intervals, resampling, moving averages, PCA.
 
 pub mod adapt;
+pub mod adapt_guard;
 pub mod csvio;
 pub mod figures;
 pub mod generalise;

@@ -16,9 +16,22 @@
 //!   "critic": { ...same shape, [8, 64, 64, 1]... },   (optional)
 //!   "normaliser": { "mean": [..8..], "var": [..8..], "count": n },
 //!   "provenance": { "command_line": [...], "seed": s, "code_revision": "...",
-//!                   "env_steps": n, "wall_time_s": t, "evaluation": {...} }
+//!                   "env_steps": n, "wall_time_s": t, "evaluation": {...} },
+//!   "guard": { "dynamics": { "mass_scale": 1, "inertia_scale": 0.77,      (optional)
+//!                            "motor_gain": [0.77, 0.77], "motor_lag_s": 0,
+//!                            "wind": [0, 0] },
+//!              "source": "identified by metafly adapt from 3400 steps ..." }
 //! }
 //! ```
+//!
+//! **Guard.** A file may carry a vehicle model, `guard`: the dynamics that
+//! AUTO's recovery planner plans with when it flies the policy's
+//! recoveries ([`crate::control::guarded`]), in the reference flight box.
+//! `metafly adapt` writes the model it identified from its own flight;
+//! `metafly fly` and `metafly eval` fly such a file guarded (`--no-guard`
+//! flies the network alone). The field is optional in both versions; a
+//! build older than it refuses such a file naming the unknown field
+//! `guard`, rather than flying it without the guard.
 //!
 //! **Versions.** Version 2 adds the `history` field: the policy's inputs
 //! are the current observation and the last `len` steps
@@ -46,6 +59,7 @@ use super::history::{HistorySpec, HISTORY_LAYOUT, HISTORY_LAYOUT_MEAN, HISTORY_M
 use super::mlp_policy::MlpPolicy;
 use super::normaliser::{Normaliser, NormaliserError};
 use crate::nn::{Activation, ActorCritic, Mlp};
+use crate::sim::params::{DynamicsParams, InvalidParam};
 use crate::sim::{ACT_DIM, OBS_DIM, OBS_LAYOUT};
 
 /// Value of the `format` field of a memoryless policy (version 1).
@@ -73,6 +87,17 @@ pub struct Provenance {
     /// Free-form evaluation summary.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub evaluation: Option<serde_json::Map<String, serde_json::Value>>,
+}
+
+/// The vehicle model a policy file carries for its guard (see the module
+/// docs).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GuardModel {
+    /// The dynamics AUTO's planner plans with.
+    pub dynamics: DynamicsParams,
+    /// Where the model came from (free text, e.g. the identification).
+    pub source: String,
 }
 
 /// Why a policy file was refused (or could not be written).
@@ -196,6 +221,9 @@ pub enum PolicyFileError {
         /// Value.
         value: f64,
     },
+    /// A guard model outside the accepted dynamics.
+    #[error("field \"guard\": {0}")]
+    Guard(#[source] InvalidParam),
     /// A negative normaliser variance.
     #[error("normaliser var[{dim}] is negative ({value})")]
     NegativeVariance {
@@ -238,6 +266,7 @@ pub struct PolicyFile {
     params: Vec<f32>,
     normaliser: Normaliser,
     history: HistorySpec,
+    guard: Option<GuardModel>,
     /// Where the policy came from.
     pub provenance: Provenance,
 }
@@ -303,6 +332,7 @@ impl PolicyFile {
             params,
             normaliser,
             history,
+            guard: None,
             provenance,
         })
     }
@@ -385,6 +415,7 @@ impl PolicyFile {
                 count: self.normaliser.count(),
             },
             provenance: self.provenance.clone(),
+            guard: self.guard.clone(),
         };
         let mut out = Vec::new();
         let mut ser = serde_json::Serializer::with_formatter(&mut out, RowsFormatter::default());
@@ -467,13 +498,29 @@ impl PolicyFile {
             }
         }
         let normaliser = Normaliser::new(n.mean.clone(), n.var.clone(), n.count)?;
-        PolicyFile::with_history(
+        let file = PolicyFile::with_history(
             ActorCritic { actor, critic },
             params,
             normaliser,
             history,
             r.provenance,
-        )
+        )?;
+        file.with_guard(r.guard)
+    }
+
+    /// The vehicle model of the policy's guard, if the file carries one.
+    pub fn guard(&self) -> Option<&GuardModel> {
+        self.guard.as_ref()
+    }
+
+    /// This policy with `guard` as its guard model (`None`: no guard),
+    /// refused if the dynamics are outside their accepted ranges.
+    pub fn with_guard(mut self, guard: Option<GuardModel>) -> Result<PolicyFile, PolicyFileError> {
+        if let Some(g) = &guard {
+            g.dynamics.validate().map_err(PolicyFileError::Guard)?;
+        }
+        self.guard = guard;
+        Ok(self)
     }
 
     /// Reads and validates a policy file.
@@ -569,6 +616,8 @@ struct Repr {
     critic: Option<NetRepr>,
     normaliser: NormRepr,
     provenance: Provenance,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    guard: Option<GuardModel>,
 }
 
 #[derive(Serialize, Deserialize)]
@@ -1240,6 +1289,46 @@ mod tests {
         )
         .unwrap_err();
         assert!(matches!(e, PolicyFileError::NonFinite { .. }), "{e}");
+    }
+
+    #[test]
+    fn a_guard_model_round_trips_in_both_versions_and_bad_dynamics_are_refused() {
+        let d = DynamicsParams {
+            motor_gain: [0.77, 0.75],
+            motor_lag_s: 0.08,
+            ..DynamicsParams::default()
+        };
+        let g = GuardModel {
+            dynamics: d,
+            source: "identified in a test".into(),
+        };
+        for f in [sample_file(Activation::Tanh, true), history_file(8)] {
+            assert!(f.guard().is_none());
+            assert!(
+                !f.to_json().contains("\"guard\""),
+                "no field without a guard"
+            );
+            let guarded = f.clone().with_guard(Some(g.clone())).unwrap();
+            let back = PolicyFile::from_json(guarded.to_json().as_bytes()).unwrap();
+            assert_eq!(back, guarded);
+            assert_eq!(back.guard(), Some(&g));
+            // The network is the same one.
+            assert_eq!(back.params(), f.params());
+            // Dynamics outside their accepted ranges are refused, on load too.
+            let mut bad = g.clone();
+            bad.dynamics.mass_scale = -1.0;
+            let e = f.clone().with_guard(Some(bad)).unwrap_err();
+            assert!(e.to_string().contains("guard"), "{e}");
+            let text = guarded
+                .to_json()
+                .replace("\"motor_lag_s\": 0.08", "\"motor_lag_s\": -3");
+            let e = PolicyFile::from_json(text.as_bytes()).unwrap_err();
+            assert!(matches!(e, PolicyFileError::Guard(_)), "{e}");
+            assert!(e.to_string().contains("motor_lag_s"), "{e}");
+            // An unknown field inside the guard is a schema error.
+            let text = guarded.to_json().replace("\"source\"", "\"sourse\"");
+            assert!(PolicyFile::from_json(text.as_bytes()).is_err());
+        }
     }
 
     #[test]

@@ -9,7 +9,8 @@ mod mlp_policy;
 pub mod normaliser;
 
 pub use file::{
-    PolicyFile, PolicyFileError, Provenance, ACTION_MAPPING, POLICY_FORMAT, POLICY_FORMAT_V2,
+    GuardModel, PolicyFile, PolicyFileError, Provenance, ACTION_MAPPING, POLICY_FORMAT,
+    POLICY_FORMAT_V2,
 };
 pub use history::{History, HistoryLanes, HistorySpec, HISTORY_LAYOUT, HISTORY_LAYOUT_MEAN};
 pub use mlp_policy::MlpPolicy;

@@ -43,6 +43,13 @@ class Policy:
         """Past steps the policy reads (0: memoryless, ``metafly-policy/1``)."""
         return self._core.history
 
+    @property
+    def guarded(self) -> bool:
+        """Whether AUTO's recovery planner on the file's vehicle model flies
+        the recoveries (a file ``metafly adapt`` guarded); such a policy acts
+        one observation per step and refuses batches."""
+        return self._core.guarded
+
     def reset(self) -> None:
         """Forgets the history; call it at each episode start."""
         self._core.reset()

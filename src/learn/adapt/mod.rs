@@ -1002,7 +1002,8 @@ impl Adapter {
             self.history,
             prov,
         )
-        .expect("the input's architecture with finite parameters (rollbacks keep them finite)")
+        .and_then(|f| f.with_guard(self.base.guard().cloned()))
+        .expect("the input's architecture with finite parameters (rollbacks keep them finite) and its checked guard")
     }
 
     /// One inner step of Algorithm 2 on `rollout` (flown by the sampler of
@@ -1619,6 +1620,7 @@ pub fn adapt_offline(
         steps_per_inner: flight_steps_per_inner,
         eval_flights: 0,
         seed,
+        identify: false,
     };
     let mut s = Session::new(policy, demos, cfg.clone(), session_cfg)?;
     drive_offline(&mut s, scenario, 0, |r, _| on_step(r))?;

@@ -29,15 +29,54 @@
 //! core. Seeds are the session's: the sampler of step k draws from
 //! `seed ^ (k << 32)` and flies episodes [`adapt_episode_base`]`(seed, k)..`
 //! offline.
+//!
+//! # The guard: what adapts besides the network
+//!
+//! With [`SessionConfig::identify`], the session also identifies the
+//! vehicle ([`crate::control::identify`]) from every transition it was
+//! handed for learning, once the last inner step is done, and the adapted
+//! policy file carries the estimate as its guard model
+//! ([`crate::policy::GuardModel`]): flown by `metafly fly` (and by the
+//! evaluation flights here), AUTO's recovery planner on that model flies
+//! the policy's recoveries ([`crate::control::guarded`]). Each segment is
+//! a piece of flight whose motors' state at its start is unknown
+//! ([`Flight::unknown_start`]). An estimate is kept only if its relative
+//! residual is at most [`MAX_GUARD_RESIDUAL`]; otherwise the adapted file
+//! keeps the input's guard (or none) and [`Finished::identified`] says why.
+//! Evaluation then compares the original as its file flies and the adapted
+//! network with the new guard, and keeps the better, as always.
 
 use super::{
     adapt_episode_base, choose, collect_offline, AdaptConfig, AdaptError, Adapter, Choice,
-    InnerStepReport, Sampler, Segment,
+    InnerStepReport, Sampler, Segment, SegmentEnd,
 };
+use crate::control::guarded::{flier, GuardChoice};
+use crate::control::identify::{identify, Flight, Identified, IdentifyError, SETTLE_STEPS};
 use crate::learn::demos::Demos;
 use crate::learn::eval::{evaluate_episode, EpisodeOutcome, EvalSummary};
-use crate::policy::{MlpPolicy, PolicyFile};
+use crate::policy::{GuardModel, Policy, PolicyFile};
 use crate::sim::scenario::Scenario;
+
+/// Largest relative residual of an identification the adapted file is
+/// guarded with (the shipped scenarios identify at 0.00001–0.0008).
+pub const MAX_GUARD_RESIDUAL: f64 = 0.05;
+
+/// Why the adapted file carries no new guard model.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+pub enum GuardRefused {
+    /// The flight did not determine the dynamics.
+    #[error("identification: {0}")]
+    Identify(IdentifyError),
+    /// The model explains the flight too poorly to plan with.
+    #[error("the identified model leaves {residual:.3} of the flight unexplained (at most {MAX_GUARD_RESIDUAL} is used)")]
+    Residual {
+        /// Relative residual.
+        residual: f64,
+    },
+    /// The estimate is outside the accepted dynamics.
+    #[error("the identified model is outside the accepted dynamics: {0}")]
+    Invalid(String),
+}
 
 /// What a session runs besides the learner's own configuration.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -49,6 +88,9 @@ pub struct SessionConfig {
     pub eval_flights: usize,
     /// The session's seed (learner, samplers, offline episodes).
     pub seed: u64,
+    /// Identify the vehicle from the flight and guard the adapted policy
+    /// with the estimate (see the module docs).
+    pub identify: bool,
 }
 
 /// What the driver must do next.
@@ -80,8 +122,9 @@ pub enum Order {
         flight: usize,
         /// Which policy flies.
         which: Choice,
-        /// That policy.
-        policy: Box<MlpPolicy>,
+        /// That policy, as its file flies (guarded if the file carries a
+        /// guard model).
+        policy: Box<dyn Policy>,
     },
     /// The sequence is over: [`Session::finish`].
     Done,
@@ -138,6 +181,9 @@ pub struct Session {
     /// Per [`Choice`] (original, adapted): outcomes and steps flown.
     outcomes: [Vec<EpisodeOutcome>; 2],
     steps_flown: [u64; 2],
+    /// The learning flight, as identification reads it.
+    flights: Vec<Flight>,
+    identified: Option<Result<Identified, GuardRefused>>,
 }
 
 /// What a session produced.
@@ -161,6 +207,9 @@ pub struct Finished {
     pub segments: usize,
     /// Setup and inner-step computation \[s\].
     pub compute_s: f64,
+    /// The identification the adapted file is guarded with, or why it
+    /// carries none; `None` when not asked.
+    pub identified: Option<Result<Identified, GuardRefused>>,
 }
 
 impl Finished {
@@ -203,6 +252,8 @@ impl Session {
             compute_s: t0.elapsed().as_secs_f64(),
             outcomes: [Vec::new(), Vec::new()],
             steps_flown: [0, 0],
+            flights: Vec::new(),
+            identified: None,
         })
     }
 
@@ -231,10 +282,10 @@ impl Session {
                 } else {
                     Choice::Adapted
                 };
-                let policy = Box::new(match which {
-                    Choice::Original => self.original.policy(),
-                    Choice::Adapted => self.adapted_policy().policy(),
-                });
+                let policy = match which {
+                    Choice::Original => flier(&self.original, GuardChoice::FromFile),
+                    Choice::Adapted => flier(self.adapted_policy(), GuardChoice::FromFile),
+                };
                 self.phase = Phase::Evaluating(flight);
                 Some(Order::Evaluate {
                     flight,
@@ -255,6 +306,9 @@ impl Session {
         if let Phase::Collecting(k) = self.phase {
             self.pairs += segments.iter().map(|s| s.actions.len() as u64).sum::<u64>();
             self.segments += segments.len();
+            if self.cfg.identify {
+                self.flights.extend(segments.iter().filter_map(flight_of));
+            }
             self.phase = Phase::Compute(k, segments);
         }
     }
@@ -274,6 +328,7 @@ impl Session {
                 self.phase = if k + 1 < self.steps {
                     Phase::Collect(k + 1)
                 } else {
+                    self.identify_vehicle();
                     Phase::Evaluate(0)
                 };
                 Ok(self.reports.last().expect("just pushed"))
@@ -295,10 +350,55 @@ impl Session {
         }
     }
 
-    /// The adapted policy as it stands (the input before the first step).
+    /// Identifies the vehicle from the learning flight (see the module docs).
+    fn identify_vehicle(&mut self) {
+        if !self.cfg.identify {
+            return;
+        }
+        let t0 = std::time::Instant::now();
+        let box_size = crate::sim::params::TaskParams::default().mdp.box_size;
+        let r = identify(&self.flights, box_size)
+            .map_err(GuardRefused::Identify)
+            .and_then(|id| {
+                if id.residual <= MAX_GUARD_RESIDUAL {
+                    id.dynamics
+                        .validate()
+                        .map(|()| id)
+                        .map_err(|e| GuardRefused::Invalid(e.to_string()))
+                } else {
+                    Err(GuardRefused::Residual {
+                        residual: id.residual,
+                    })
+                }
+            });
+        self.identified = Some(r);
+        self.adapted = None;
+        self.compute_s += t0.elapsed().as_secs_f64();
+    }
+
+    /// The adapted policy as it stands (the input before the first step),
+    /// guarded by the identified model once there is one.
     pub fn adapted_policy(&mut self) -> &PolicyFile {
         if self.adapted.is_none() {
-            self.adapted = self.adapter.as_ref().map(Adapter::policy);
+            let guard = match &self.identified {
+                Some(Ok(id)) => Some(Some(GuardModel {
+                    dynamics: id.dynamics,
+                    source: format!(
+                        "identified by metafly adapt from {} steps of its flight (relative residual {:.5})",
+                        id.samples, id.residual
+                    ),
+                })),
+                _ => None,
+            };
+            self.adapted = self.adapter.as_ref().map(|a| {
+                let f = a.policy();
+                match guard {
+                    Some(g) => f
+                        .with_guard(g)
+                        .expect("identify_vehicle validated the dynamics"),
+                    None => f,
+                }
+            });
         }
         self.adapted.as_ref().unwrap_or(&self.original)
     }
@@ -353,8 +453,25 @@ impl Session {
             pairs: self.pairs,
             segments: self.segments,
             compute_s: self.compute_s,
+            identified: self.identified,
         }
     }
+}
+
+/// A segment as a piece of flight for identification (its motors' state at
+/// its start unknown); `None` if too short to fit anything.
+fn flight_of(seg: &Segment) -> Option<Flight> {
+    let mut obs = seg.obs.clone();
+    let mut actions = seg.actions.clone();
+    match &seg.end {
+        SegmentEnd::Truncated { last_obs, .. } => obs.push(*last_obs),
+        // No observation after the failing step.
+        SegmentEnd::Terminal => {
+            actions.pop();
+        }
+    }
+    (actions.len() > SETTLE_STEPS && obs.len() == actions.len() + 1)
+        .then(|| Flight::unknown_start(obs, actions))
 }
 
 /// Carries a session's orders out in the in-process SITL core on
@@ -418,6 +535,7 @@ mod tests {
             steps_per_inner: 300,
             eval_flights,
             seed: 3,
+            identify: false,
         };
         (policy, demos, cfg, s)
     }
@@ -495,6 +613,49 @@ mod tests {
         let f = s.finish();
         assert_eq!(f.kept, None, "no evaluation asked");
         assert_eq!(f.adapted.params(), ad.policy().params());
+    }
+
+    #[test]
+    fn the_adapted_file_is_guarded_by_the_vehicle_identified_from_the_flight() {
+        let (policy, demos, cfg, mut scfg) = setup(3, 0);
+        let sc = Scenario::shipped("heavy").unwrap();
+        scfg.identify = true;
+        let mut s = Session::new(&policy, &demos, cfg.clone(), scfg).unwrap();
+        drive_offline(&mut s, &sc, 1000, |_, _| {}).unwrap();
+        let f = s.finish();
+        let id = f.identified.clone().unwrap().unwrap();
+        let g = f.adapted.guard().expect("guarded");
+        assert_eq!(g.dynamics, id.dynamics);
+        assert!(g.source.contains(&format!("{} steps", id.samples)), "{g:?}");
+        // Heavy is 1.3 × the mass: thrust per unit mass 1/1.3.
+        for k in 0..2 {
+            let p = g.dynamics.motor_gain[k] / g.dynamics.mass_scale;
+            assert!((p * 1.3 - 1.0).abs() < 0.03, "{g:?}");
+        }
+        // Every transition was read, less the settling of each segment.
+        assert!(id.samples < 900 && id.samples > 600, "{id:?}");
+        // Without identification the same network comes out, unguarded.
+        scfg.identify = false;
+        let mut s = Session::new(&policy, &demos, cfg, scfg).unwrap();
+        drive_offline(&mut s, &sc, 1000, |_, _| {}).unwrap();
+        let plain = s.finish();
+        assert!(plain.identified.is_none() && plain.adapted.guard().is_none());
+        assert_eq!(plain.adapted.params(), f.adapted.params());
+    }
+
+    #[test]
+    fn too_little_flight_leaves_the_file_unguarded_and_says_why() {
+        let (policy, demos, mut cfg, mut scfg) = setup(1, 0);
+        cfg.steps = 1;
+        scfg.steps_per_inner = 40;
+        scfg.identify = true;
+        let sc = Scenario::shipped("heavy").unwrap();
+        let mut s = Session::new(&policy, &demos, cfg, scfg).unwrap();
+        drive_offline(&mut s, &sc, 1000, |_, _| {}).unwrap();
+        let f = s.finish();
+        let e = f.identified.unwrap().unwrap_err();
+        assert!(matches!(e, GuardRefused::Identify(_)), "{e}");
+        assert!(f.adapted.guard().is_none());
     }
 
     #[test]

@@ -1,0 +1,297 @@
+//! `metafly experiment adapt-guard`: on-site adaptation as `metafly adapt`
+//! now runs it — K inner Reptile + GAIL steps on the network and the
+//! vehicle identified from the same flight, the adapted file guarded by
+//! AUTO's recovery planner on the estimate (issue 11, item 4).
+//!
+//! For each scenario of [`SCENARIOS`] (default, the four changed ones and
+//! two outside the training ranges) and each adaptation seed, the policy
+//! (default `policies/meta.json`) is adapted with K = [`STEPS`] inner steps
+//! of [`FLIGHT_STEPS_PER_INNER`] env steps each (12 s: 60 s of flight in
+//! all) on adaptation seeds, from [`DEMO_EPISODES`] AUTO demonstration
+//! episodes, through the [`Session`] `metafly adapt` runs, with
+//! identification on. Then AUTO (true dynamics), the unadapted policy, the
+//! adapted network alone and the adapted file as it flies (guarded) fly the
+//! evaluation episodes 1000 …, which neither the adaptation, the
+//! demonstrations nor the identification flew.
+
+use std::path::Path;
+
+use super::adapt::{auto_demos, evaluate_on, DEMO_EPISODES, EVAL_SEED, FLIGHT_STEPS_PER_INNER};
+use super::csvio::{self, CsvError};
+use super::figures::{Options, Report};
+use super::identify::SCENARIOS;
+use super::stats::mean_ci;
+use crate::control::guarded::{flier, guard_params, GuardChoice, Guarded};
+use crate::learn::adapt::{drive_offline, AdaptConfig, AdaptError, Session, SessionConfig};
+use crate::learn::demos::Demonstrator;
+use crate::learn::eval::{evaluate_demonstrator, EvalSummary};
+use crate::learn::meta::demo_seed_base;
+use crate::policy::{PolicyFile, PolicyFileError};
+use crate::sim::scenario::{Scenario, ScenarioError};
+
+/// Inner steps K.
+pub const STEPS: u32 = 5;
+
+/// Why the experiment could not run.
+#[derive(Debug, thiserror::Error)]
+pub enum AdaptGuardError {
+    /// The policy file could not be read.
+    #[error(transparent)]
+    Policy(#[from] PolicyFileError),
+    /// A shipped scenario did not load.
+    #[error(transparent)]
+    Scenario(#[from] ScenarioError),
+    /// Adaptation failed.
+    #[error("{scenario}, adaptation seed {seed}")]
+    Adapt {
+        /// The scenario.
+        scenario: String,
+        /// The adaptation seed.
+        seed: u64,
+        /// Why.
+        source: AdaptError,
+    },
+    /// Writing the CSV failed.
+    #[error(transparent)]
+    Csv(#[from] CsvError),
+    /// Creating the output directory failed.
+    #[error("creating {path}")]
+    Io {
+        /// The directory.
+        path: String,
+        /// The OS error.
+        source: std::io::Error,
+    },
+}
+
+/// One scenario and adaptation seed.
+#[derive(Clone, Debug)]
+pub struct Row {
+    /// Scenario name.
+    pub scenario: String,
+    /// Adaptation seed.
+    pub seed: u64,
+    /// AUTO, the unadapted policy, the adapted network alone, the adapted
+    /// file guarded by the identified model.
+    pub evals: [EvalSummary; 4],
+    /// Identified thrust per unit mass of each motor, `None` when the
+    /// identification was refused (then the adapted file is not guarded).
+    pub thrust_per_mass: Option<[f64; 2]>,
+    /// Identified motor time constant \[s\].
+    pub lag_s: Option<f64>,
+    /// Share of the guarded flights' steps AUTO's planner flew.
+    pub planner_share: f64,
+    /// Adaptation compute, identification included \[s\].
+    pub compute_s: f64,
+}
+
+/// Column names of [`Row::evals`].
+pub const CONTROLLERS: [&str; 4] = ["auto", "policy", "adapted", "adapted_guarded"];
+
+/// Runs the experiment (`--quick`: heavy only, one seed, 20 episodes).
+pub fn run(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Report, AdaptGuardError> {
+    let path = o
+        .policy
+        .clone()
+        .unwrap_or_else(|| "policies/meta.json".into());
+    let file = PolicyFile::load(&path)?;
+    let (names, seeds, n): (Vec<&str>, usize, usize) = if o.quick {
+        (vec!["heavy"], 1, 20)
+    } else {
+        (SCENARIOS.to_vec(), o.seeds.unwrap_or(3), 200)
+    };
+    let cfg = AdaptConfig {
+        steps: STEPS,
+        ..AdaptConfig::default()
+    };
+    let mut rows = Vec::new();
+    for name in names {
+        let sc = Scenario::shipped(name)?;
+        let auto = evaluate_demonstrator(&mut Demonstrator::Auto, &sc, EVAL_SEED, n).0;
+        let alone = evaluate_on(&mut file.policy(), &sc, EVAL_SEED, n, |_| {});
+        for seed in 0..seeds as u64 {
+            let demos = auto_demos(&sc, demo_seed_base(seed), DEMO_EPISODES);
+            let adapt_err = |source| AdaptGuardError::Adapt {
+                scenario: name.into(),
+                seed,
+                source,
+            };
+            let scfg = SessionConfig {
+                steps_per_inner: FLIGHT_STEPS_PER_INNER,
+                eval_flights: 0,
+                seed,
+                identify: true,
+            };
+            let mut s = Session::new(&file, &demos, cfg.clone(), scfg).map_err(adapt_err)?;
+            drive_offline(&mut s, &sc, EVAL_SEED, |_, _| {}).map_err(adapt_err)?;
+            let f = s.finish();
+            let network = evaluate_on(
+                &mut *flier(&f.adapted, GuardChoice::Off),
+                &sc,
+                EVAL_SEED,
+                n,
+                |_| {},
+            );
+            let (guarded, planner_share) = fly_counting(&f.adapted, &sc, n);
+            let id = f.identified.as_ref().and_then(|r| r.as_ref().ok());
+            if let Some(Err(e)) = &f.identified {
+                log(&format!("{name} seed {seed}: {e}"));
+            }
+            rows.push(Row {
+                scenario: name.into(),
+                seed,
+                evals: [auto.clone(), alone.clone(), network, guarded],
+                thrust_per_mass: id.map(|i| {
+                    let d = &i.dynamics;
+                    [
+                        d.motor_gain[0] / d.mass_scale,
+                        d.motor_gain[1] / d.mass_scale,
+                    ]
+                }),
+                lag_s: id.map(|i| i.dynamics.motor_lag_s),
+                planner_share,
+                compute_s: f.compute_s,
+            });
+        }
+        log(&format!("{name}: done"));
+    }
+    write_outputs(o, &path, &rows, n)
+}
+
+/// The adapted file as `metafly fly` flies it, and the share of its steps
+/// AUTO's planner flew (0 without a guard).
+fn fly_counting(file: &PolicyFile, sc: &Scenario, n: usize) -> (EvalSummary, f64) {
+    let Some(g) = file.guard() else {
+        return (
+            evaluate_on(&mut file.policy(), sc, EVAL_SEED, n, |_| {}),
+            0.0,
+        );
+    };
+    let mut guarded = Guarded::new(file.policy(), &guard_params(g));
+    let e = evaluate_on(&mut guarded, sc, EVAL_SEED, n, |_| {});
+    let steps = e.mean_length * n as f64;
+    (e, guarded.planner_steps() as f64 / steps.max(1.0))
+}
+
+fn write_outputs(
+    o: &Options,
+    policy: &Path,
+    rows: &[Row],
+    n: usize,
+) -> Result<Report, AdaptGuardError> {
+    std::fs::create_dir_all(&o.out_dir).map_err(|source| AdaptGuardError::Io {
+        path: o.out_dir.display().to_string(),
+        source,
+    })?;
+    let mut header = vec!["scenario", "adapt_seed", "inner_steps", "flight_s"];
+    let names: Vec<String> = CONTROLLERS
+        .iter()
+        .flat_map(|c| [format!("{c}_mean_return"), format!("{c}_failure_rate")])
+        .collect();
+    header.extend(names.iter().map(String::as_str));
+    header.extend([
+        "id_thrust0_per_mass",
+        "id_thrust1_per_mass",
+        "id_lag_s",
+        "guarded_planner_share",
+        "compute_s",
+        "episodes",
+        "policy",
+        "code_revision",
+    ]);
+    let flight_s = f64::from(STEPS) * FLIGHT_STEPS_PER_INNER as f64 / 60.0;
+    let rev = env!("METAFLY_GIT_REV");
+    let csv = csvio::write(
+        &o.out_dir.join("adapt_guard.csv"),
+        &header,
+        rows.iter().map(|r| {
+            let mut v: Vec<String> = vec![
+                r.scenario.clone(),
+                r.seed.to_string(),
+                STEPS.to_string(),
+                format!("{flight_s:.0}"),
+            ];
+            for e in &r.evals {
+                v.push(format!("{:.3}", e.mean_return));
+                v.push(format!("{:.4}", e.failure_rate));
+            }
+            let opt = |x: Option<f64>| x.map_or(String::new(), |x| format!("{x:.4}"));
+            v.push(opt(r.thrust_per_mass.map(|t| t[0])));
+            v.push(opt(r.thrust_per_mass.map(|t| t[1])));
+            v.push(opt(r.lag_s));
+            v.push(format!("{:.4}", r.planner_share));
+            v.push(format!("{:.2}", r.compute_s));
+            v.push(n.to_string());
+            v.push(policy.display().to_string());
+            v.push(rev.to_string());
+            v
+        }),
+    )?;
+    let mut lines = vec![
+        format!(
+            "{} adapted with K = {STEPS} ({flight_s:.0} s of flight) and guarded by the model identified from that flight; {n} evaluation episodes from {EVAL_SEED}; mean over adaptation seeds [95 % CI], return as % of AUTO's / failures",
+            policy.display()
+        ),
+        "| scenario | seeds | AUTO | policy | adapted network | adapted + guard (as `metafly adapt` saves it) | planner steps |".into(),
+        "| --- | --- | --- | --- | --- | --- | --- |".into(),
+    ];
+    let mut report = Report {
+        name: "adapt-guard".into(),
+        files: vec![csv],
+        ..Report::default()
+    };
+    let mut seen: Vec<&str> = Vec::new();
+    for r in rows {
+        if !seen.contains(&r.scenario.as_str()) {
+            seen.push(&r.scenario);
+        }
+    }
+    for name in seen {
+        let rs: Vec<&Row> = rows.iter().filter(|r| r.scenario == name).collect();
+        let auto = &rs[0].evals[0];
+        let pct = |k: usize| {
+            mean_ci(
+                &rs.iter()
+                    .map(|r| 100.0 * r.evals[k].mean_return / auto.mean_return)
+                    .collect::<Vec<_>>(),
+            )
+        };
+        let fail = |k: usize| {
+            mean_ci(
+                &rs.iter()
+                    .map(|r| 100.0 * r.evals[k].failure_rate)
+                    .collect::<Vec<_>>(),
+            )
+        };
+        let cell = |k: usize| {
+            let (p, pl, ph) = pct(k);
+            let (f, fl, fh) = fail(k);
+            if rs.len() > 1 {
+                format!("{p:.1} % [{pl:.1}, {ph:.1}] / {f:.1} % [{fl:.1}, {fh:.1}]")
+            } else {
+                format!("{p:.1} % / {f:.1} %")
+            }
+        };
+        let share = rs.iter().map(|r| r.planner_share).sum::<f64>() / rs.len() as f64;
+        lines.push(format!(
+            "| {name} | {} | {:.0} / {:.1} % | {} | {} | {} | {:.1} % |",
+            rs.len(),
+            auto.mean_return,
+            100.0 * auto.failure_rate,
+            cell(1),
+            cell(2),
+            cell(3),
+            100.0 * share
+        ));
+        let (g, a) = (fail(3).0, 100.0 * auto.failure_rate);
+        let (un, ad) = (pct(1).0, pct(3).0);
+        report.check(
+            format!(
+                "{name}: adapted + guard fails {g:.1} % against AUTO's {a:.1} % (within 1 point) and keeps {ad:.1} % of AUTO's return against {un:.1} % unadapted"
+            ),
+            g <= a + 1.0 && ad >= un,
+        );
+    }
+    report.lines = lines;
+    Ok(report)
+}
