@@ -536,7 +536,9 @@ impl CorePolicy {
         })?;
         Ok(CorePolicy {
             policy: f.policy(),
-            guarded: f.guard().map(|g| Guarded::new(f.policy(), &guard_params(g))),
+            guarded: f
+                .guard()
+                .map(|g| Guarded::new(f.policy(), &guard_params(g))),
             file: f,
             path: path.display().to_string(),
         })
