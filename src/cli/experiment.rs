@@ -42,7 +42,7 @@ pub struct ExperimentArgs {
     /// recoverable: episodes to label.
     #[arg(long, default_value_t = 200)]
     pub episodes: usize,
-    /// recoverable: seed of the first episode; episode i uses seed + i (as `metafly eval --seed`).
+    /// recoverable and adapt-guard: seed of the first (evaluation) episode; episode i uses seed + i (as `metafly eval --seed`).
     #[arg(long, default_value_t = metafly::learn::seeds::EVALUATION_SEED)]
     pub seed: u64,
     /// recoverable: a policy file whose survivals also prove an episode survivable (repeatable).
@@ -116,7 +116,7 @@ pub fn run(a: ExperimentArgs) -> Result<ExitCode> {
         } else if name == "identify" {
             metafly::experiments::identify::run(&o, &mut log)?
         } else if name == "adapt-guard" {
-            metafly::experiments::adapt_guard::run(&o, &mut log)?
+            metafly::experiments::adapt_guard::run(&o, a.seed, &mut log)?
         } else if name == "generalise" {
             metafly::experiments::generalise::run(&o, &a.recipe, &mut log)?
         } else {

@@ -11,12 +11,12 @@
 //! episodes, through the [`Session`] `metafly adapt` runs, with
 //! identification on. Then AUTO (true dynamics), the unadapted policy, the
 //! adapted network alone and the adapted file as it flies (guarded) fly the
-//! evaluation episodes 1000 …, which neither the adaptation, the
-//! demonstrations nor the identification flew.
+//! evaluation episodes 1000 … (`--seed`: another block), which neither the
+//! adaptation, the demonstrations nor the identification flew.
 
 use std::path::Path;
 
-use super::adapt::{auto_demos, evaluate_on, DEMO_EPISODES, EVAL_SEED, FLIGHT_STEPS_PER_INNER};
+use super::adapt::{auto_demos, evaluate_on, DEMO_EPISODES, FLIGHT_STEPS_PER_INNER};
 use super::csvio::{self, CsvError};
 use super::figures::{Options, Report};
 use super::identify::SCENARIOS;
@@ -88,8 +88,13 @@ pub struct Row {
 /// Column names of [`Row::evals`].
 pub const CONTROLLERS: [&str; 4] = ["auto", "policy", "adapted", "adapted_guarded"];
 
-/// Runs the experiment (`--quick`: heavy only, one seed, 20 episodes).
-pub fn run(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Report, AdaptGuardError> {
+/// Runs the experiment on evaluation episodes `eval_seed..` (`--quick`:
+/// heavy only, one seed, 20 episodes).
+pub fn run(
+    o: &Options,
+    eval_seed: u64,
+    log: &mut dyn FnMut(&str),
+) -> Result<Report, AdaptGuardError> {
     let path = o
         .policy
         .clone()
@@ -107,8 +112,8 @@ pub fn run(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Report, AdaptGuardE
     let mut rows = Vec::new();
     for name in names {
         let sc = Scenario::shipped(name)?;
-        let auto = evaluate_demonstrator(&mut Demonstrator::Auto, &sc, EVAL_SEED, n).0;
-        let alone = evaluate_on(&mut file.policy(), &sc, EVAL_SEED, n, |_| {});
+        let auto = evaluate_demonstrator(&mut Demonstrator::Auto, &sc, eval_seed, n).0;
+        let alone = evaluate_on(&mut file.policy(), &sc, eval_seed, n, |_| {});
         for seed in 0..seeds as u64 {
             let demos = auto_demos(&sc, demo_seed_base(seed), DEMO_EPISODES);
             let adapt_err = |source| AdaptGuardError::Adapt {
@@ -123,16 +128,16 @@ pub fn run(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Report, AdaptGuardE
                 identify: true,
             };
             let mut s = Session::new(&file, &demos, cfg.clone(), scfg).map_err(adapt_err)?;
-            drive_offline(&mut s, &sc, EVAL_SEED, |_, _| {}).map_err(adapt_err)?;
+            drive_offline(&mut s, &sc, eval_seed, |_, _| {}).map_err(adapt_err)?;
             let f = s.finish();
             let network = evaluate_on(
                 &mut *flier(&f.adapted, GuardChoice::Off),
                 &sc,
-                EVAL_SEED,
+                eval_seed,
                 n,
                 |_| {},
             );
-            let (guarded, planner_share) = fly_counting(&f.adapted, &sc, n);
+            let (guarded, planner_share) = fly_guarded(&f.adapted, &sc, eval_seed, n);
             let id = f.identified.as_ref().and_then(|r| r.as_ref().ok());
             if let Some(Err(e)) = &f.identified {
                 log(&format!("{name} seed {seed}: {e}"));
@@ -155,20 +160,17 @@ pub fn run(o: &Options, log: &mut dyn FnMut(&str)) -> Result<Report, AdaptGuardE
         }
         log(&format!("{name}: done"));
     }
-    write_outputs(o, &path, &rows, n)
+    write_outputs(o, &path, &rows, eval_seed, n)
 }
 
 /// The adapted file as `metafly fly` flies it, and the share of its steps
 /// AUTO's planner flew (0 without a guard).
-fn fly_counting(file: &PolicyFile, sc: &Scenario, n: usize) -> (EvalSummary, f64) {
+fn fly_guarded(file: &PolicyFile, sc: &Scenario, seed: u64, n: usize) -> (EvalSummary, f64) {
     let Some(g) = file.guard() else {
-        return (
-            evaluate_on(&mut file.policy(), sc, EVAL_SEED, n, |_| {}),
-            0.0,
-        );
+        return (evaluate_on(&mut file.policy(), sc, seed, n, |_| {}), 0.0);
     };
     let mut guarded = Guarded::new(file.policy(), &guard_params(g));
-    let e = evaluate_on(&mut guarded, sc, EVAL_SEED, n, |_| {});
+    let e = evaluate_on(&mut guarded, sc, seed, n, |_| {});
     let steps = e.mean_length * n as f64;
     (e, guarded.planner_steps() as f64 / steps.max(1.0))
 }
@@ -177,6 +179,7 @@ fn write_outputs(
     o: &Options,
     policy: &Path,
     rows: &[Row],
+    eval_seed: u64,
     n: usize,
 ) -> Result<Report, AdaptGuardError> {
     std::fs::create_dir_all(&o.out_dir).map_err(|source| AdaptGuardError::Io {
@@ -196,6 +199,7 @@ fn write_outputs(
         "guarded_planner_share",
         "compute_s",
         "episodes",
+        "first_eval_seed",
         "policy",
         "code_revision",
     ]);
@@ -222,6 +226,7 @@ fn write_outputs(
             v.push(format!("{:.4}", r.planner_share));
             v.push(format!("{:.2}", r.compute_s));
             v.push(n.to_string());
+            v.push(eval_seed.to_string());
             v.push(policy.display().to_string());
             v.push(rev.to_string());
             v
@@ -229,7 +234,7 @@ fn write_outputs(
     )?;
     let mut lines = vec![
         format!(
-            "{} adapted with K = {STEPS} ({flight_s:.0} s of flight) and guarded by the model identified from that flight; {n} evaluation episodes from {EVAL_SEED}; mean over adaptation seeds [95 % CI], return as % of AUTO's / failures",
+            "{} adapted with K = {STEPS} ({flight_s:.0} s of flight) and guarded by the model identified from that flight; {n} evaluation episodes from {eval_seed}; mean over adaptation seeds [95 % CI], return as % of AUTO's / failures",
             policy.display()
         ),
         "| scenario | seeds | AUTO | policy | adapted network | adapted + guard (as `metafly adapt` saves it) | planner steps |".into(),
