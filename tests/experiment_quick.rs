@@ -1,6 +1,7 @@
 //! Runs one `--quick` experiment through the real binary: Fig. 9/10 (PCA of
 //! visited states), with no expert file so that it also trains its own;
-//! `experiment replot` on shipped CSV files; and `experiment identify`.
+//! `experiment replot` on shipped CSV files; `experiment identify` and
+//! `experiment adapt-guard`.
 
 use crate::helpers::{self, shared};
 
@@ -81,17 +82,12 @@ fn replot_draws_from_the_shipped_csvs_and_names_a_bad_file() {
     assert!(!stderr.contains("panicked"), "{stderr}");
 }
 
-/// `metafly experiment identify --quick` through the binary: the shipped
-/// meta-policy's flight identifies the heavy drone, and AUTO on the
-/// identified model and the guarded policy are reported beside AUTO on the
-/// true and on the nominal dynamics; `eval --policy auto-nominal` is the
-/// nominal column's controller.
-#[test]
-fn quick_identify_learns_the_heavy_drone_from_the_policys_flight() {
-    let _machine = shared();
+/// Runs `metafly experiment NAME --quick` into a fresh directory, checks
+/// it succeeded and printed `ok_line`, and returns `csv`'s header and rows.
+fn quick_csv(name: &str, ok_line: &str, csv: &str) -> (Vec<String>, Vec<Vec<String>>) {
     let dir = helpers::tempdir();
     let o = helpers::metafly()
-        .args(["experiment", "identify", "--quick", "--out"])
+        .args(["experiment", name, "--quick", "--out"])
         .arg(dir.path())
         .output()
         .expect("running metafly");
@@ -101,19 +97,37 @@ fn quick_identify_learns_the_heavy_drone_from_the_policys_flight() {
         "{stdout}\n{}",
         String::from_utf8_lossy(&o.stderr)
     );
-    assert!(
-        stdout.contains("[ok] heavy: 60 s of flight identify"),
-        "{stdout}"
+    assert!(stdout.contains(ok_line), "{stdout}");
+    let text = std::fs::read_to_string(dir.path().join(csv)).unwrap();
+    let split = |l: &str| l.split(',').map(String::from).collect::<Vec<_>>();
+    let mut lines = text.lines();
+    let header = split(lines.next().unwrap());
+    (header, lines.map(split).collect())
+}
+
+/// The value of column `name` in `row` under `header`.
+fn cell(header: &[String], row: &[String], name: &str) -> f64 {
+    let i = header.iter().position(|h| h == name).unwrap();
+    row[i].parse().unwrap()
+}
+
+/// `metafly experiment identify --quick` through the binary: the shipped
+/// meta-policy's flight identifies the heavy drone, and AUTO on the
+/// identified model and the guarded policy are reported beside AUTO on the
+/// true and on the nominal dynamics; `eval --policy auto-nominal` is the
+/// nominal column's controller.
+#[test]
+fn quick_identify_learns_the_heavy_drone_from_the_policys_flight() {
+    let _machine = shared();
+    let (header, rows) = quick_csv(
+        "identify",
+        "[ok] heavy: 60 s of flight identify",
+        "identify.csv",
     );
-    let csv = std::fs::read_to_string(dir.path().join("identify.csv")).unwrap();
-    let mut lines = csv.lines();
-    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
-    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
     assert_eq!(rows.len(), 2, "12 s and 60 s of flight");
-    let col = |name: &str| header.iter().position(|h| *h == name).unwrap();
     for r in &rows {
         assert_eq!(r[0], "heavy");
-        let id: f64 = r[col("id_thrust0_per_mass")].parse().unwrap();
+        let id = cell(&header, r, "id_thrust0_per_mass");
         assert!((id - 1.0 / 1.3).abs() < 0.02, "{id}");
     }
     // The nominal column is what `eval --policy auto-nominal` flies.
@@ -123,7 +137,7 @@ fn quick_identify_learns_the_heavy_drone_from_the_policys_flight() {
         .output()
         .expect("running metafly");
     let v: serde_json::Value = serde_json::from_slice(&nominal.stdout).unwrap();
-    let csv_mean: f64 = rows[0][col("auto_nominal_mean_return")].parse().unwrap();
+    let csv_mean = cell(&header, &rows[0], "auto_nominal_mean_return");
     assert!((v["mean_return"].as_f64().unwrap() - csv_mean).abs() < 1e-3);
     assert_eq!(v["policy"], "auto-nominal");
 }
@@ -135,34 +149,17 @@ fn quick_identify_learns_the_heavy_drone_from_the_policys_flight() {
 #[test]
 fn quick_adapt_guard_identifies_and_guards_the_adapted_policy() {
     let _machine = shared();
-    let dir = helpers::tempdir();
-    let o = helpers::metafly()
-        .args(["experiment", "adapt-guard", "--quick", "--out"])
-        .arg(dir.path())
-        .output()
-        .expect("running metafly");
-    let stdout = String::from_utf8_lossy(&o.stdout);
-    assert!(
-        o.status.success(),
-        "{stdout}\n{}",
-        String::from_utf8_lossy(&o.stderr)
+    let (header, rows) = quick_csv(
+        "adapt-guard",
+        "[ok] heavy: adapted + guard fails",
+        "adapt_guard.csv",
     );
-    assert!(
-        stdout.contains("[ok] heavy: adapted + guard fails"),
-        "{stdout}"
-    );
-    let csv = std::fs::read_to_string(dir.path().join("adapt_guard.csv")).unwrap();
-    let mut lines = csv.lines();
-    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
-    let row: Vec<&str> = lines.next().unwrap().split(',').collect();
-    let col = |name: &str| {
-        let i = header.iter().position(|h| *h == name).unwrap();
-        row[i].parse::<f64>().unwrap()
-    };
-    assert!((col("id_thrust0_per_mass") * 1.3 - 1.0).abs() < 0.03);
+    let row = &rows[0];
+    assert!((cell(&header, row, "id_thrust0_per_mass") * 1.3 - 1.0).abs() < 0.03);
     for c in ["auto", "policy", "adapted", "adapted_guarded"] {
-        let f = col(&format!("{c}_failure_rate"));
+        let f = cell(&header, row, &format!("{c}_failure_rate"));
         assert!((0.0..=1.0).contains(&f), "{c}: {f}");
     }
-    assert!(col("guarded_planner_share") > 0.0);
+    assert!(cell(&header, row, "guarded_planner_share") > 0.0);
+    assert_eq!(cell(&header, row, "first_eval_seed"), 1000.0);
 }
