@@ -24,7 +24,7 @@ use pyo3::types::PyDict;
 use metafly::control::guarded::{flier, guard_params, GuardChoice, Guarded};
 use metafly::experiments::figures::{self, Options, RunRecord};
 use metafly::experiments::recoverable::EvalLabels;
-use metafly::learn::demos::Demonstrator;
+use metafly::learn::demos::{nominal_dynamics, Demonstrator};
 use metafly::learn::eval::evaluate_demonstrator;
 use metafly::policy::{MlpPolicy, Policy, PolicyFile};
 use metafly::sim::env::{Env, StepResult};
@@ -635,7 +635,8 @@ impl CorePolicy {
 }
 
 /// `metafly eval --json`'s object, as JSON text: `policy` is a policy file
-/// path or `auto`, or `loaded` a loaded policy (then `policy` is its name).
+/// path, `auto` or `auto-nominal`, or `loaded` a loaded policy (then
+/// `policy` is its name).
 /// The recoverability label fields compare with `labels`, else with the
 /// scenario's file under `results_dir` when it exists; what the CLI would
 /// print as notes is under `_notes`.
@@ -658,7 +659,7 @@ fn evaluate_json(
     let scenario = scenario_arg(scenario)?;
     let file = match &loaded {
         Some(p) => Some(p.file.clone()),
-        None if policy == "auto" => None,
+        None if policy == "auto" || policy == "auto-nominal" => None,
         None => Some(
             PolicyFile::load(policy)
                 .map_err(|e| PyValueError::new_err(format!("policy {policy}: {}", chain(&e))))?,
@@ -669,6 +670,7 @@ fn evaluate_json(
     let (s, outcomes) = py.detach(|| {
         let mut d = match &mut owned {
             Some(p) => Demonstrator::Policy(&mut **p),
+            None if policy == "auto-nominal" => Demonstrator::AutoModel(nominal_dynamics()),
             None => Demonstrator::Auto,
         };
         evaluate_demonstrator(&mut d, &scenario, seed, episodes)

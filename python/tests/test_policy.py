@@ -60,11 +60,12 @@ def _cli(metafly_bin: Path, root: Path, *args: str) -> dict:
         ("policies/meta.json", "sitl/scenarios/default.toml", 40, 1000),
         ("policies/expert.json", "windy", 15, 77),
         ("auto", "heavy", 5, 1000),
+        ("auto-nominal", "heavy", 5, 1000),
     ],
 )
 def test_evaluate_equals_the_cli(metafly_bin: Path, root: Path, policy: str, scenario: str, episodes: int, seed: int) -> None:
     want = _cli(metafly_bin, root, "--policy", policy, "--scenario", scenario, "--episodes", str(episodes), "--seed", str(seed))
-    path = policy if policy == "auto" else str(root / policy)
+    path = policy if policy.startswith("auto") else str(root / policy)
     scen = scenario if "/" not in scenario else str(root / scenario)
     results = root / "docs" / "results"
     got = metafly.evaluate(path, scenario=scen, episodes=episodes, seed=seed, results_dir=results)
@@ -77,7 +78,7 @@ def test_evaluate_equals_the_cli(metafly_bin: Path, root: Path, policy: str, sce
             d["labels_file"] = Path(d["labels_file"]).name
     assert all(key in got for key in LABEL_KEYS)
     assert got == want
-    if policy != "auto":
+    if not policy.startswith("auto"):
         loaded = metafly.evaluate(Policy.load(path), scenario=scen, episodes=episodes, seed=seed, results_dir=results)
         loaded.pop("policy"), loaded.pop("scenario")
         loaded["labels_file"] = loaded["labels_file"] and Path(loaded["labels_file"]).name

@@ -88,7 +88,9 @@ def evaluate(
     results_dir: PathLike = "docs/results",
 ) -> dict[str, Any]:
     """Deterministic evaluation of ``policy`` (a :class:`Policy`, a policy
-    file path, or ``"auto"`` for the model-based AUTO controller) on
+    file path, ``"auto"`` for the model-based AUTO controller on each
+    episode's true dynamics, or ``"auto-nominal"`` for AUTO planning with
+    the nominal dynamics) on
     episodes ``seed, seed+1, ...`` of ``scenario`` (shipped name or
     ``.toml`` path; ``"default"`` is the compiled-in copy of
     ``sitl/scenarios/default.toml``, the CLI's default). Returns the object ``metafly eval --json`` prints:
