@@ -151,10 +151,15 @@ fn quick_adapt_guard_identifies_and_guards_the_adapted_policy() {
     let _machine = shared();
     let (header, rows) = quick_csv(
         "adapt-guard",
-        "[ok] heavy: adapted + guard fails",
+        "[ok] heavy: after K = 5, adapted + guard fails",
         "adapt_guard.csv",
     );
-    let row = &rows[0];
+    let ks: Vec<f64> = rows
+        .iter()
+        .map(|r| cell(&header, r, "inner_steps"))
+        .collect();
+    assert_eq!(ks, [1.0, 3.0, 5.0]);
+    let row = &rows[2];
     assert!((cell(&header, row, "id_thrust0_per_mass") * 1.3 - 1.0).abs() < 0.03);
     for c in ["auto", "policy", "adapted", "adapted_guarded"] {
         let f = cell(&header, row, &format!("{c}_failure_rate"));

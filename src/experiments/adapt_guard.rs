@@ -9,7 +9,9 @@
 //! of [`FLIGHT_STEPS_PER_INNER`] env steps each (12 s: 60 s of flight in
 //! all) on adaptation seeds, from [`DEMO_EPISODES`] AUTO demonstration
 //! episodes, through the [`Session`] `metafly adapt` runs, with
-//! identification on. Then AUTO (true dynamics), the unadapted policy, the
+//! identification on, and measured after K = 1, 3 and 5 ([`EVAL_AT`]): the
+//! file `metafly adapt --steps K` would save, guarded by what the flight up
+//! to K identified. Then AUTO (true dynamics), the unadapted policy, the
 //! adapted network alone and the adapted file as it flies (guarded) fly the
 //! evaluation episodes 1000 … (`--seed`: another block), which neither the
 //! adaptation, the demonstrations nor the identification flew.
@@ -29,8 +31,10 @@ use crate::learn::meta::demo_seed_base;
 use crate::policy::{PolicyFile, PolicyFileError};
 use crate::sim::scenario::{Scenario, ScenarioError};
 
-/// Inner steps K.
+/// Inner steps K of each adaptation.
 pub const STEPS: u32 = 5;
+/// The K at which the adapted file is measured.
+pub const EVAL_AT: [u32; 3] = [1, 3, 5];
 
 /// Why the experiment could not run.
 #[derive(Debug, thiserror::Error)]
@@ -71,6 +75,8 @@ pub struct Row {
     pub scenario: String,
     /// Adaptation seed.
     pub seed: u64,
+    /// Inner steps done.
+    pub k: u32,
     /// AUTO, the unadapted policy, the adapted network alone, the adapted
     /// file guarded by the identified model.
     pub evals: [EvalSummary; 4],
@@ -81,7 +87,8 @@ pub struct Row {
     pub lag_s: Option<f64>,
     /// Share of the guarded flights' steps AUTO's planner flew.
     pub planner_share: f64,
-    /// Adaptation compute, identification included \[s\].
+    /// Adaptation compute up to K, the identifications at each measured K
+    /// included \[s\].
     pub compute_s: f64,
 }
 
@@ -128,35 +135,47 @@ pub fn run(
                 identify: true,
             };
             let mut s = Session::new(&file, &demos, cfg.clone(), scfg).map_err(adapt_err)?;
-            drive_offline(&mut s, &sc, eval_seed, |_, _| {}).map_err(adapt_err)?;
-            let f = s.finish();
-            let network = evaluate_on(
-                &mut *flier(&f.adapted, GuardChoice::Off),
-                &sc,
-                eval_seed,
-                n,
-                |_| {},
-            );
-            let (guarded, planner_share) = fly_guarded(&f.adapted, &sc, eval_seed, n);
-            let id = f.identified.as_ref().and_then(|r| r.as_ref().ok());
-            if let Some(Err(e)) = &f.identified {
-                log(&format!("{name} seed {seed}: {e}"));
+            // The adapted file after K = 1, 3, 5, guarded by what the flight
+            // so far identified: what `metafly adapt --steps K` would save.
+            let mut at = Vec::new();
+            drive_offline(&mut s, &sc, eval_seed, |r, s| {
+                if EVAL_AT.contains(&r.step) {
+                    s.identify_now();
+                    let id = s.identified().cloned();
+                    at.push((r.step, s.adapted_policy().clone(), id, s.compute_s()));
+                }
+            })
+            .map_err(adapt_err)?;
+            for (k, adapted, identified, compute_s) in at {
+                let network = evaluate_on(
+                    &mut *flier(&adapted, GuardChoice::Off),
+                    &sc,
+                    eval_seed,
+                    n,
+                    |_| {},
+                );
+                let (guarded, planner_share) = fly_guarded(&adapted, &sc, eval_seed, n);
+                let id = identified.as_ref().and_then(|r| r.as_ref().ok());
+                if let Some(Err(e)) = &identified {
+                    log(&format!("{name} seed {seed} K = {k}: {e}"));
+                }
+                rows.push(Row {
+                    scenario: name.into(),
+                    seed,
+                    k,
+                    evals: [auto.clone(), alone.clone(), network, guarded],
+                    thrust_per_mass: id.map(|i| {
+                        let d = &i.dynamics;
+                        [
+                            d.motor_gain[0] / d.mass_scale,
+                            d.motor_gain[1] / d.mass_scale,
+                        ]
+                    }),
+                    lag_s: id.map(|i| i.dynamics.motor_lag_s),
+                    planner_share,
+                    compute_s,
+                });
             }
-            rows.push(Row {
-                scenario: name.into(),
-                seed,
-                evals: [auto.clone(), alone.clone(), network, guarded],
-                thrust_per_mass: id.map(|i| {
-                    let d = &i.dynamics;
-                    [
-                        d.motor_gain[0] / d.mass_scale,
-                        d.motor_gain[1] / d.mass_scale,
-                    ]
-                }),
-                lag_s: id.map(|i| i.dynamics.motor_lag_s),
-                planner_share,
-                compute_s: f.compute_s,
-            });
         }
         log(&format!("{name}: done"));
     }
@@ -203,7 +222,7 @@ fn write_outputs(
         "policy",
         "code_revision",
     ]);
-    let flight_s = f64::from(STEPS) * FLIGHT_STEPS_PER_INNER as f64 / 60.0;
+    let flight_s = |k: u32| f64::from(k) * FLIGHT_STEPS_PER_INNER as f64 / 60.0;
     let rev = env!("METAFLY_GIT_REV");
     let csv = csvio::write(
         &o.out_dir.join("adapt_guard.csv"),
@@ -212,8 +231,8 @@ fn write_outputs(
             let mut v: Vec<String> = vec![
                 r.scenario.clone(),
                 r.seed.to_string(),
-                STEPS.to_string(),
-                format!("{flight_s:.0}"),
+                r.k.to_string(),
+                format!("{:.0}", flight_s(r.k)),
             ];
             for e in &r.evals {
                 v.push(format!("{:.3}", e.mean_return));
@@ -234,10 +253,11 @@ fn write_outputs(
     )?;
     let mut lines = vec![
         format!(
-            "{} adapted with K = {STEPS} ({flight_s:.0} s of flight) and guarded by the model identified from that flight; {n} evaluation episodes from {eval_seed}; mean over adaptation seeds [95 % CI], return as % of AUTO's / failures",
-            policy.display()
+            "{} adapted with K inner steps of {:.0} s of flight each and guarded by the model identified from that flight; {n} evaluation episodes from {eval_seed}; mean over adaptation seeds [95 % CI], return as % of AUTO's / failures",
+            policy.display(),
+            flight_s(1)
         ),
-        "| scenario | seeds | AUTO | policy | adapted network | adapted + guard (as `metafly adapt` saves it) | planner steps |".into(),
+        "| scenario | K | seeds | AUTO | adapted network | adapted + guard (as `metafly adapt --steps K` saves it) | planner steps |".into(),
         "| --- | --- | --- | --- | --- | --- | --- |".into(),
     ];
     let mut report = Report {
@@ -252,47 +272,67 @@ fn write_outputs(
         }
     }
     for name in seen {
-        let rs: Vec<&Row> = rows.iter().filter(|r| r.scenario == name).collect();
-        let auto = &rs[0].evals[0];
-        let pct = |k: usize| {
+        let of = |k: u32| -> Vec<&Row> {
+            rows.iter()
+                .filter(|r| r.scenario == name && r.k == k)
+                .collect()
+        };
+        let first = of(STEPS);
+        let Some(r0) = first.first() else { continue };
+        let auto = &r0.evals[0];
+        let pct = |rs: &[&Row], c: usize| {
             mean_ci(
                 &rs.iter()
-                    .map(|r| 100.0 * r.evals[k].mean_return / auto.mean_return)
+                    .map(|r| 100.0 * r.evals[c].mean_return / auto.mean_return)
                     .collect::<Vec<_>>(),
             )
         };
-        let fail = |k: usize| {
+        let fail = |rs: &[&Row], c: usize| {
             mean_ci(
                 &rs.iter()
-                    .map(|r| 100.0 * r.evals[k].failure_rate)
+                    .map(|r| 100.0 * r.evals[c].failure_rate)
                     .collect::<Vec<_>>(),
             )
         };
-        let cell = |k: usize| {
-            let (p, pl, ph) = pct(k);
-            let (f, fl, fh) = fail(k);
+        let cell = |rs: &[&Row], c: usize| {
+            let (p, pl, ph) = pct(rs, c);
+            let (f, fl, fh) = fail(rs, c);
             if rs.len() > 1 {
                 format!("{p:.1} % [{pl:.1}, {ph:.1}] / {f:.1} % [{fl:.1}, {fh:.1}]")
             } else {
                 format!("{p:.1} % / {f:.1} %")
             }
         };
-        let share = rs.iter().map(|r| r.planner_share).sum::<f64>() / rs.len() as f64;
-        lines.push(format!(
-            "| {name} | {} | {:.0} / {:.1} % | {} | {} | {} | {:.1} % |",
-            rs.len(),
+        let auto_cell = format!(
+            "{:.0} / {:.1} %",
             auto.mean_return,
-            100.0 * auto.failure_rate,
-            cell(1),
-            cell(2),
-            cell(3),
-            100.0 * share
+            100.0 * auto.failure_rate
+        );
+        // K = 0: the unadapted policy, which nothing guards yet.
+        lines.push(format!(
+            "| {name} | 0 | {} | {auto_cell} | {} | (no flight, no model) | 0 % |",
+            first.len(),
+            cell(&first, 1)
         ));
-        let (g, a) = (fail(3).0, 100.0 * auto.failure_rate);
-        let (un, ad) = (pct(1).0, pct(3).0);
+        for k in EVAL_AT {
+            let rs = of(k);
+            if rs.is_empty() {
+                continue;
+            }
+            let share = rs.iter().map(|r| r.planner_share).sum::<f64>() / rs.len() as f64;
+            lines.push(format!(
+                "| {name} | {k} | {} | {auto_cell} | {} | {} | {:.1} % |",
+                rs.len(),
+                cell(&rs, 2),
+                cell(&rs, 3),
+                100.0 * share
+            ));
+        }
+        let (g, a) = (fail(&first, 3).0, 100.0 * auto.failure_rate);
+        let (un, ad) = (pct(&first, 1).0, pct(&first, 3).0);
         report.check(
             format!(
-                "{name}: adapted + guard fails {g:.1} % against AUTO's {a:.1} % (within 1 point) and keeps {ad:.1} % of AUTO's return against {un:.1} % unadapted"
+                "{name}: after K = {STEPS}, adapted + guard fails {g:.1} % against AUTO's {a:.1} % (within 1 point) and keeps {ad:.1} % of AUTO's return against {un:.1} % unadapted"
             ),
             g <= a + 1.0 && ad >= un,
         );

@@ -350,7 +350,19 @@ impl Session {
         }
     }
 
-    /// Identifies the vehicle from the learning flight (see the module docs).
+    /// Identifies the vehicle from the learning flight so far and guards
+    /// [`Self::adapted_policy`] with it (see the module docs); the session
+    /// does this itself after its last inner step. Nothing without
+    /// [`SessionConfig::identify`].
+    pub fn identify_now(&mut self) {
+        self.identify_vehicle();
+    }
+
+    /// The latest identification, or why it was refused; `None` before one.
+    pub fn identified(&self) -> Option<&Result<Identified, GuardRefused>> {
+        self.identified.as_ref()
+    }
+
     fn identify_vehicle(&mut self) {
         if !self.cfg.identify {
             return;
