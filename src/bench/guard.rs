@@ -21,8 +21,9 @@ use std::time::Instant;
 
 use crate::control::guarded::Guarded;
 use crate::control::ObsPilot;
-use crate::learn::eval::evaluate;
+use crate::learn::eval::{evaluate, EvalSummary};
 use crate::policy::{Policy, PolicyFile};
+use crate::sim::params::TaskParams;
 use crate::sim::scenario::Scenario;
 use crate::sim::{Action, Obs};
 
@@ -75,10 +76,10 @@ pub struct GuardReport {
     pub planner_share: f64,
 }
 
-/// Times every `act` of the policy it wraps.
+/// Times every `act` of the policy it wraps into `ns`.
 struct Timed<'a> {
     inner: &'a mut dyn Policy,
-    ns: Vec<u64>,
+    ns: &'a mut Vec<u64>,
 }
 
 impl Policy for Timed<'_> {
@@ -98,40 +99,45 @@ impl Policy for Timed<'_> {
     }
 }
 
-fn percentile(sorted: &[u64], q: f64) -> f64 {
+fn percentile_us(sorted: &[u64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return 0.0;
+    }
     let i = ((sorted.len() - 1) as f64 * q).round() as usize;
     sorted[i] as f64 * 1e-3
 }
 
-fn fly(
+/// Flies one controller per episode, built by `make` on that episode's
+/// parameters (a randomized scenario is a new vehicle every episode), over
+/// episodes `seed..seed + episodes`, timing every step; `after` sees each
+/// controller once its episode is flown.
+fn fly_each<P: Policy>(
     controller: &'static str,
-    policy: &mut dyn Policy,
     scenario: &Scenario,
     seed: u64,
     episodes: usize,
+    mut make: impl FnMut(&TaskParams) -> P,
+    mut after: impl FnMut(&P),
 ) -> StepTimes {
-    let mut timed = Timed {
-        inner: policy,
-        ns: Vec::new(),
-    };
-    let (summary, _) = evaluate(&mut timed, |s| scenario.episode_params(s), seed, episodes);
-    let mut ns = timed.ns;
+    let mut ns = Vec::new();
+    let mut outcomes = Vec::new();
+    for s in seed..seed + episodes as u64 {
+        let mut p = make(&scenario.episode_params(s));
+        let mut timed = Timed {
+            inner: &mut p,
+            ns: &mut ns,
+        };
+        outcomes.extend(evaluate(&mut timed, |q| scenario.episode_params(q), s, 1).1);
+        after(&p);
+    }
+    let summary = EvalSummary::from_outcomes(&outcomes);
     ns.sort_unstable();
-    let n = ns.len().max(1);
     StepTimes {
         controller,
         steps: ns.len(),
-        mean_us: ns.iter().sum::<u64>() as f64 * 1e-3 / n as f64,
-        p50_us: if ns.is_empty() {
-            0.0
-        } else {
-            percentile(&ns, 0.5)
-        },
-        p99_us: if ns.is_empty() {
-            0.0
-        } else {
-            percentile(&ns, 0.99)
-        },
+        mean_us: ns.iter().sum::<u64>() as f64 * 1e-3 / ns.len().max(1) as f64,
+        p50_us: percentile_us(&ns, 0.5),
+        p99_us: percentile_us(&ns, 0.99),
         max_us: ns.last().map_or(0.0, |&v| v as f64 * 1e-3),
         mean_return: summary.mean_return,
         failure_rate: summary.failure_rate,
@@ -151,9 +157,6 @@ fn clock_cost_ns() -> f64 {
 /// episode's true dynamics, and AUTO itself over `episodes` episodes of
 /// `scenario` from `seed`, timing every control step; `policy_name` names
 /// the file in the report.
-///
-/// A randomized scenario has a new vehicle every episode, so the guard is
-/// rebuilt on each episode's parameters, as [`ObsPilot`] is for AUTO.
 pub fn run(
     file: &PolicyFile,
     policy_name: &str,
@@ -161,27 +164,24 @@ pub fn run(
     seed: u64,
     episodes: usize,
 ) -> GuardReport {
-    let mut rows = vec![fly(
+    let alone = fly_each(
         "policy alone",
-        &mut file.policy(),
         scenario,
         seed,
         episodes,
-    )];
+        |_| file.policy(),
+        |_| {},
+    );
     let mut planner = 0u64;
-    let mut guarded_rows = Vec::new();
-    let mut auto_rows = Vec::new();
-    for s in seed..seed + episodes as u64 {
-        let params = scenario.episode_params(s);
-        let mut g = Guarded::new(file.policy(), &params);
-        guarded_rows.push(fly("guarded", &mut g, scenario, s, 1));
-        planner += g.planner_steps();
-        auto_rows.push(fly("AUTO", &mut ObsPilot::new(&params), scenario, s, 1));
-    }
-    let guarded = pool("guarded (AUTO's planner on the true model)", &guarded_rows);
-    let planner_share = planner as f64 / guarded.steps.max(1) as f64;
-    rows.push(guarded);
-    rows.push(pool("AUTO", &auto_rows));
+    let guarded = fly_each(
+        "guarded (AUTO's planner on the true model)",
+        scenario,
+        seed,
+        episodes,
+        |p| Guarded::new(file.policy(), p),
+        |g| planner += g.planner_steps(),
+    );
+    let auto = fly_each("AUTO", scenario, seed, episodes, ObsPilot::new, |_| {});
     GuardReport {
         scenario: scenario.name.clone(),
         policy: policy_name.to_string(),
@@ -189,25 +189,8 @@ pub fn run(
         first_seed: seed,
         clock: "monotonic wall clock",
         clock_ns: clock_cost_ns(),
-        rows,
-        planner_share,
-    }
-}
-
-/// One row from per-episode rows (means weighted by steps; the tail from
-/// the per-episode tails, so p99 is the worst episode's p99: an upper bound).
-fn pool(controller: &'static str, rows: &[StepTimes]) -> StepTimes {
-    let steps: usize = rows.iter().map(|r| r.steps).sum();
-    let n = rows.len().max(1) as f64;
-    StepTimes {
-        controller,
-        steps,
-        mean_us: rows.iter().map(|r| r.mean_us * r.steps as f64).sum::<f64>() / steps.max(1) as f64,
-        p50_us: rows.iter().map(|r| r.p50_us).sum::<f64>() / n,
-        p99_us: rows.iter().map(|r| r.p99_us).fold(0.0, f64::max),
-        max_us: rows.iter().map(|r| r.max_us).fold(0.0, f64::max),
-        mean_return: rows.iter().map(|r| r.mean_return).sum::<f64>() / n,
-        failure_rate: rows.iter().map(|r| r.failure_rate).sum::<f64>() / n,
+        planner_share: planner as f64 / guarded.steps.max(1) as f64,
+        rows: vec![alone, guarded, auto],
     }
 }
 

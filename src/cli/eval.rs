@@ -53,31 +53,26 @@ pub fn run(a: EvalArgs) -> Result<ExitCode> {
     let box_size = scenario.params.mdp.box_size;
     // A policy file flies as `fly` flies it: guarded by `--guard`, else by
     // the file's own model unless `--no-guard`.
-    let (mut expert, mut flown, guard) = match &a.policy {
+    let (mut flown, mut expert, guard);
+    let mut demonstrator = match &a.policy {
         ExpertArg::File(p) => {
             let file = PolicyFile::load(p)?;
-            let guard = match a.guard.as_deref() {
-                Some(g) => Some(super::fly::guard_arg(g, box_size)?),
-                None if a.no_guard => None,
-                None => super::fly::file_guard(&file, box_size)?,
-            };
+            guard = super::fly::guard_for(a.guard.as_deref(), a.no_guard, &file, box_size)?;
             let choice = guard
                 .as_ref()
                 .map_or(GuardChoice::Off, |(_, m)| GuardChoice::Model(m));
-            (None, Some(flier(&file, choice)), guard)
+            flown = flier(&file, choice);
+            Demonstrator::Policy(&mut *flown)
         }
         other => {
             anyhow::ensure!(
                 a.guard.is_none(),
                 "--guard guards a policy file, not {other}"
             );
-            (Some(other.load()?), None, None)
+            guard = None;
+            expert = other.load()?;
+            expert.demonstrator()
         }
-    };
-    let mut demonstrator = match (&mut expert, &mut flown) {
-        (_, Some(p)) => Demonstrator::Policy(&mut **p),
-        (Some(e), None) => e.demonstrator(),
-        (None, None) => anyhow::bail!("nothing to evaluate"),
     };
     let (s, outcomes) = evaluate_demonstrator(&mut demonstrator, &scenario, a.seed, a.episodes);
     let failed: Vec<u64> = outcomes

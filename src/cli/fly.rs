@@ -22,7 +22,7 @@ use anyhow::{Context, Result};
 use clap::Args;
 
 use metafly::companion::{Companion, CompanionConfig, DoneReason, Event, Request, Step};
-use metafly::control::guarded::{flier, guard_model, guard_params, GuardChoice};
+use metafly::control::guarded::{file_guard_model, flier, guard_model, GuardChoice};
 use metafly::io::url::DEFAULT_COMPANION;
 use metafly::io::usage::{Usage, UsageSummary};
 use metafly::io::{Connection, IoError, Link, Note};
@@ -142,19 +142,23 @@ pub fn guard_arg(g: &str, box_size: [f64; 2]) -> Result<(String, TaskParams)> {
     Ok((sc.name, model))
 }
 
-/// The guard model `file` carries, named `policy file`, if any; it must
-/// plan in the flight box `box_size` \[px\] the observations are built in.
-pub fn file_guard(file: &PolicyFile, box_size: [f64; 2]) -> Result<Option<(String, TaskParams)>> {
-    let Some(g) = file.guard() else {
-        return Ok(None);
-    };
-    let model = guard_params(g);
-    anyhow::ensure!(
-        model.mdp.box_size == box_size,
-        "--policy: its guard model plans in a {:?} px flight box, the observations are built in a {box_size:?} px one (fly with --no-guard)",
-        model.mdp.box_size
-    );
-    Ok(Some(("policy file".into(), model)))
+/// The guard a flight of `file` flies with, from `--guard` (a scenario),
+/// else the file's own model unless `--no-guard`: its name and model,
+/// checked against the flight box `box_size` \[px\]. One rule for `fly`
+/// and `eval`.
+pub fn guard_for(
+    guard: Option<&str>,
+    no_guard: bool,
+    file: &PolicyFile,
+    box_size: [f64; 2],
+) -> Result<Option<(String, TaskParams)>> {
+    Ok(match guard {
+        Some(g) => Some(guard_arg(g, box_size)?),
+        None if no_guard => None,
+        None => file_guard_model(file, box_size)
+            .context("--policy")?
+            .map(|m| ("policy file".to_string(), m)),
+    })
 }
 
 /// A positive, finite number of seconds.
@@ -185,11 +189,12 @@ impl FlyConfig {
             ..CompanionConfig::default()
         };
         companion.validate().context("--target")?;
-        let guard = match a.guard.as_deref() {
-            Some(g) => Some(guard_arg(g, companion.box_size_px)?),
-            None if a.no_guard => None,
-            None => file_guard(&policy, companion.box_size_px)?,
-        };
+        let guard = guard_for(
+            a.guard.as_deref(),
+            a.no_guard,
+            &policy,
+            companion.box_size_px,
+        )?;
         let duration = a.duration.map(|d| seconds("--duration", d)).transpose()?;
         let timeout = seconds("--timeout", a.timeout)?;
         let signing = a.signing.to_config()?;

@@ -16,7 +16,7 @@ use crate::sim::params::TaskParams;
 use crate::sim::scenario::Scenario;
 use crate::sim::{Action, Obs};
 
-/// Why a scenario cannot be a guard's model.
+/// Why a scenario or a file's model cannot be a guard's model.
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum GuardModelError {
     /// A randomized scenario is a distribution of vehicles, not one.
@@ -25,11 +25,9 @@ pub enum GuardModelError {
     )]
     Randomized(String),
     /// The model's flight box differs from the one observations are built in.
-    #[error(
-        "scenario {name:?} has a {model:?} px flight box, the observations a {flown:?} px one"
-    )]
+    #[error("{name} plans in a {model:?} px flight box, the observations a {flown:?} px one")]
     BoxMismatch {
-        /// Scenario name.
+        /// Which model (`scenario "heavy"`, `the policy file's guard model`).
         name: String,
         /// The scenario's box \[px\].
         model: [f64; 2],
@@ -44,14 +42,39 @@ pub fn guard_model(sc: &Scenario, box_size: [f64; 2]) -> Result<TaskParams, Guar
     if sc.is_randomized() {
         return Err(GuardModelError::Randomized(sc.name.clone()));
     }
-    if sc.params.mdp.box_size != box_size {
+    in_box(format!("scenario {:?}", sc.name), sc.params, box_size)
+}
+
+/// The model of the guard `file` carries, if any, checked against the
+/// flight box `box_size` \[px\] as [`guard_model`] checks a scenario.
+pub fn file_guard_model(
+    file: &PolicyFile,
+    box_size: [f64; 2],
+) -> Result<Option<TaskParams>, GuardModelError> {
+    file.guard()
+        .map(|g| {
+            in_box(
+                "the policy file's guard model".into(),
+                guard_params(g),
+                box_size,
+            )
+        })
+        .transpose()
+}
+
+fn in_box(
+    name: String,
+    params: TaskParams,
+    box_size: [f64; 2],
+) -> Result<TaskParams, GuardModelError> {
+    if params.mdp.box_size != box_size {
         return Err(GuardModelError::BoxMismatch {
-            name: sc.name.clone(),
-            model: sc.params.mdp.box_size,
+            name,
+            model: params.mdp.box_size,
             flown: box_size,
         });
     }
-    Ok(sc.params)
+    Ok(params)
 }
 
 /// The planning model of a policy file's [`GuardModel`]: its dynamics in

@@ -36,8 +36,9 @@ use crate::sim::{Action, Obs};
 /// thrust at zero): `before` drove the motors from rest before `obs[0]` was
 /// seen (the env's first `step` applies its action right after the fall,
 /// unobserved), then `obs[t]` seen, `actions[t]` applied, `obs[t + 1]` seen
-/// after it. `obs` has one more entry than `actions`. The first `skip`
-/// steps drive the motor filter but are not fitted.
+/// after it. `obs` has one more entry than `actions`. With `settled`, the
+/// motors instead start at the steady state of `actions[0]`; the first
+/// `skip` steps drive the motor filter but are not fitted.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Flight {
     /// Actions applied from rest before the first observation.
@@ -46,6 +47,8 @@ pub struct Flight {
     pub obs: Vec<Obs>,
     /// Applied actions, one per step.
     pub actions: Vec<Action>,
+    /// The motors start at `actions[0]`'s steady state, not at rest.
+    pub settled: bool,
     /// Leading steps left out of the fit.
     pub skip: usize,
 }
@@ -63,9 +66,10 @@ impl Flight {
     /// steady state and the first [`SETTLE_STEPS`] steps are not fitted.
     pub fn unknown_start(obs: Vec<Obs>, actions: Vec<Action>) -> Flight {
         Flight {
-            before: actions.first().map_or_else(Vec::new, |a| vec![*a; 600]),
+            before: Vec::new(),
             obs,
             actions,
+            settled: true,
             skip: SETTLE_STEPS,
         }
     }
@@ -153,7 +157,10 @@ impl Normal {
     fn accumulate(flights: &[Flight], box_size: [f64; 2], alpha: f64) -> Normal {
         let mut n = Normal::default();
         for f in flights {
-            let mut c = [0.0f64; 2];
+            let mut c = match f.actions.first() {
+                Some(a) if f.settled => a.map(thrust_force),
+                _ => [0.0f64; 2],
+            };
             let filter = |c: &mut [f64; 2], a: &Action| {
                 for (ci, &ai) in c.iter_mut().zip(a.iter()) {
                     *ci += (thrust_force(ai) - *ci) * alpha;
@@ -398,7 +405,7 @@ mod tests {
         let from_rest: Vec<Flight> = pieces
             .iter()
             .map(|f| Flight {
-                before: vec![],
+                settled: false,
                 skip: 0,
                 ..f.clone()
             })

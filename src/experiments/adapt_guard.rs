@@ -140,7 +140,10 @@ pub fn run(
             let mut at = Vec::new();
             drive_offline(&mut s, &sc, eval_seed, |r, s| {
                 if EVAL_AT.contains(&r.step) {
-                    s.identify_now();
+                    // After its last step the session has identified already.
+                    if r.step < STEPS {
+                        s.identify_now();
+                    }
                     let id = s.identified().cloned();
                     at.push((r.step, s.adapted_policy().clone(), id, s.compute_s()));
                 }

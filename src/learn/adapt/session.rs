@@ -328,7 +328,7 @@ impl Session {
                 self.phase = if k + 1 < self.steps {
                     Phase::Collect(k + 1)
                 } else {
-                    self.identify_vehicle();
+                    self.identify_now();
                     Phase::Evaluate(0)
                 };
                 Ok(self.reports.last().expect("just pushed"))
@@ -355,15 +355,6 @@ impl Session {
     /// does this itself after its last inner step. Nothing without
     /// [`SessionConfig::identify`].
     pub fn identify_now(&mut self) {
-        self.identify_vehicle();
-    }
-
-    /// The latest identification, or why it was refused; `None` before one.
-    pub fn identified(&self) -> Option<&Result<Identified, GuardRefused>> {
-        self.identified.as_ref()
-    }
-
-    fn identify_vehicle(&mut self) {
         if !self.cfg.identify {
             return;
         }
@@ -388,28 +379,33 @@ impl Session {
         self.compute_s += t0.elapsed().as_secs_f64();
     }
 
+    /// The latest identification, or why it was refused; `None` before one.
+    pub fn identified(&self) -> Option<&Result<Identified, GuardRefused>> {
+        self.identified.as_ref()
+    }
+
     /// The adapted policy as it stands (the input before the first step),
     /// guarded by the identified model once there is one.
     pub fn adapted_policy(&mut self) -> &PolicyFile {
         if self.adapted.is_none() {
+            // Without an accepted identification the file keeps the
+            // input's guard, which `Adapter::policy` carries over.
             let guard = match &self.identified {
-                Some(Ok(id)) => Some(Some(GuardModel {
+                Some(Ok(id)) => Some(GuardModel {
                     dynamics: id.dynamics,
                     source: format!(
                         "identified by metafly adapt from {} steps of its flight (relative residual {:.5})",
                         id.samples, id.residual
                     ),
-                })),
+                }),
                 _ => None,
             };
-            self.adapted = self.adapter.as_ref().map(|a| {
-                let f = a.policy();
-                match guard {
-                    Some(g) => f
-                        .with_guard(g)
-                        .expect("identify_vehicle validated the dynamics"),
-                    None => f,
-                }
+            self.adapted = self.adapter.as_ref().map(|a| match guard {
+                Some(g) => a
+                    .policy()
+                    .with_guard(Some(g))
+                    .expect("identify_now validated the dynamics"),
+                None => a.policy(),
             });
         }
         self.adapted.as_ref().unwrap_or(&self.original)
