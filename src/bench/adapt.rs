@@ -5,7 +5,9 @@
 //! Each repeat builds an [`Adapter`](crate::learn::adapt::Adapter) (discriminator pretraining and the
 //! first behaviour-cloning steps included) and runs K inner steps, each on
 //! a rollout of [`FLIGHT_STEPS_PER_INNER`] env steps flown by that step's
-//! sampler in the in-process SITL core. Only the adapter's calls are timed:
+//! sampler in the in-process SITL core, then identifies the vehicle from
+//! that flight for the adapted file's guard. Only the adapter's calls and
+//! the identification are timed:
 //! on a vehicle the flight takes its own 12 s per step anyway. The adapter
 //! runs on one thread, so the second core is free for the companion.
 
@@ -35,15 +37,16 @@ pub struct AdaptBenchReport {
     pub setup_s: Vec<f64>,
     /// Seconds of all K inner steps per repeat.
     pub steps_s: Vec<f64>,
+    /// Seconds of identifying the vehicle from the K steps' flight (the
+    /// adapted file's guard) per repeat.
+    pub identify_s: Vec<f64>,
 }
 
 impl AdaptBenchReport {
-    /// Setup plus steps per repeat, in s.
+    /// Setup, steps and identification per repeat, in s.
     pub fn totals(&self) -> Vec<f64> {
-        self.setup_s
-            .iter()
-            .zip(&self.steps_s)
-            .map(|(a, b)| a + b)
+        (0..self.setup_s.len())
+            .map(|i| self.setup_s[i] + self.steps_s[i] + self.identify_s[i])
             .collect()
     }
 }
@@ -69,6 +72,7 @@ impl fmt::Display for AdaptBenchReport {
         for (name, v) in [
             ("setup (Adapter::new)", self.setup_s.clone()),
             ("K inner steps", self.steps_s.clone()),
+            ("identification", self.identify_s.clone()),
             ("total", self.totals()),
         ] {
             let (lo, mean, hi) = stats(&v);
@@ -101,6 +105,7 @@ pub fn run(
         demo_pairs: demos.pairs.len(),
         setup_s: Vec::new(),
         steps_s: Vec::new(),
+        identify_s: Vec::new(),
     };
     for rep in 0..repeats.max(1) as u64 {
         let session_cfg = SessionConfig {
@@ -112,9 +117,13 @@ pub fn run(
         let t0 = Instant::now();
         let mut s = Session::new(policy, &demos, cfg.clone(), session_cfg)?;
         r.setup_s.push(t0.elapsed().as_secs_f64());
+        let before = s.compute_s();
         let mut spent = 0.0;
         drive_offline(&mut s, scenario, 0, |step, _| spent += step.compute_s)?;
         r.steps_s.push(spent);
+        // The session's compute is setup, the steps and the identification
+        // after the last one.
+        r.identify_s.push((s.compute_s() - before - spent).max(0.0));
     }
     Ok(r)
 }
