@@ -279,7 +279,12 @@ fn ppo(a: PpoArgs) -> Result<ExitCode> {
     cfg.validate().map_err(anyhow::Error::msg)?;
     // The file's layout wins over the schedule's default of 0; a
     // configuration that asks for another length is a mistake.
-    history_of_init(&a.init, &mut cfg.history, &mut cfg.history_mean)?;
+    history_of_init(
+        &a.init,
+        &mut cfg.history,
+        &mut cfg.history_mean,
+        &mut cfg.history_zoom,
+    )?;
     let spec = RunSpec {
         init: load_init(&a.init, "PPO")?,
         learner: Learner::Ppo { cfg, scenario, mix },
@@ -642,22 +647,34 @@ fn load_init(path: &Option<PathBuf>, what: &str) -> Result<Option<Start>> {
 
 /// The history layout a learner trains with: the `--init` file's, which a
 /// configuration may repeat but not contradict; else the configuration's.
-/// Written back into the configuration's `history` and `history_mean`.
-fn history_of_init(init: &Option<PathBuf>, len: &mut usize, mean: &mut bool) -> Result<()> {
+/// Written back into the configuration's `history`, `history_mean` and
+/// `history_zoom`.
+fn history_of_init(
+    init: &Option<PathBuf>,
+    len: &mut usize,
+    mean: &mut bool,
+    zoom: &mut bool,
+) -> Result<()> {
     let Some(p) = init else {
         return Ok(());
     };
     let h = PolicyFile::load(p)?.history();
     anyhow::ensure!(
-        (*len == 0 || *len == h.len) && (!*mean || h.mean),
+        (*len == 0 || *len == h.len) && (!*mean || h.mean) && (!*zoom || h.zoom),
         "{}: reads a history of {} steps in layout {} but the configuration asks for {} steps{}",
         p.display(),
         h.len,
         h.layout(),
         len,
-        if *mean { " with the mean action" } else { "" }
+        if *zoom {
+            " with the mean action and the magnified errors"
+        } else if *mean {
+            " with the mean action"
+        } else {
+            ""
+        }
     );
-    (*len, *mean) = (h.len, h.mean);
+    (*len, *mean, *zoom) = (h.len, h.mean, h.zoom);
     Ok(())
 }
 
@@ -700,7 +717,12 @@ fn gail(a: GailArgs) -> Result<ExitCode> {
         &a.run.config,
     )?;
     cfg.gail.validate()?;
-    history_of_init(&a.run.init, &mut cfg.ppo.history, &mut cfg.ppo.history_mean)?;
+    history_of_init(
+        &a.run.init,
+        &mut cfg.ppo.history,
+        &mut cfg.ppo.history_mean,
+        &mut cfg.ppo.history_zoom,
+    )?;
     let history = cfg.ppo.history_spec();
     let max_steps = scenario.params.mdp.max_steps;
     let expert = match (&a.demo.demos, &a.demo.expert) {
@@ -749,7 +771,12 @@ fn reptile(a: ReptileArgs) -> Result<ExitCode> {
     let scenario = scenario_arg(&a.run.scenario).context("loading the scenario")?;
     let mut cfg = read_overlay(ReptileConfig::reptile(), &a.run.config)?;
     apply_meta_args(&mut cfg, &a.meta);
-    history_of_init(&a.run.init, &mut cfg.ppo.history, &mut cfg.ppo.history_mean)?;
+    history_of_init(
+        &a.run.init,
+        &mut cfg.ppo.history,
+        &mut cfg.ppo.history_mean,
+        &mut cfg.ppo.history_zoom,
+    )?;
     cfg.validate()?;
     let dist = TaskDistribution::new(scenario.clone(), cfg.zone_fraction);
     run_learner(&a.run, Learner::Reptile { cfg, dist }, scenario)
@@ -761,7 +788,12 @@ fn reptile_gail(a: ReptileGailArgs) -> Result<ExitCode> {
     let scenario = scenario_arg(&a.run.scenario).context("loading the scenario")?;
     let mut cfg = read_overlay(ReptileConfig::reptile_gail(), &a.run.config)?;
     apply_meta_args(&mut cfg, &a.meta);
-    history_of_init(&a.run.init, &mut cfg.ppo.history, &mut cfg.ppo.history_mean)?;
+    history_of_init(
+        &a.run.init,
+        &mut cfg.ppo.history,
+        &mut cfg.ppo.history_mean,
+        &mut cfg.ppo.history_zoom,
+    )?;
     cfg.validate()?;
     let history = cfg.ppo.history_spec();
     let pool = match (&a.demo.demos, &a.demo.expert) {

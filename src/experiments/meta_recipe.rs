@@ -216,6 +216,7 @@ fn student_net(cfg: &mut PpoConfig, student: &DistillConfig) {
     cfg.activation = student.activation;
     cfg.history = student.history;
     cfg.history_mean = student.history_mean;
+    cfg.history_zoom = student.history_zoom;
 }
 
 /// A trained network with its normaliser and input layout.

@@ -127,6 +127,9 @@ pub struct DistillConfig {
     /// Also read the mean applied action (layout `drone2d-hist/2`,
     /// [`crate::policy::history`]); needs `history ≥ 1`.
     pub history_mean: bool,
+    /// Also read the magnified target errors and velocities (layout
+    /// `drone2d-hist/3`, [`crate::policy::history`]); needs `history_mean`.
+    pub history_zoom: bool,
     /// Probability per step that an env's history is forgotten mid-episode,
     /// so that the student also flies well right after the companion resets
     /// it (a gap in the states, a hand-back).
@@ -165,6 +168,7 @@ impl Default for DistillConfig {
             normalise_every: 0,
             history: 0,
             history_mean: false,
+            history_zoom: false,
             history_reset_prob: 0.0,
             fit_value: true,
             gamma: 0.99,
@@ -231,6 +235,9 @@ impl DistillConfig {
         if self.history_mean && self.history == 0 {
             return err("history_mean needs history >= 1".into());
         }
+        if self.history_zoom && !self.history_mean {
+            return err("history_zoom needs history_mean".into());
+        }
         Ok(())
     }
 
@@ -239,6 +246,7 @@ impl DistillConfig {
         HistorySpec {
             len: self.history,
             mean: self.history_mean,
+            zoom: self.history_zoom,
         }
     }
 

@@ -117,6 +117,9 @@ pub struct PpoConfig {
     /// Also read the mean applied action (layout `drone2d-hist/2`,
     /// [`crate::policy::history`]); needs `history ≥ 1`.
     pub history_mean: bool,
+    /// Also read the magnified target errors and velocities (layout
+    /// `drone2d-hist/3`, [`crate::policy::history`]); needs `history_mean`.
+    pub history_zoom: bool,
 }
 
 impl Default for PpoConfig {
@@ -161,6 +164,7 @@ impl PpoConfig {
             bound: 1.0,
             history: 0,
             history_mean: false,
+            history_zoom: false,
         }
     }
 
@@ -254,6 +258,9 @@ impl PpoConfig {
         if self.history_mean && self.history == 0 {
             return Err("history_mean needs history >= 1".into());
         }
+        if self.history_zoom && !self.history_mean {
+            return Err("history_zoom needs history_mean".into());
+        }
         Ok(())
     }
 
@@ -262,6 +269,7 @@ impl PpoConfig {
         HistorySpec {
             len: self.history,
             mean: self.history_mean,
+            zoom: self.history_zoom,
         }
     }
 

@@ -55,7 +55,9 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use serde::{Deserialize, Serialize};
 use serde_json::ser::{CompactFormatter, Formatter};
 
-use super::history::{HistorySpec, HISTORY_LAYOUT, HISTORY_LAYOUT_MEAN, HISTORY_MAX};
+use super::history::{
+    HistorySpec, HISTORY_LAYOUT, HISTORY_LAYOUT_MEAN, HISTORY_LAYOUT_ZOOM, HISTORY_MAX,
+};
 use super::mlp_policy::MlpPolicy;
 use super::normaliser::{Normaliser, NormaliserError};
 use crate::nn::{Activation, ActorCritic, Mlp};
@@ -159,7 +161,7 @@ pub enum PolicyFileError {
     UnexpectedHistory,
     /// A history laid out differently from this build's.
     #[error(
-        "field \"history.layout\": \"{found}\" is not one of this build's \"{HISTORY_LAYOUT}\" and \"{HISTORY_LAYOUT_MEAN}\""
+        "field \"history.layout\": \"{found}\" is not one of this build's \"{HISTORY_LAYOUT}\", \"{HISTORY_LAYOUT_MEAN}\" and \"{HISTORY_LAYOUT_ZOOM}\""
     )]
     HistoryLayout {
         /// The file's layout.
@@ -452,15 +454,20 @@ impl PolicyFile {
             (1, Some(_)) => return Err(PolicyFileError::UnexpectedHistory),
             (_, None) => return Err(PolicyFileError::MissingHistory),
             (_, Some(h)) => {
-                let mean = match h.layout.as_str() {
-                    HISTORY_LAYOUT => false,
-                    HISTORY_LAYOUT_MEAN => true,
+                let (mean, zoom) = match h.layout.as_str() {
+                    HISTORY_LAYOUT => (false, false),
+                    HISTORY_LAYOUT_MEAN => (true, false),
+                    HISTORY_LAYOUT_ZOOM => (true, true),
                     _ => return Err(PolicyFileError::HistoryLayout { found: h.layout }),
                 };
                 if h.len == 0 || h.len > HISTORY_MAX {
                     return Err(PolicyFileError::HistoryLength { len: h.len });
                 }
-                HistorySpec { len: h.len, mean }
+                HistorySpec {
+                    len: h.len,
+                    mean,
+                    zoom,
+                }
             }
         };
         let inputs = history.input_dim();
@@ -1021,6 +1028,24 @@ mod tests {
             "{e}"
         );
         assert!(e.to_string().contains("48 history inputs"), "{e}");
+    }
+
+    #[test]
+    fn the_zoom_layout_round_trips_and_is_not_read_as_the_mean_layout() {
+        let f = spec_file(HistorySpec::with_zoom(4));
+        let text = f.to_json();
+        let v: Value = serde_json::from_str(&text).unwrap();
+        assert_eq!(v["history"], json!({"len": 4, "layout": "drone2d-hist/3"}));
+        let g = PolicyFile::from_json(text.as_bytes()).unwrap();
+        assert_eq!(g.history(), HistorySpec::with_zoom(4));
+        assert_eq!(g.to_json(), text);
+        let mut v = v;
+        v["history"]["layout"] = json!(HISTORY_LAYOUT_MEAN);
+        let e = PolicyFile::from_json(serde_json::to_string(&v).unwrap().as_bytes()).unwrap_err();
+        assert!(
+            matches!(&e, PolicyFileError::Architecture { net: "actor", .. }),
+            "{e}"
+        );
     }
 
     #[test]

@@ -43,6 +43,18 @@
 //! `ā` plus a correction towards the target has integral action, and
 //! learns it from labels of the true dynamics.
 //!
+//! # Layout `drone2d-hist/3`
+//!
+//! `drone2d-hist/2` followed by four values, the target errors and the
+//! velocities seen at [`ZOOM`]× magnification, `clip(ZOOM · o_i, −1, 1)` for
+//! `i` = 4, 5 (target), 0, 1 (velocity). Holding the target is where the
+//! env's reward `1/(|o4| + 0.1) + 1/(|o5| + 0.1)` is steepest: an offset of
+//! 0.01 costs 9 % of the step's reward. Normalised over everything a
+//! rollout sees, such an offset is a few hundredths of an input's spread, so
+//! a small network cannot give it a gain as high as AUTO's; magnified and
+//! clipped it spans the input's whole range near the target and saturates
+//! away from it.
+//!
 //! **Only control periods.** Every entry is one 60 Hz step whose command
 //! the motors really followed. The env runs the throw and its motor-off
 //! fall inside an episode's first `step`, so training and evaluation break
@@ -59,6 +71,17 @@ pub const HISTORY_LAYOUT: &str = "drone2d-hist/1";
 
 /// Name of the layout that also reads the mean applied action.
 pub const HISTORY_LAYOUT_MEAN: &str = "drone2d-hist/2";
+
+/// Name of the layout that also reads the magnified target errors and
+/// velocities.
+pub const HISTORY_LAYOUT_ZOOM: &str = "drone2d-hist/3";
+
+/// Magnification of the `drone2d-hist/3` inputs: errors beyond `1/ZOOM`
+/// (0.05 of the normalised range, about 20 px from the target) saturate.
+pub const ZOOM: f64 = 20.0;
+
+/// The observation components `drone2d-hist/3` magnifies, in input order.
+pub const ZOOMED: [usize; 4] = [4, 5, 0, 1];
 
 /// Time constant of the mean applied action of `drone2d-hist/2` \[steps\].
 pub const MEAN_STEPS: f64 = 30.0;
@@ -77,6 +100,9 @@ pub struct HistorySpec {
     pub len: usize,
     /// `drone2d-hist/2`: the inputs end with the mean applied action.
     pub mean: bool,
+    /// `drone2d-hist/3`: after the mean come the magnified errors
+    /// ([`ZOOMED`]); implies `mean`.
+    pub zoom: bool,
 }
 
 impl HistorySpec {
@@ -84,21 +110,43 @@ impl HistorySpec {
     pub const NONE: HistorySpec = HistorySpec {
         len: 0,
         mean: false,
+        zoom: false,
     };
 
     /// A `drone2d-hist/1` history of `len` steps.
     pub fn new(len: usize) -> HistorySpec {
-        HistorySpec { len, mean: false }
+        HistorySpec {
+            len,
+            mean: false,
+            zoom: false,
+        }
     }
 
     /// A `drone2d-hist/2` history of `len` steps (`len ≥ 1`).
     pub fn with_mean(len: usize) -> HistorySpec {
-        HistorySpec { len, mean: true }
+        HistorySpec {
+            len,
+            mean: true,
+            zoom: false,
+        }
     }
 
-    /// Network inputs of this layout: `8 + 10·H`, plus 2 with the mean.
+    /// A `drone2d-hist/3` history of `len` steps (`len ≥ 1`).
+    pub fn with_zoom(len: usize) -> HistorySpec {
+        HistorySpec {
+            len,
+            mean: true,
+            zoom: true,
+        }
+    }
+
+    /// Network inputs of this layout: `8 + 10·H`, plus 2 with the mean,
+    /// plus 4 more with the magnified errors.
     pub fn input_dim(&self) -> usize {
-        OBS_DIM + self.len * (OBS_DIM + ACT_DIM) + if self.mean { ACT_DIM } else { 0 }
+        OBS_DIM
+            + self.len * (OBS_DIM + ACT_DIM)
+            + if self.mean { ACT_DIM } else { 0 }
+            + if self.zoom { ZOOMED.len() } else { 0 }
     }
 
     /// True for `H = 0`.
@@ -108,21 +156,27 @@ impl HistorySpec {
 
     /// The layout's name in policy files.
     pub fn layout(&self) -> &'static str {
-        if self.mean {
+        if self.zoom {
+            HISTORY_LAYOUT_ZOOM
+        } else if self.mean {
             HISTORY_LAYOUT_MEAN
         } else {
             HISTORY_LAYOUT
         }
     }
 
-    /// The layout whose inputs number `dim` (`8 + 10·H`, or `10 + 10·H`
-    /// with the mean), if any: the two never share a count.
+    /// The layout whose inputs number `dim` (`8 + 10·H`, `10 + 10·H` with
+    /// the mean, `14 + 10·H` with the magnified errors), if any: no two
+    /// share a count.
     pub fn of_input_dim(dim: usize) -> Option<HistorySpec> {
         let rest = dim.checked_sub(OBS_DIM)?;
         let per = OBS_DIM + ACT_DIM;
         match rest % per {
             0 => Some(HistorySpec::new(rest / per)),
             r if r == ACT_DIM && rest / per > 0 => Some(HistorySpec::with_mean(rest / per)),
+            r if r == ACT_DIM + ZOOMED.len() && rest / per > 0 => {
+                Some(HistorySpec::with_zoom(rest / per))
+            }
             _ => None,
         }
     }
@@ -219,11 +273,17 @@ impl History {
             }
         }
         if self.spec.mean {
-            let tail = &mut out[OBS_DIM + h * (OBS_DIM + ACT_DIM)..];
+            let tail = &mut out[OBS_DIM + h * (OBS_DIM + ACT_DIM)..][..ACT_DIM];
             if self.weight > 0.0 {
                 tail.copy_from_slice(&self.mean);
             } else {
                 tail.copy_from_slice(&PAD_ACTION.map(f64::from));
+            }
+        }
+        if self.spec.zoom {
+            let tail = &mut out[OBS_DIM + h * (OBS_DIM + ACT_DIM) + ACT_DIM..];
+            for (z, &i) in tail.iter_mut().zip(&ZOOMED) {
+                *z = (ZOOM * obs[i]).clamp(-1.0, 1.0);
             }
         }
     }
@@ -384,6 +444,38 @@ mod tests {
         assert_eq!(&out[26..28], &[0.25, -0.5]);
         assert_eq!(&out[28..36], &[0.0; 8]);
         assert_eq!(&out[36..38], &[-1.0, -1.0]);
+    }
+
+    #[test]
+    fn the_zoom_layout_ends_with_the_magnified_errors() {
+        let spec = HistorySpec::with_zoom(2);
+        assert_eq!(spec.input_dim(), 34);
+        assert_eq!(spec.layout(), HISTORY_LAYOUT_ZOOM);
+        assert_eq!(HistorySpec::of_input_dim(34), Some(spec));
+        assert_eq!(
+            HistorySpec::of_input_dim(14),
+            None,
+            "magnified errors need a window"
+        );
+        let mut h = History::new(spec);
+        let mut mean = History::new(HistorySpec::with_mean(2));
+        h.push(&o(0.1), [0.5, -0.5]);
+        mean.push(&o(0.1), [0.5, -0.5]);
+        let mut obs = o(0.0);
+        obs[4] = 0.01;
+        obs[5] = -0.2;
+        obs[0] = -0.0025;
+        obs[1] = 0.5;
+        let mut out = vec![f64::NAN; 34];
+        let mut want = vec![0.0; 30];
+        h.features(&obs, &mut out);
+        mean.features(&obs, &mut want);
+        assert_eq!(&out[..30], &want[..], "drone2d-hist/2 before the tail");
+        assert_eq!(&out[30..], &[0.2, -1.0, -0.05, 1.0]);
+        // NaN stays NaN, so that a non-finite state is refused downstream.
+        obs[0] = f64::NAN;
+        h.features(&obs, &mut out);
+        assert!(out[32].is_nan());
     }
 
     #[test]
