@@ -11,14 +11,18 @@
 //!
 //! * the policy is evaluated unadapted on the evaluation episodes
 //!   1000 … 1199, which no training, demonstration or adaptation flew;
-//! * it is adapted with K = 1, 3, 5 inner steps of
-//!   [`crate::learn::adapt::Adapter`] (its defaults; 720 env steps = 12 s of
-//!   flight per step, AUTO demonstrations on demo seeds, exactly as
-//!   `metafly experiment adapt` and `metafly adapt --offline` do) and
-//!   evaluated after each;
+//! * it is adapted by one [`Session`] of 5 inner steps with identification
+//!   on ([`crate::learn::adapt::Adapter`]'s defaults; 720 env steps = 12 s
+//!   of flight per step, AUTO demonstrations on demo seeds, as `metafly
+//!   adapt` runs it), and after K = 1, 3 and 5 steps the file `metafly adapt
+//!   --steps K` would save (the adapted network, guarded by the vehicle
+//!   identified from the flight so far) flies the evaluation episodes as
+//!   `metafly fly` flies it (`K = k`), and its network alone
+//!   (`K = k, network alone`);
 //! * **keep-the-better** ([`choose`]) decides between the unadapted and the
-//!   K = 5 policy on 10 validation flights (seeds 7000 …), as `metafly
-//!   adapt` does; that policy's evaluation is the `K = 5 kept` row.
+//!   K = 5 file, each flown as saved, on 10 validation flights (seeds
+//!   7000 …), as `metafly adapt` does; that file's evaluation is the
+//!   `K = 5 kept` row.
 //!
 //! AUTO (the model-based controller on the true dynamics) and the PPO
 //! expert (`policies/expert.json`) are evaluated on the same episodes.
@@ -32,8 +36,8 @@
 use std::path::{Path, PathBuf};
 
 use super::adapt::{
-    adapt_and_evaluate, auto_demos, AdaptExperimentError, CHOOSE_EPISODES, CHOOSE_SEED,
-    DEMO_EPISODES, EVAL_SEED,
+    auto_demos, AdaptExperimentError, CHOOSE_EPISODES, CHOOSE_SEED, DEMO_EPISODES, EVAL_SEED,
+    FLIGHT_STEPS_PER_INNER,
 };
 use super::csvio::{self, CsvError, Fixed};
 use super::figures::{Options, Report};
@@ -42,7 +46,8 @@ use super::plot::PlotError;
 use super::recoverable::{excess, labels_path, LabelSet};
 use super::replot::{self, ReplotError};
 use super::stats::{mean_ci, wilson};
-use crate::learn::adapt::{choose, AdaptConfig, Choice};
+use crate::control::guarded::{flier, GuardChoice};
+use crate::learn::adapt::{choose, drive_offline, AdaptConfig, Choice, Session, SessionConfig};
 use crate::learn::demos::Demonstrator;
 use crate::learn::eval::{evaluate, evaluate_demonstrator, EpisodeOutcome, EvalSummary};
 use crate::learn::meta::demo_seed_base;
@@ -163,8 +168,19 @@ fn row(
     }
 }
 
+/// The file's network alone.
 fn eval_file(f: &PolicyFile, sc: &Scenario, n: usize) -> (EvalSummary, Vec<EpisodeOutcome>) {
     evaluate(&mut f.policy(), |s| sc.episode_params(s), EVAL_SEED, n)
+}
+
+/// The file as `metafly fly` flies it: guarded by the model it carries.
+fn eval_flown(f: &PolicyFile, sc: &Scenario, n: usize) -> (EvalSummary, Vec<EpisodeOutcome>) {
+    evaluate(
+        &mut *flier(f, GuardChoice::FromFile),
+        |s| sc.episode_params(s),
+        EVAL_SEED,
+        n,
+    )
 }
 
 /// A small FNV-1a hash naming the recipe's content in cached files.
@@ -287,40 +303,44 @@ pub fn run(
                 am,
             ));
             let demos = auto_demos(&sc, demo_seed_base(s), DEMO_EPISODES);
-            // Each K is its own deterministic run of the same inner steps
-            // (the first k of a longer run), evaluated with its outcomes.
-            let mut adapted = None;
-            for k in K {
-                let f = adapt_k(meta, &demos, &sc, &cfg, s, k, log)?;
+            let snapshots = adapt_snapshots(meta, &demos, &sc, &cfg, s, log)?;
+            for (k, f) in &snapshots {
                 rows.push(row(
                     name,
                     &format!("K = {k}"),
                     s,
-                    eval_file(&f, &sc, n),
+                    eval_flown(f, &sc, n),
                     lab.as_ref(),
                     am,
                 ));
-                adapted = Some(f);
+                rows.push(row(
+                    name,
+                    &format!("K = {k}, network alone"),
+                    s,
+                    eval_file(f, &sc, n),
+                    lab.as_ref(),
+                    am,
+                ));
             }
-            let adapted = adapted.expect("K is not empty");
+            let adapted = &snapshots.last().expect("K is not empty").1;
             let choice_eval = |f: &PolicyFile| {
                 evaluate(
-                    &mut f.policy(),
+                    &mut *flier(f, GuardChoice::FromFile),
                     |q| sc.episode_params(q),
                     CHOOSE_SEED,
                     CHOOSE_EPISODES,
                 )
                 .0
             };
-            let kept = match choose(&choice_eval(meta), &choice_eval(&adapted)) {
-                Choice::Adapted => &adapted,
+            let kept = match choose(&choice_eval(meta), &choice_eval(adapted)) {
+                Choice::Adapted => adapted,
                 Choice::Original => meta,
             };
             rows.push(row(
                 name,
                 "K = 5 kept",
                 s,
-                eval_file(kept, &sc, n),
+                eval_flown(kept, &sc, n),
                 lab.as_ref(),
                 am,
             ));
@@ -330,22 +350,51 @@ pub fn run(
     write_outputs(o, &rows, seeds, n, &recipe)
 }
 
-/// The policy after `k` inner steps (the same deterministic sequence as
-/// the first `k` steps of a longer run).
-fn adapt_k(
+/// The files `metafly adapt --steps k` saves for each k of [`K`]: one
+/// session of `max K` inner steps with identification on, its adapted
+/// network after step k guarded by what the flight up to k identified
+/// (unguarded where the identification was refused).
+fn adapt_snapshots(
     meta: &PolicyFile,
     demos: &crate::learn::demos::Demos,
     sc: &Scenario,
     cfg: &AdaptConfig,
     seed: u64,
-    k: u32,
     log: &mut dyn FnMut(&str),
-) -> Result<PolicyFile, GeneraliseError> {
+) -> Result<Vec<(u32, PolicyFile)>, GeneraliseError> {
+    let last = *K.last().expect("K is not empty");
     let c = AdaptConfig {
-        steps: k,
+        steps: last,
         ..cfg.clone()
     };
-    Ok(adapt_and_evaluate(meta, demos, sc, &c, seed, EVAL_SEED, 0, &[], log)?.0)
+    let scfg = SessionConfig {
+        steps_per_inner: FLIGHT_STEPS_PER_INNER,
+        eval_flights: 0,
+        seed,
+        identify: true,
+    };
+    let mut session = Session::new(meta, demos, c, scfg).map_err(AdaptExperimentError::from)?;
+    let mut out = Vec::new();
+    drive_offline(&mut session, sc, EVAL_SEED, |r, s| {
+        if r.rolled_back {
+            log(&format!(
+                "{} seed {seed} step {}: rolled back ({:?})",
+                sc.name, r.step, r.rollback_reason
+            ));
+        }
+        if K.contains(&r.step) {
+            // After its last step the session has identified already.
+            if r.step < last {
+                s.identify_now();
+            }
+            if let Some(Err(e)) = s.identified() {
+                log(&format!("{} seed {seed} K = {}: {e}", sc.name, r.step));
+            }
+            out.push((r.step, s.adapted_policy().clone()));
+        }
+    })
+    .map_err(AdaptExperimentError::from)?;
+    Ok(out)
 }
 
 /// (mean, lo, hi) of a row group's % of AUTO, failure and excess rates.
@@ -385,10 +434,13 @@ fn summarise(group: &[&Row]) -> Cell {
     [mean_ci(&pcts), mean_ci(&fails), mean_ci(&ex)]
 }
 
-const METHODS: [&str; 7] = [
+const METHODS: [&str; 10] = [
     "AUTO",
     "PPO expert",
     "K = 0",
+    "K = 1, network alone",
+    "K = 3, network alone",
+    "K = 5, network alone",
     "K = 1",
     "K = 3",
     "K = 5",
@@ -485,4 +537,42 @@ fn write_outputs(
         finite,
     );
     Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn snapshots_are_the_files_adapt_saves_at_each_k() {
+        let meta = PolicyFile::load("policies/meta.json").unwrap();
+        let sc = Scenario::shipped("heavy").unwrap();
+        let demos = auto_demos(&sc, demo_seed_base(1), DEMO_EPISODES);
+        let mut lines = Vec::new();
+        let snaps = adapt_snapshots(&meta, &demos, &sc, &AdaptConfig::default(), 1, &mut |l| {
+            lines.push(l.to_string())
+        })
+        .unwrap();
+        assert_eq!(snaps.iter().map(|s| s.0).collect::<Vec<_>>(), K.to_vec());
+        for (k, f) in &snaps {
+            // 12 s of heavy flight identify it: every file is guarded, by a
+            // vehicle with less thrust per unit mass than the nominal one
+            // (heavy: 1 / 1.3).
+            let g = f
+                .guard()
+                .unwrap_or_else(|| panic!("K = {k} unguarded: {lines:?}"));
+            let d = &g.dynamics;
+            for m in 0..2 {
+                let per_mass = d.motor_gain[m] / d.mass_scale;
+                assert!((0.7..0.85).contains(&per_mass), "K = {k}: {d:?}");
+            }
+            assert_eq!(f.history(), meta.history());
+        }
+        assert_ne!(
+            snaps[0].1.to_json(),
+            snaps[2].1.to_json(),
+            "K = 5 moved on from K = 1"
+        );
+        assert!(meta.guard().is_none());
+    }
 }

@@ -530,8 +530,9 @@ pub const GENERALISE_HEADER: [&str; 12] = [
 ];
 
 /// `generalise_return.png` and `generalise_failures.png` from
-/// `generalise.csv`: the meta-policy at each measured K (`K = 0` …; the
-/// `K = 5 kept` rows are not a K and are left out), per scenario.
+/// `generalise.csv`: the meta-policy at each measured K as `metafly adapt`
+/// saves it (`K = 0` …; the `K = 5 kept` and `K = k, network alone` rows
+/// are not such a K and are left out), per scenario.
 pub fn generalise(dir: &Path) -> Result<Vec<PathBuf>, ReplotError> {
     let path = dir.join("generalise.csv");
     let (_, rows): (_, Vec<GeneraliseRow>) = csvio::read(&path, Some(&GENERALISE_HEADER))?;
