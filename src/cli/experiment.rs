@@ -16,7 +16,7 @@ use metafly::experiments::figures::{self, Options, NAMES};
 
 #[derive(Args, Debug)]
 pub struct ExperimentArgs {
-    /// fig9 (with fig10), fig11, fig12, table3, fig13, fig14, adapt, generalise, identify, adapt-guard, recoverable, all (the paper's), or replot (every figure in --out redrawn from its CSV files, no training).
+    /// fig9 (with fig10), fig11, fig12, table3, fig13, fig14, adapt, generalise, identify, adapt-guard, hold, recoverable, all (the paper's), or replot (every figure in --out redrawn from its CSV files, no training).
     pub name: String,
     /// Tiny budgets (all experiments together in under two minutes); assert learning.
     #[arg(long)]
@@ -30,7 +30,7 @@ pub struct ExperimentArgs {
     /// The expert policy file for demonstrations (trained with PPO if missing).
     #[arg(long, default_value = "policies/expert.json")]
     pub expert: PathBuf,
-    /// Fig. 9's well-trained policy, the meta-policy of `experiment adapt` (default for both: policies/meta-default.json, the memoryless paper reproduction those docs report) and the flying policy of `identify` and `adapt-guard` (default: policies/meta.json); `generalise` trains its own.
+    /// Fig. 9's well-trained policy, the meta-policy of `experiment adapt` (default for both: policies/meta-default.json, the memoryless paper reproduction those docs report) and the flying policy of `identify` and `adapt-guard` (default: policies/meta.json); `hold` measures this one (default: meta.json, student-h8.json and expert.json); `generalise` trains its own.
     #[arg(long)]
     pub policy: Option<PathBuf>,
     /// Env threads per run.
@@ -42,7 +42,7 @@ pub struct ExperimentArgs {
     /// recoverable: episodes to label.
     #[arg(long, default_value_t = 200)]
     pub episodes: usize,
-    /// recoverable and adapt-guard: seed of the first (evaluation) episode; episode i uses seed + i (as `metafly eval --seed`).
+    /// recoverable, adapt-guard and hold: seed of the first (evaluation) episode; episode i uses seed + i (as `metafly eval --seed`).
     #[arg(long, default_value_t = metafly::learn::seeds::EVALUATION_SEED)]
     pub seed: u64,
     /// recoverable: a policy file whose survivals also prove an episode survivable (repeatable).
@@ -77,13 +77,18 @@ pub fn run(a: ExperimentArgs) -> Result<ExitCode> {
         seeds: a.seeds,
         out_dir: out.clone(),
         expert: a.expert.clone(),
-        policy: Some(a.policy.clone().unwrap_or_else(|| {
-            PathBuf::from(if a.name == "identify" || a.name == "adapt-guard" {
-                "policies/meta.json"
-            } else {
-                "policies/meta-default.json"
-            })
-        })),
+        // `hold` measures its own list of shipped policies unless told one.
+        policy: if a.name == "hold" {
+            a.policy.clone()
+        } else {
+            Some(a.policy.clone().unwrap_or_else(|| {
+                PathBuf::from(if a.name == "identify" || a.name == "adapt-guard" {
+                    "policies/meta.json"
+                } else {
+                    "policies/meta-default.json"
+                })
+            }))
+        },
         threads: a.threads,
     };
     if a.name == "replot" {
@@ -117,6 +122,8 @@ pub fn run(a: ExperimentArgs) -> Result<ExitCode> {
             metafly::experiments::identify::run(&o, &mut log)?
         } else if name == "adapt-guard" {
             metafly::experiments::adapt_guard::run(&o, a.seed, &mut log)?
+        } else if name == "hold" {
+            metafly::experiments::hold::run(&o, a.seed, &mut log)?
         } else if name == "generalise" {
             metafly::experiments::generalise::run(&o, &a.recipe, &mut log)?
         } else {

@@ -21,6 +21,8 @@
 //! * [`adapt_guard`]: on-site adaptation as `metafly adapt` runs it, the
 //!   network adapted and the vehicle identified from the same flight, the
 //!   adapted file guarded by AUTO's planner on the estimate (issue 11).
+//! * [`hold`]: where a policy's return goes against AUTO's, phase by phase,
+//!   and how closely it holds the target (issue 11).
 //! * [`meta_recipe`]: the shipped meta-policy's recipe file and its two
 //!   stages (DAgger distillation of AUTO into a history-aware student, then
 //!   Reptile + GAIL over the wide task distribution).
@@ -36,6 +38,7 @@ pub mod adapt_guard;
 pub mod csvio;
 pub mod figures;
 pub mod generalise;
+pub mod hold;
 pub mod identify;
 pub mod meta_recipe;
 pub mod plot;
