@@ -34,6 +34,7 @@
 //! MAVLink at all.
 
 pub mod bench;
+pub mod cartpole;
 pub mod companion;
 pub mod control;
 pub mod experiments;

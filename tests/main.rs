@@ -8,6 +8,7 @@
 mod helpers;
 
 mod adapt_offline;
+mod cartpole;
 mod demo;
 mod eval_cli;
 mod experiment_quick;
