@@ -19,6 +19,7 @@
 //! | [`vehicle`] | the SITL vehicle state machine: modes, arming, AUTO controller, lockstep, episodes |
 //! | [`io`] | tokio drivers: UDP/TCP/serial links, timers, shutdown (`io::Shutdown`, a cancellation token); SCHED_FIFO and locked memory for `--realtime` |
 //! | [`bench`](mod@bench) | `metafly bench` measurements (`bench::guard`: a guarded policy's compute per control step); the soak's jitter and window counters (`bench::soak`) |
+//! | [`cartpole`] | Gymnasium's `CartPole-v1` dynamics (bit-exact against a recorded fixture) and the discrete-action learners of the paper's Fig. 4: DQN, categorical PPO, GAIL, behaviour cloning, over one epoch loop |
 //! | [`experiments`] | the paper's experiments (Fig. 9–14, Table 3) as functions writing CSV and PNG (every PNG drawn from its CSV files, `experiments::replot`, which `metafly experiment replot` runs alone), the shipped meta-policy's recipe (`experiments::meta_recipe`) and its evaluation on changed dynamics (`experiments::generalise`), the vehicle identified from a flight (`experiments::identify`) and adaptation with the identified guard (`experiments::adapt_guard`), and the recoverability labels (`experiments::recoverable`: which throws any action sequence survives, the search that decides it, the labels CSV, the excess failure rate) |
 //!
 //! Data flow in flight:

@@ -134,6 +134,9 @@ impl CartPole {
         self.steps += 1;
         let [x, _, theta, _] = self.state;
         let th = theta_threshold();
+        // Gymnasium's four comparisons as written (a range test would
+        // differ on NaN, which Gymnasium does not terminate on).
+        #[allow(clippy::manual_range_contains)]
         let terminated = x < -X_THRESHOLD || x > X_THRESHOLD || theta < -th || theta > th;
         Step {
             obs: self.obs(),
