@@ -1,6 +1,6 @@
 //! Small statistics for the figures: mean with a 95 % confidence interval
-//! over seeds (Student's t), curves resampled onto a common grid, moving
-//! averages, and PCA by SVD.
+//! over seeds (Student's t), Welch's t-test between two sets of seeds,
+//! curves resampled onto a common grid, moving averages, and PCA by SVD.
 
 use nalgebra::DMatrix;
 
@@ -40,6 +40,135 @@ pub fn mean_ci(v: &[f64]) -> (f64, f64, f64) {
     let t = T975.get(n - 2).copied().unwrap_or(1.96);
     let h = t * (var / n as f64).sqrt();
     (m, m - h, m + h)
+}
+
+/// Welch's unequal-variance t-test of two samples.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Welch {
+    /// Mean of the first sample minus mean of the second.
+    pub diff: f64,
+    /// The t statistic (NaN when both samples are constant and equal).
+    pub t: f64,
+    /// Welch–Satterthwaite degrees of freedom.
+    pub df: f64,
+    /// Two-sided p-value.
+    pub p: f64,
+}
+
+/// Welch's t-test of the finite values of `a` against those of `b`
+/// (two-sided). Two constant samples: p = 1 if their means are equal,
+/// else 0 (any difference is then exact). Fewer than two values on a side:
+/// all NaN.
+pub fn welch(a: &[f64], b: &[f64]) -> Welch {
+    let fin = |v: &[f64]| -> Vec<f64> { v.iter().copied().filter(|x| x.is_finite()).collect() };
+    let (a, b) = (fin(a), fin(b));
+    let nan = Welch {
+        diff: f64::NAN,
+        t: f64::NAN,
+        df: f64::NAN,
+        p: f64::NAN,
+    };
+    if a.len() < 2 || b.len() < 2 {
+        return nan;
+    }
+    let mv = |x: &[f64]| {
+        let m = x.iter().sum::<f64>() / x.len() as f64;
+        let v = x.iter().map(|y| (y - m).powi(2)).sum::<f64>() / (x.len() - 1) as f64;
+        (m, v / x.len() as f64)
+    };
+    let ((ma, sa), (mb, sb)) = (mv(&a), mv(&b));
+    let diff = ma - mb;
+    let se2 = sa + sb;
+    if se2 == 0.0 {
+        return Welch {
+            diff,
+            t: if diff == 0.0 {
+                f64::NAN
+            } else {
+                diff.signum() * f64::INFINITY
+            },
+            df: f64::NAN,
+            p: if diff == 0.0 { 1.0 } else { 0.0 },
+        };
+    }
+    let t = diff / se2.sqrt();
+    let df = se2 * se2 / (sa * sa / (a.len() - 1) as f64 + sb * sb / (b.len() - 1) as f64);
+    // P(|T| > |t|) = I_{df/(df+t²)}(df/2, 1/2).
+    let p = reg_inc_beta(df / 2.0, 0.5, df / (df + t * t));
+    Welch { diff, t, df, p }
+}
+
+/// The regularised incomplete beta function I_x(a, b), by its continued
+/// fraction (modified Lentz), using the symmetry I_x(a,b) = 1 − I_{1−x}(b,a)
+/// where the fraction converges slowly.
+fn reg_inc_beta(a: f64, b: f64, x: f64) -> f64 {
+    if x <= 0.0 {
+        return 0.0;
+    }
+    if x >= 1.0 {
+        return 1.0;
+    }
+    if x > (a + 1.0) / (a + b + 2.0) {
+        return 1.0 - reg_inc_beta(b, a, 1.0 - x);
+    }
+    let ln_front = ln_gamma(a + b) - ln_gamma(a) - ln_gamma(b) + a * x.ln() + b * (1.0 - x).ln();
+    let tiny = 1e-300;
+    let (mut c, mut d) = (1.0, 1.0 - (a + b) * x / (a + 1.0));
+    if d.abs() < tiny {
+        d = tiny;
+    }
+    d = 1.0 / d;
+    let mut f = d;
+    for m in 1..500 {
+        let m = m as f64;
+        // Even and odd terms of the fraction.
+        for num in [
+            m * (b - m) * x / ((a + 2.0 * m - 1.0) * (a + 2.0 * m)),
+            -(a + m) * (a + b + m) * x / ((a + 2.0 * m) * (a + 2.0 * m + 1.0)),
+        ] {
+            d = 1.0 + num * d;
+            if d.abs() < tiny {
+                d = tiny;
+            }
+            c = 1.0 + num / c;
+            if c.abs() < tiny {
+                c = tiny;
+            }
+            d = 1.0 / d;
+            f *= c * d;
+        }
+        if (c * d - 1.0).abs() < 1e-15 {
+            break;
+        }
+    }
+    ln_front.exp() * f / a
+}
+
+/// ln Γ(x) for x > 0 (Lanczos, g = 7, 9 terms; relative error ≈ 1e-15).
+fn ln_gamma(x: f64) -> f64 {
+    const C: [f64; 9] = [
+        0.999_999_999_999_809_9,
+        676.520_368_121_885_1,
+        -1_259.139_216_722_402_8,
+        771.323_428_777_653_1,
+        -176.615_029_162_140_6,
+        12.507_343_278_686_905,
+        -0.138_571_095_265_720_12,
+        9.984_369_578_019_572e-6,
+        1.505_632_735_149_311_6e-7,
+    ];
+    if x < 0.5 {
+        // Reflection.
+        let pi = std::f64::consts::PI;
+        return (pi / (pi * x).sin()).ln() - ln_gamma(1.0 - x);
+    }
+    let x = x - 1.0;
+    let mut s = C[0];
+    for (i, c) in C.iter().enumerate().skip(1) {
+        s += c / (x + i as f64);
+    }
+    let t = x + 7.5;
+    0.5 * (2.0 * std::f64::consts::PI).ln() + (x + 0.5) * t.ln() - t + s.ln()
 }
 
 /// Linear interpolation of `(x, y)` points (x increasing, finite y only) at
@@ -178,6 +307,27 @@ pub fn arrow_coherence(points: &[(f64, f64)], arrows: &[(f64, f64)], cells: usiz
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn welch_matches_known_values() {
+        // Two-sided p of t with df degrees of freedom, from tables:
+        // t = 2.228 at 10 df is the 97.5 % quantile (p = 0.05).
+        let p = reg_inc_beta(5.0, 0.5, 10.0 / (10.0 + 2.228 * 2.228));
+        assert!((p - 0.05).abs() < 2e-4, "{p}");
+        // 1.96 at very many df: p ≈ 0.05.
+        let p = reg_inc_beta(5e5, 0.5, 1e6 / (1e6 + 1.96 * 1.96));
+        assert!((p - 0.05).abs() < 1e-3, "{p}");
+        // Two samples (R: t.test(c(1,2,3), c(4,5,6)): t = -3.6742, df = 4, p = 0.02131).
+        let w = welch(&[1.0, 2.0, 3.0], &[4.0, 5.0, 6.0]);
+        assert!((w.t + 3.6742).abs() < 1e-3, "{w:?}");
+        assert!((w.df - 4.0).abs() < 1e-9, "{w:?}");
+        assert!((w.p - 0.02131).abs() < 1e-4, "{w:?}");
+        let same = welch(&[2.0, 2.0], &[2.0, 2.0]);
+        assert_eq!(same.p, 1.0);
+        assert_eq!(welch(&[1.0, 1.0], &[2.0, 2.0]).p, 0.0);
+        assert!(welch(&[1.0], &[2.0, 3.0]).p.is_nan());
+        assert!((ln_gamma(5.0) - 24f64.ln()).abs() < 1e-12);
+    }
 
     #[test]
     fn confidence_interval_of_known_samples() {
