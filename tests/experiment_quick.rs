@@ -1,7 +1,8 @@
 //! Runs one `--quick` experiment through the real binary: Fig. 9/10 (PCA of
 //! visited states), with no expert file so that it also trains its own;
 //! `experiment replot` on shipped CSV files; `experiment identify` and
-//! `experiment adapt-guard`.
+//! `experiment adapt-guard`; `experiment fig4` (CartPole) and its refusal
+//! of zero seeds.
 
 use crate::helpers::{self, shared};
 
@@ -103,6 +104,66 @@ fn quick_csv(name: &str, ok_line: &str, csv: &str) -> (Vec<String>, Vec<Vec<Stri
     let mut lines = text.lines();
     let header = split(lines.next().unwrap());
     (header, lines.map(split).collect())
+}
+
+/// `metafly experiment fig4 --quick` through the binary: its checks pass,
+/// the CSV has a row per seed × learner × epoch with its provenance, the
+/// figure is drawn, and `replot` redraws it from the CSV alone.
+#[test]
+fn quick_fig4_learns_cartpole_and_replots_from_its_csv() {
+    let _machine = shared();
+    let (header, rows) = quick_csv("fig4", "[ok] GAIL learns", "fig4.csv");
+    assert_eq!(
+        header.join(","),
+        "learner,seed,epoch,env_steps,train_return,eval_return,eval_min,eval_episodes,expert_return,demo_pairs,epoch_steps,config_hash,code_revision"
+    );
+    // 2 seeds × 3 learners × (60 epochs + the start).
+    assert_eq!(rows.len(), 2 * 3 * 61);
+    for l in ["DQN", "GAIL", "BC"] {
+        let last = rows.iter().rfind(|r| r[0] == l && r[1] == "2").unwrap();
+        assert_eq!(last[2], "60");
+        assert_eq!(cell(&header, last, "demo_pairs"), 30.0);
+        let steps = cell(&header, last, "env_steps");
+        assert_eq!(steps, if l == "BC" { 0.0 } else { 60.0 * 512.0 }, "{l}");
+        assert!(!last[12].is_empty());
+    }
+
+    let dir = helpers::tempdir();
+    std::fs::write(
+        dir.path().join("fig4.csv"),
+        std::iter::once(header.join(","))
+            .chain(rows.iter().map(|r| r.join(",")))
+            .collect::<Vec<_>>()
+            .join("\n")
+            + "\n",
+    )
+    .unwrap();
+    let o = helpers::metafly()
+        .args(["experiment", "replot", "--out"])
+        .arg(dir.path())
+        .output()
+        .expect("running metafly");
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{stdout}");
+    assert!(stdout.contains("fig4.png"), "{stdout}");
+    let png = std::fs::read(dir.path().join("fig4.png")).unwrap();
+    assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
+}
+
+/// Zero seeds is refused before anything runs, naming the option.
+#[test]
+fn fig4_refuses_zero_seeds() {
+    let dir = helpers::tempdir();
+    let out = dir.path().join("results");
+    let o = helpers::metafly()
+        .args(["experiment", "fig4", "--seeds", "0", "--out"])
+        .arg(&out)
+        .output()
+        .expect("running metafly");
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success());
+    assert!(stderr.contains("--seeds must be at least 1"), "{stderr}");
+    assert!(!out.exists());
 }
 
 /// The value of column `name` in `row` under `header`.

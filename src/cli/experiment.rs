@@ -16,7 +16,7 @@ use metafly::experiments::figures::{self, Options, NAMES};
 
 #[derive(Args, Debug)]
 pub struct ExperimentArgs {
-    /// fig9 (with fig10), fig11, fig12, table3, fig13, fig14, adapt, generalise, identify, adapt-guard, recoverable, all (the paper's), or replot (every figure in --out redrawn from its CSV files, no training).
+    /// fig4 (CartPole), fig9 (with fig10), fig11, fig12, table3, fig13, fig14, adapt, generalise, identify, adapt-guard, recoverable, all (the paper's), or replot (every figure in --out redrawn from its CSV files, no training).
     pub name: String,
     /// Tiny budgets (all experiments together in under two minutes); assert learning.
     #[arg(long)]
@@ -60,6 +60,7 @@ pub struct ExperimentArgs {
 
 pub fn run(a: ExperimentArgs) -> Result<ExitCode> {
     anyhow::ensure!(a.threads > 0, "--threads must be positive");
+    anyhow::ensure!(a.seeds != Some(0), "--seeds must be at least 1");
     let names: Vec<&str> = if a.name == "all" {
         NAMES.to_vec()
     } else {

@@ -32,8 +32,9 @@ use crate::policy::history::HistorySpec;
 use crate::policy::{MlpPolicy, PolicyFile, PolicyFileError, Provenance};
 use crate::sim::scenario::Scenario;
 
-/// Experiment names accepted by [`run`] (`fig9` also draws Fig. 10).
-pub const NAMES: [&str; 6] = ["fig9", "fig11", "fig12", "table3", "fig13", "fig14"];
+/// Experiment names accepted by [`run`] (`fig9` also draws Fig. 10;
+/// `fig4` is [`super::fig4`]).
+pub const NAMES: [&str; 7] = ["fig4", "fig9", "fig11", "fig12", "table3", "fig13", "fig14"];
 
 /// How to run an experiment.
 #[derive(Clone, Debug)]
@@ -89,8 +90,11 @@ impl Report {
 #[derive(Debug, thiserror::Error)]
 pub enum ExperimentError {
     /// No experiment of that name.
-    #[error("unknown experiment {0:?} (known: fig9, fig11, fig12, table3, fig13, fig14)")]
+    #[error("unknown experiment {0:?} (known: fig4, fig9, fig11, fig12, table3, fig13, fig14)")]
     Unknown(String),
+    /// An option the experiment cannot run with; the message names it.
+    #[error("{0}")]
+    Invalid(String),
     /// Writing an output failed; `source` says why (not repeated in the
     /// message, so a printed chain names it once).
     #[error("writing {path}")]
@@ -143,6 +147,7 @@ pub enum ExperimentError {
 pub fn run(name: &str, o: &Options, log: &mut dyn FnMut(&str)) -> Result<Report, ExperimentError> {
     std::fs::create_dir_all(&o.out_dir).map_err(|e| io_err(&o.out_dir, e))?;
     match name {
+        "fig4" => super::fig4::run(o, log),
         "fig9" | "fig10" => fig9(o, log),
         "fig11" | "fig12" | "table3" | "fig13" | "fig14" => run_serial(name, o, log),
         other => Err(ExperimentError::Unknown(other.to_string())),

@@ -3,6 +3,9 @@
 //! [`crate::learn::run`].
 //!
 //! * [`adapt`]: the held-out evaluation of on-site adaptation (issue 6).
+//! * [`fig4`]: Fig. 4, DQN, GAIL and behaviour cloning on CartPole
+//!   ([`crate::cartpole`]), GAIL and BC from 30 pairs of a PPO expert,
+//!   with the paper's three claims tested over seeds.
 //! * [`figures`]: Fig. 9/10 (PCA of visited states with action arrows),
 //!   Fig. 11 (the four learners), Fig. 12 (tasks per meta-iteration),
 //!   Table 3 (tasks × expert trajectories), Fig. 13/14 (few and noisy
@@ -34,6 +37,7 @@
 pub mod adapt;
 pub mod adapt_guard;
 pub mod csvio;
+pub mod fig4;
 pub mod figures;
 pub mod generalise;
 pub mod identify;

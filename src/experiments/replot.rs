@@ -8,6 +8,7 @@
 //! | --- | --- |
 //! | `fig9_good_pca.png`, `fig10_poor_pca.png` | `fig9_pca.csv` (the states drawn, about 400 per policy), `fig9_pca_variance.csv` (explained variance; optional) |
 //! | `figN_steps.png`, `fig11_episodes.png` | `figN_steps.csv` / `fig11_episodes.csv` (mean and 95 % CI over seeds), `figN_runs.csv` (each seed's measured points, the seed count) |
+//! | `fig4.png` | `fig4.csv` (every seed's evaluation after every epoch) |
 //! | `adapt.png` | `adapt.csv` |
 //! | `generalise_return.png`, `generalise_failures.png` | `generalise.csv` |
 
@@ -19,6 +20,7 @@ use serde::Deserialize;
 use super::csvio::{self, CsvError};
 use super::plot::{line_plot, quiver_plot, with_seeds, Chart, PlotError, Series, FEW_SEEDS};
 use super::stats::mean_ci;
+use crate::cartpole::env::MAX_RETURN;
 use crate::learn::run::CurvePoint;
 
 /// Why a figure could not be redrawn; every variant names the file.
@@ -120,6 +122,9 @@ pub fn replot(dir: &Path) -> Result<Replotted, ReplotError> {
         if first(&png, dir.join(curve_csv(name, x)), &mut out) {
             out.drawn.push(learning_curve(dir, name, x, title)?);
         }
+    }
+    if first("fig4.png", dir.join(super::fig4::CSV), &mut out) {
+        out.drawn.push(fig4(dir)?);
     }
     if first("adapt.png", dir.join("adapt.csv"), &mut out) {
         out.drawn.push(adapt(dir)?);
@@ -274,6 +279,95 @@ pub fn learning_curve(
         note: curve_note(few, many),
         x_label: x_label.into(),
         y_label: "deterministic return (default scenario)".into(),
+        measured_x: false,
+    };
+    line_plot(&png, &chart, &series)?;
+    Ok(png)
+}
+
+/// One line of `fig4.csv` (by column position; the leading columns).
+#[derive(Deserialize)]
+struct Fig4Row {
+    learner: String,
+    seed: u64,
+    epoch: u64,
+    _env_steps: u64,
+    _train_return: f64,
+    eval_return: f64,
+    _eval_min: f64,
+    eval_episodes: u64,
+    _expert_return: f64,
+    demo_pairs: u64,
+    epoch_steps: u64,
+    _config_hash: String,
+    _code_revision: String,
+}
+
+/// `fig4.png` from `fig4.csv`: per learner, the mean greedy return over
+/// seeds after each epoch with its 95 % interval (Student's t) as a band,
+/// or each seed's curve where the seeds are few.
+pub fn fig4(dir: &Path) -> Result<PathBuf, ReplotError> {
+    let path = dir.join(super::fig4::CSV);
+    let (_, rows): (_, Vec<Fig4Row>) = csvio::read(&path, Some(&super::fig4::HEADER))?;
+    let Some(first) = rows.first() else {
+        return Err(data_err(&path, "no rows"));
+    };
+    let (episodes, pairs, steps) = (first.eval_episodes, first.demo_pairs, first.epoch_steps);
+    let mut series = Vec::new();
+    let (mut few, mut many) = (false, false);
+    for learner in ordered(rows.iter().map(|r| r.learner.as_str())) {
+        let mine: Vec<&Fig4Row> = rows.iter().filter(|r| r.learner == learner).collect();
+        let seeds = ordered_seeds(mine.iter().map(|r| r.seed));
+        let epochs: BTreeSet<u64> = mine.iter().map(|r| r.epoch).collect();
+        let points = epochs
+            .iter()
+            .map(|&e| {
+                let v: Vec<f64> = mine
+                    .iter()
+                    .filter(|r| r.epoch == e)
+                    .map(|r| r.eval_return)
+                    .collect();
+                let (m, lo, hi) = mean_ci(&v);
+                if seeds.len() <= FEW_SEEDS {
+                    (e as f64, m, m, m)
+                } else {
+                    // A return lies in [0, 500]; so does its mean, and the
+                    // band is cut there rather than drawn where no run can be.
+                    (e as f64, m, lo.max(0.0), hi.min(MAX_RETURN))
+                }
+            })
+            .collect();
+        let per_seed = if seeds.len() <= FEW_SEEDS {
+            few = true;
+            seeds
+                .iter()
+                .map(|&s| {
+                    mine.iter()
+                        .filter(|r| r.seed == s)
+                        .map(|r| (r.epoch as f64, r.eval_return))
+                        .collect()
+                })
+                .collect()
+        } else {
+            many = true;
+            Vec::new()
+        };
+        series.push(Series {
+            name: with_seeds(learner, seeds.len()),
+            points,
+            seeds: per_seed,
+        });
+    }
+    let png = dir.join("fig4.png");
+    let chart = Chart {
+        title: format!("Fig. 4: CartPole-v1, DQN against GAIL and BC from {pairs} expert pairs"),
+        note: format!(
+            "{}{}; greedy return, mean of {episodes} held-out episodes",
+            curve_note(few, many),
+            if many { " cut to [0, 500]" } else { "" }
+        ),
+        x_label: format!("epoch ({steps} env steps; BC: one pass over the {pairs} pairs)"),
+        y_label: "return (max 500)".into(),
         measured_x: false,
     };
     line_plot(&png, &chart, &series)?;
