@@ -91,6 +91,9 @@ fn gymnasium_episodes_replay_bit_for_bit() {
         }
     }
     // The fixture covers every way an episode ends.
-    assert!(angle >= 3 && position >= 2 && truncated >= 1, "{angle} {position} {truncated}");
+    assert!(
+        angle >= 3 && position >= 2 && truncated >= 1,
+        "{angle} {position} {truncated}"
+    );
     assert!(steps > 1000, "{steps}");
 }
