@@ -22,7 +22,9 @@
 //! * GAIL's training is more stable: among the evaluations after a seed's
 //!   first 500, the fraction below 500.
 //! * BC on the 30 pairs does worse than DQN: the mean evaluation return
-//!   over the last [`LAST_EPOCHS`] epochs.
+//!   over the last [`LAST_EPOCHS`] epochs, and epochs to 500 as above (the
+//!   paper says BC fails "to deduce the optimal strategy"; a learner can
+//!   reach it and lose it again, so both are tested).
 //!
 //! A claim is *reproduced* when the test finds the paper's direction at
 //! p < 0.05, *contradicted* when it finds the opposite one, and *not
@@ -56,8 +58,10 @@ pub const LAST_EPOCHS: usize = 10;
 
 /// The CSV of every evaluated point.
 pub const CSV: &str = "fig4.csv";
-/// The CSV of the per-learner figures and the tests.
+/// The CSV of the per-learner figures.
 pub const SUMMARY_CSV: &str = "fig4_summary.csv";
+/// The CSV of the tests of the paper's claims.
+pub const TESTS_CSV: &str = "fig4_tests.csv";
 
 /// `fig4.csv`'s header.
 pub const HEADER: [&str; 13] = [
@@ -247,7 +251,8 @@ pub fn final_return(curve: &[CurvePoint]) -> f64 {
         / n as f64
 }
 
-/// The verdict of a test of "a is smaller than b" (`smaller`) or larger.
+/// The verdict of a test of "a is smaller than b" (`smaller`) or larger
+/// (a reproduced claim is a difference in its direction at p < 0.05).
 pub fn verdict(w: &Welch, smaller: bool) -> &'static str {
     // NaN p (no test possible) is no detection.
     if w.p.is_nan() || w.p >= 0.05 {
@@ -440,7 +445,26 @@ fn summarise(
             welch(&fin("BC"), &fin("DQN")),
             true,
         ),
+        (
+            "BC reaches 500 later than DQN (or never)",
+            welch(&to_max("BC"), &to_max("DQN")),
+            false,
+        ),
     ];
+    r.files.push(csvio::write(
+        &dir.join(TESTS_CSV),
+        &["claim", "difference", "welch_t", "df", "p", "verdict"],
+        tests.iter().map(|(what, w, smaller)| {
+            (
+                what,
+                Fixed::<2>(w.diff),
+                Fixed::<3>(w.t),
+                Fixed::<1>(w.df),
+                Fixed::<4>(w.p),
+                verdict(w, *smaller),
+            )
+        }),
+    )?);
     r.lines.push(
         "| paper's claim | difference (first − second) | Welch t | df | p | verdict |".into(),
     );
