@@ -317,7 +317,8 @@ mod tests {
         // 1.96 at very many df: p ≈ 0.05.
         let p = reg_inc_beta(5e5, 0.5, 1e6 / (1e6 + 1.96 * 1.96));
         assert!((p - 0.05).abs() < 1e-3, "{p}");
-        // Two samples (R: t.test(c(1,2,3), c(4,5,6)): t = -3.6742, df = 4, p = 0.02131).
+        // Two samples: by hand t = -3.6742, df = 4; p = 0.02131 from a
+        // numerical integration of the t density (4 df) beyond |t|.
         let w = welch(&[1.0, 2.0, 3.0], &[4.0, 5.0, 6.0]);
         assert!((w.t + 3.6742).abs() < 1e-3, "{w:?}");
         assert!((w.df - 4.0).abs() < 1e-9, "{w:?}");
