@@ -199,21 +199,21 @@ fn error_chains_print_each_cause_once() {
 }
 
 /// `eval --guard`: the guarded policy flies the same episodes with AUTO's
-/// planner on the model flying its recoveries (seed 1009 of heavy is a
+/// planner on the model flying its recoveries (seed 1045 of heavy is a
 /// throw the meta-policy crashes alone and survives guarded); a guard on a
 /// randomized scenario, on AUTO itself or on an unknown scenario is refused
 /// by `eval` and `fly` alike, before anything flies.
 #[test]
 fn a_guard_saves_a_throw_and_bad_guards_are_refused() {
     let _machine = shared();
-    let args = ["--scenario", "heavy", "--episodes", "2", "--seed", "1009"];
+    let args = ["--scenario", "heavy", "--episodes", "2", "--seed", "1045"];
     let mut alone = vec!["--policy", "policies/meta.json"];
     alone.extend_from_slice(&args);
     let a = eval_json(&alone);
     let mut guarded = alone.clone();
     guarded.extend_from_slice(&["--guard", "heavy"]);
     let g = eval_json(&guarded);
-    assert_eq!(a["failed_seeds"], serde_json::json!([1009]), "{a}");
+    assert_eq!(a["failed_seeds"], serde_json::json!([1045]), "{a}");
     assert_eq!(g["failed_seeds"], serde_json::json!([]), "{g}");
     assert_eq!(g["guard"], "heavy");
     assert!(a["guard"].is_null(), "{a}");

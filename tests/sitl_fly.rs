@@ -186,7 +186,7 @@ fn a_history_policy_flies_the_sitl_in_lockstep() {
 }
 
 /// `fly --guard heavy`: on a throw of the heavy SITL that the shipped
-/// meta-policy crashes alone (seed 1009, as `metafly eval` has it), AUTO's
+/// meta-policy crashes alone (seed 1045, as `metafly eval` has it), AUTO's
 /// planner on the heavy model flies the recovery over MAVLink and the
 /// flight reaches its target.
 #[test]
@@ -209,7 +209,7 @@ fn a_guarded_policy_survives_over_mavlink_a_throw_it_crashes_alone() {
             "--scenario",
             "heavy",
             "--seed",
-            "1009",
+            "1045",
         ]);
         let status = fly.wait(LONG);
         assert!(status.success(), "{status}: {}", fly.stderr());
