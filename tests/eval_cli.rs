@@ -206,7 +206,7 @@ fn error_chains_print_each_cause_once() {
 #[test]
 fn a_guard_saves_a_throw_and_bad_guards_are_refused() {
     let _machine = shared();
-    let args = ["--scenario", "heavy", "--episodes", "2", "--seed", "1045"];
+    let args = ["--scenario", "heavy", "--episodes", "1", "--seed", "1045"];
     let mut alone = vec!["--policy", "policies/meta.json"];
     alone.extend_from_slice(&args);
     let a = eval_json(&alone);

@@ -1273,8 +1273,17 @@ impl Adapter {
         let n = s.obs.len();
         // The window ends here; the means, if any, follow it.
         let w_end = OBS_DIM + h * E;
-        let mut empty = vec![0.0; d];
-        crate::policy::History::new(self.history).features(&[0.0; OBS_DIM], &mut empty);
+        // The means (drone2d-hist/2) end here; magnified errors, if any,
+        // follow them (drone2d-hist/3).
+        let m_end = w_end + if self.history.mean { ACT_DIM } else { 0 };
+        let spec = self.history;
+        // What a history with no past gives at `obs`: padding in the window
+        // and means, the magnified errors of `obs` itself.
+        let empty_at = |obs: &Obs| {
+            let mut e = vec![0.0; d];
+            crate::policy::History::new(spec).features(obs, &mut e);
+            e
+        };
         let rows: Vec<&[f64]> = s.inputs.chunks_exact(d).collect();
         let name = |k: usize| {
             if k < n {
@@ -1291,6 +1300,13 @@ impl Adapter {
             if row[..OBS_DIM] != obs[..] {
                 return Err(format!("{}: does not start with its observation", name(k)));
             }
+            let empty = empty_at(obs);
+            if row[m_end..] != empty[m_end..] {
+                return Err(format!(
+                    "{}: its magnified errors are not its observation's",
+                    name(k)
+                ));
+            }
             if k == 0 || h == 0 {
                 return Ok(());
             }
@@ -1302,8 +1318,8 @@ impl Adapter {
                     .all(|i| newest[OBS_DIM + i] == f64::from(prev_a[i].clamp(-1.0, 1.0)))
                 && row[OBS_DIM + E..w_end] == prev[OBS_DIM..w_end - E];
             // A reset also forgets the means (drone2d-hist/2).
-            let reset =
-                row[OBS_DIM..w_end].chunks_exact(E).all(is_pad) && row[w_end..] == empty[w_end..];
+            let reset = row[OBS_DIM..w_end].chunks_exact(E).all(is_pad)
+                && row[w_end..m_end] == empty[w_end..m_end];
             if continued || reset {
                 Ok(())
             } else {
@@ -2115,7 +2131,14 @@ mod tests {
             last_obs: *last_obs,
             last_input: vec![],
         };
-        for (bad, k) in [(shifted, 1), (missing, 0), (short, 0)] {
+        let mut cases = vec![(shifted, 1), (missing, 0), (short, 0)];
+        if spec.zoom {
+            // A row whose magnified errors are another observation's.
+            let mut zoomed = segs.clone();
+            zoomed[1].inputs[2 * d - 1] += 0.5;
+            cases.push((zoomed, 1));
+        }
+        for (bad, k) in cases {
             match ad.inner_step(&bad) {
                 Err(AdaptError::BadSegment { segment, what, .. }) => {
                     assert_eq!(segment, k, "{what}")
@@ -2128,9 +2151,14 @@ mod tests {
 
     #[test]
     fn a_history_policy_adapts_offline_and_keeps_its_history() {
-        // Both layouts: drone2d-hist/2's rows end with the mean action,
-        // which the segment check must accept as flown.
-        for spec in [HistorySpec::new(4), HistorySpec::with_mean(4)] {
+        // Every layout: drone2d-hist/2's rows end with the mean action and
+        // drone2d-hist/3's with the magnified errors after it, which the
+        // segment check must accept as flown.
+        for spec in [
+            HistorySpec::new(4),
+            HistorySpec::with_mean(4),
+            HistorySpec::with_zoom(4),
+        ] {
             adapts_offline_and_keeps(spec);
         }
     }
