@@ -53,6 +53,7 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
 use crate::control::{Auto, Cascade, Controller, ObsPilot};
+use crate::experiments::csvio::Fixed;
 use crate::policy::Policy;
 use crate::sim::env::{python_draws, Env, EnvLanes, Phase};
 use crate::sim::obs::FrameState;
@@ -794,25 +795,34 @@ impl LabelSet {
     /// The CSV text: `# scenario: <name>`, the notes as `# ` lines, the
     /// header, one row per seed ascending.
     pub fn to_csv(&self) -> String {
+        // The `#` lines are not CSV records (a note's commas must stay
+        // unquoted for the reader), so only the table goes through the
+        // writer.
         let mut s = format!("# scenario: {}\n", self.scenario);
         for n in &self.notes {
             s += &format!("# {n}\n");
         }
-        s += CSV_HEADER;
-        s.push('\n');
-        for l in self.labels.values() {
-            s += &format!(
-                "{},{},{},{},{},{:.2},{:.2}\n",
-                l.seed,
-                l.survivable,
-                l.proof.as_csv(),
-                l.steps,
-                l.best.steps,
-                l.best.floor_clearance_px,
-                l.best.box_clearance_px
-            );
-        }
-        s
+        let mut w = csv::WriterBuilder::new()
+            .has_headers(false)
+            .from_writer(s.into_bytes());
+        let mut table = || -> Result<(), csv::Error> {
+            w.write_record(CSV_HEADER.split(','))?;
+            for l in self.labels.values() {
+                w.serialize((
+                    l.seed,
+                    l.survivable,
+                    l.proof.as_csv(),
+                    l.steps,
+                    l.best.steps,
+                    Fixed::<2>(l.best.floor_clearance_px),
+                    Fixed::<2>(l.best.box_clearance_px),
+                ))?;
+            }
+            Ok(())
+        };
+        table().expect("writing CSV into memory cannot fail");
+        let bytes = w.into_inner().expect("an in-memory CSV flushes");
+        String::from_utf8(bytes).expect("the CSV of UTF-8 fields is UTF-8")
     }
 
     /// Parses [`LabelSet::to_csv`]'s format; `origin` names the source in errors.
@@ -1268,6 +1278,27 @@ mod tests {
         let back = LabelSet::parse(&s.to_csv(), "test").unwrap();
         assert_eq!(back, s);
         assert_eq!(back.unsurvivable(), vec![2]);
+    }
+
+    #[test]
+    fn the_shipped_labels_are_written_back_byte_for_byte() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/results");
+        let mut seen = 0;
+        for e in std::fs::read_dir(&dir).unwrap() {
+            let p = e.unwrap().path();
+            let name = p.file_name().unwrap().to_string_lossy().into_owned();
+            if !(name.starts_with("recoverable_") && name.ends_with(".csv")) {
+                continue;
+            }
+            let text = std::fs::read_to_string(&p).unwrap();
+            let set = LabelSet::parse(&text, &name).unwrap();
+            assert!(
+                set.to_csv() == text,
+                "{name} is not written back as shipped"
+            );
+            seen += 1;
+        }
+        assert!(seen > 0, "no recoverable_*.csv in {}", dir.display());
     }
 
     #[test]
