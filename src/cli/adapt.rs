@@ -11,46 +11,39 @@
 //! alternately, and the better is kept (`learn::adapt::choose`) and written
 //! atomically to `--out` (never the input file).
 //!
-//! The sequence is the library's `learn::adapt::Session`; this file only
-//! carries out its orders over the link (collection by
-//! `learn::adapt::Collector`, scoring by `companion::score::Scorer`) or, with
-//! `--offline`, hands it to `learn::adapt::drive_offline`, and prints.
+//! The sequence is the library's `learn::adapt::Session`, flown over the
+//! link by `io::adapt::Online` or, with `--offline`, by
+//! `learn::adapt::drive_offline`; what is printed and the `--json` summary
+//! are built by `learn::adapt::report`. This file turns the flags into
+//! their configuration and prints.
 //!
 //! Exit codes: 0 done; 1 link lost (the input policy is kept, nothing is
 //! written, what was collected is reported); 2 bad arguments, refused
 //! inputs or a diverged adaptation; 130 interrupted (nothing written).
 
-use std::cell::{Cell, RefCell};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
-use std::time::Instant;
 
 use anyhow::{Context, Result};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 
-use metafly::companion::score::Scorer;
-use metafly::companion::{
-    Companion, CompanionConfig, Event, HandBack, OnShutdown, Pilot, SafetyEnvelope,
-};
+use metafly::companion::{CompanionConfig, OnShutdown, Pilot, SafetyEnvelope};
+use metafly::io::adapt::{Online, OnlineConfig, Report, Stopped};
 use metafly::io::url::DEFAULT_COMPANION;
-use metafly::io::{Connection, Driver, IoError, Link, Note, Shutdown};
+use metafly::io::Connection;
+use metafly::learn::adapt::report::{self, Row, Summary, RATE_HZ};
 use metafly::learn::adapt::{
-    check_demos_for_history, drive_offline, AdaptConfig, Choice, Collector, Finished,
-    InnerStepReport, Order, Segment, Session, SessionConfig, Trainable,
+    check_demos_for_history, drive_offline, AdaptConfig, Choice, Finished, Session, SessionConfig,
+    Trainable,
 };
 use metafly::learn::demos::Demos;
-use metafly::learn::eval::{EpisodeOutcome, EvalSummary};
-use metafly::mav::proto::AckResult;
 use metafly::mav::tlog::TlogWriter;
 use metafly::mav::LinkStats;
-use metafly::policy::{HistorySpec, PolicyFile};
+use metafly::policy::PolicyFile;
 
 use super::fly::{runtime, seconds};
 use super::link_opts;
-
-/// States per second of flight (the contract's 60 Hz).
-const RATE_HZ: f64 = 60.0;
 
 #[derive(Args, Debug)]
 pub struct AdaptArgs {
@@ -208,105 +201,6 @@ fn setup(a: &AdaptArgs) -> Result<Setup> {
     })
 }
 
-// ---------------------------------------------------------------------------
-// The report.
-
-#[derive(Clone, Debug, serde::Serialize)]
-struct Row {
-    policy: &'static str,
-    mean_return: f64,
-    arrival_rate: f64,
-    failure_rate: f64,
-    flights: usize,
-    flight_s: f64,
-}
-
-impl Row {
-    fn new(policy: &'static str, e: &EvalSummary, flight_steps: u64) -> Row {
-        Row {
-            policy,
-            mean_return: e.mean_return,
-            arrival_rate: e.arrival_rate,
-            failure_rate: e.failure_rate,
-            flights: e.episodes,
-            flight_s: flight_steps as f64 / RATE_HZ,
-        }
-    }
-}
-
-#[derive(serde::Serialize)]
-struct Summary<'a> {
-    mode: &'a str,
-    policy: String,
-    demos: String,
-    demo_pairs: usize,
-    out: Option<String>,
-    kept: Option<Choice>,
-    inner_steps: &'a [InnerStepReport],
-    adaptation_flight_s: f64,
-    adaptation_pairs: u64,
-    segments: usize,
-    compute_s: f64,
-    evaluation: &'a [Row],
-    stopped: &'a str,
-    envelope_trips: u64,
-    link: Option<LinkStats>,
-    /// The vehicle model identified from the flight (the adapted file's
-    /// guard), why there is none, or null without identification.
-    guard: serde_json::Value,
-}
-
-/// The identification of a finished session: a status line and its JSON.
-fn guard_report(f: &Finished) -> (Option<String>, serde_json::Value) {
-    match &f.identified {
-        None => (None, serde_json::Value::Null),
-        Some(Ok(id)) => {
-            let d = &id.dynamics;
-            let line = format!(
-                "vehicle identified from {} steps of the flight: thrust/mass rear {:.3} front {:.3} (nominal 1), wind/mass ({:.1}, {:.1}), motor lag {:.1} ms, residual {:.5}; the adapted file is guarded with it",
-                id.samples,
-                d.motor_gain[0] / d.mass_scale,
-                d.motor_gain[1] / d.mass_scale,
-                d.wind[0] / d.mass_scale,
-                d.wind[1] / d.mass_scale,
-                1e3 * d.motor_lag_s,
-                id.residual
-            );
-            let v = serde_json::json!({
-                "dynamics": d,
-                "samples": id.samples,
-                "residual": id.residual,
-            });
-            (Some(line), v)
-        }
-        Some(Err(e)) => (
-            Some(format!("no new guard: {e}")),
-            serde_json::json!({ "refused": e.to_string() }),
-        ),
-    }
-}
-
-fn print_table(rows: &[Row], flight_s: f64, pairs: u64, compute_s: f64, steps: usize) {
-    eprintln!(
-        "{:<10} {:>10} {:>9} {:>9} {:>8} {:>10}",
-        "policy", "return", "arrival", "failures", "flights", "flight s"
-    );
-    for r in rows {
-        eprintln!(
-            "{:<10} {:>10.1} {:>8.0}% {:>8.0}% {:>8} {:>10.1}",
-            r.policy,
-            r.mean_return,
-            100.0 * r.arrival_rate,
-            100.0 * r.failure_rate,
-            r.flights,
-            r.flight_s
-        );
-    }
-    eprintln!(
-        "adaptation: {steps} inner steps, {flight_s:.1} s of flight ({pairs} pairs), compute {compute_s:.2} s"
-    );
-}
-
 fn bar(k: u32, quiet: bool) -> ProgressBar {
     if quiet {
         return ProgressBar::hidden();
@@ -330,33 +224,6 @@ fn say(b: &ProgressBar, line: String) {
     }
 }
 
-fn step_line(r: &InnerStepReport) -> String {
-    format!(
-        "step {}: {} pairs in {} segments ({} terminal), D loss {:.3}, GAIL reward {:.3}, KL {:.4}, BC {:.4}{}, {:.2} s",
-        r.step,
-        r.samples,
-        r.segments,
-        r.terminal_segments,
-        r.disc_loss,
-        r.mean_gail_reward,
-        r.approx_kl,
-        r.bc_loss,
-        if r.rolled_back {
-            format!(
-                ", ROLLED BACK ({})",
-                r.rollback_reason.as_deref().unwrap_or("?")
-            )
-        } else {
-            String::new()
-        },
-        r.compute_s
-    )
-}
-
-fn save(file: &PolicyFile, out: &Path) -> Result<()> {
-    super::common::save_policy(file, out).with_context(|| format!("--out {}", out.display()))
-}
-
 pub fn run(a: AdaptArgs) -> Result<ExitCode> {
     let s = setup(&a)?;
     if a.offline {
@@ -371,46 +238,37 @@ pub fn run(a: AdaptArgs) -> Result<ExitCode> {
     }
 }
 
-fn session_config(a: &AdaptArgs, s: &Setup) -> SessionConfig {
-    SessionConfig {
+fn session(a: &AdaptArgs, s: &Setup) -> Result<Session> {
+    let cfg = SessionConfig {
         steps_per_inner: s.steps_per_inner,
         eval_flights: a.eval_flights,
         seed: a.seed,
         identify: !a.no_guard,
-    }
+    };
+    Ok(Session::new(&s.policy, &s.demos, s.cfg.clone(), cfg)?)
 }
 
-/// The table and the kept file of a finished session; `on` says where it
-/// was evaluated.
+/// Prints the table of a finished session and writes the kept file; `on`
+/// says where it was evaluated.
 fn conclude(s: &Setup, f: &Finished, on: &str) -> Result<(Vec<Row>, Choice)> {
-    let (Some(before), Some(after), Some(kept)) = (&f.original_eval, &f.adapted_eval, f.kept)
-    else {
+    let Some((rows, kept)) = report::evaluation(f) else {
         anyhow::bail!("the adaptation session ended without its evaluation");
     };
-    if let Some(line) = guard_report(f).0 {
+    if let Some(line) = report::guard_report(f).0 {
         eprintln!("{line}");
     }
-    let rows = vec![
-        Row::new("original", before, f.eval_steps[0]),
-        Row::new("adapted", after, f.eval_steps[1]),
-    ];
-    print_table(
-        &rows,
-        f.pairs as f64 / RATE_HZ,
-        f.pairs,
-        f.compute_s,
-        f.reports.len(),
-    );
-    save(f.kept_policy(&s.policy), &s.out)?;
-    eprintln!(
-        "kept the {} policy{on}: {}",
-        if kept == Choice::Adapted {
-            "adapted"
-        } else {
-            "original"
-        },
-        s.out.display()
-    );
+    for line in report::table(&rows, f) {
+        eprintln!("{line}");
+    }
+    let out = &s.out;
+    super::common::save_policy(f.kept_policy(&s.policy), out)
+        .with_context(|| format!("--out {}", out.display()))?;
+    let which = if kept == Choice::Adapted {
+        "adapted"
+    } else {
+        "original"
+    };
+    eprintln!("kept the {which} policy{on}: {}", out.display());
     Ok((rows, kept))
 }
 
@@ -420,42 +278,35 @@ fn print_json(
     s: &Setup,
     f: &Finished,
     mode: &str,
-    (rows, kept): (Vec<Row>, Choice),
-    envelope_trips: u64,
+    (rows, kept): &(Vec<Row>, Choice),
+    trips: u64,
     link: Option<LinkStats>,
 ) -> Result<()> {
-    let sum = Summary {
+    let (policy, demos) = (a.policy.display(), a.demos.display());
+    let out = s.out.display().to_string();
+    let n = s.demos.pairs.len();
+    let sum = Summary::new(
         mode,
-        policy: a.policy.display().to_string(),
-        demos: a.demos.display().to_string(),
-        demo_pairs: s.demos.pairs.len(),
-        out: Some(s.out.display().to_string()),
-        kept: Some(kept),
-        inner_steps: &f.reports,
-        adaptation_flight_s: f.pairs as f64 / RATE_HZ,
-        adaptation_pairs: f.pairs,
-        segments: f.segments,
-        compute_s: f.compute_s,
-        evaluation: &rows,
-        stopped: "done",
-        envelope_trips,
+        policy.to_string(),
+        demos.to_string(),
+        n,
+        out,
+        f,
+        (rows, *kept),
+        trips,
         link,
-        guard: guard_report(f).1,
-    };
+    );
     println!("{}", serde_json::to_string(&sum)?);
     Ok(())
 }
-
-// ---------------------------------------------------------------------------
-// Offline: the in-process SITL core.
 
 fn offline(a: &AdaptArgs, s: Setup) -> Result<ExitCode> {
     let name = a.scenario.as_deref().unwrap_or("default");
     let scenario = super::bench::scenario_arg(name).context("--scenario")?;
     let b = bar(a.steps, a.quiet);
-    let mut session = Session::new(&s.policy, &s.demos, s.cfg.clone(), session_config(a, &s))?;
+    let mut session = session(a, &s)?;
     drive_offline(&mut session, &scenario, a.eval_seed, |r, _| {
-        say(&b, step_line(r));
+        say(&b, report::step_line(r));
         b.inc(1);
     })?;
     b.finish_and_clear();
@@ -466,149 +317,19 @@ fn offline(a: &AdaptArgs, s: Setup) -> Result<ExitCode> {
     );
     let concluded = conclude(&s, &f, &on)?;
     if a.json {
-        print_json(a, &s, &f, "offline", concluded, 0, None)?;
+        print_json(a, &s, &f, "offline", &concluded, 0, None)?;
     }
     Ok(ExitCode::SUCCESS)
 }
 
-// ---------------------------------------------------------------------------
-// Online: over MAVLink.
-
-struct Online {
-    driver: Driver<Companion>,
-    /// The signing timestamp file's keeper, with `--sign-timestamp-file`.
-    keeper: Option<link_opts::TimestampKeeper>,
-    shutdown: Shutdown,
-    quiet: bool,
-    trips: u64,
-}
-
-/// How a driver run ended.
-enum Ended {
-    /// The phase's goal was met.
-    Done,
-    Interrupted,
-    LinkLost(IoError),
-}
-
-impl Online {
-    /// Runs the driver until `goal` resolves or `handle` (which sees every
-    /// event) returns true — then the companion hands back and stops — or
-    /// a signal, or a link failure.
-    async fn run(
-        &mut self,
-        goal: impl std::future::Future<Output = ()>,
-        mut handle: impl FnMut(&Event) -> bool,
-    ) -> Result<Ended> {
-        let reached = tokio::sync::Notify::new();
-        let reached_flag = Cell::new(false);
-        let quiet = self.quiet;
-        let trips = Cell::new(0u64);
-        let on = |n: Note<'_, Event>, link: &LinkStats| {
-            let Note::Event(e) = n else {
-                if let Note::Link { what, .. } = n {
-                    eprintln!("link: {what}");
-                }
-                return;
-            };
-            match &e {
-                Event::Status(s) if !quiet => eprintln!("{}", s.line(Some(link))),
-                Event::VehicleFound { sysid, compid } => {
-                    eprintln!("vehicle {sysid}:{compid} heard")
-                }
-                Event::CommandAck { command, result } if *result != AckResult::Accepted => {
-                    eprintln!("vehicle refused command {command}: {result:?}")
-                }
-                Event::HandedBack(HandBack::Envelope(t)) => {
-                    trips.set(trips.get() + 1);
-                    eprintln!("safety envelope: {t}: control handed back to AUTO")
-                }
-                Event::ControlResumed => eprintln!("safety envelope: control taken again"),
-                Event::LinkLost => eprintln!("link lost: no fresh state"),
-                Event::LinkRestored => eprintln!("link restored"),
-                _ => {}
-            }
-            if handle(&e) && !reached_flag.get() {
-                reached_flag.set(true);
-                reached.notify_one();
-            }
-        };
-        let shutdown = self.shutdown.clone();
-        let stop = async {
-            tokio::select! {
-                _ = shutdown.wait() => {}
-                _ = goal => {}
-                _ = reached.notified() => {}
-            }
-        };
-        let r = match self.keeper.as_mut() {
-            // The timestamp reservation is renewed while frames are signed.
-            Some(k) => tokio::select! {
-                r = self.driver.run(stop, on) => r,
-                _ = k.keep() => unreachable!("keep never returns"),
-            },
-            None => self.driver.run(stop, on).await,
-        };
-        self.trips += trips.get();
-        match r {
-            Err(e @ (IoError::NoPeer { .. } | IoError::PeerSilent { .. })) => {
-                Ok(Ended::LinkLost(e))
-            }
-            Err(e) => Err(e.into()),
-            Ok(_) if self.shutdown.fired() => Ok(Ended::Interrupted),
-            Ok(_) => Ok(Ended::Done),
-        }
-    }
-
-    fn restart(&mut self, pilot: Pilot) {
-        self.driver.endpoint_mut().restart(Instant::now(), pilot);
-    }
-
-    /// Lets the vehicle finish its episode on its own controller.
-    async fn wait_disarmed(&mut self) -> Result<Ended> {
-        self.restart(Pilot::Vehicle { arm: false });
-        if self.driver.endpoint().status().armed != Some(true) {
-            return Ok(Ended::Done);
-        }
-        self.run(std::future::pending(), |e| {
-            matches!(e, Event::VehicleMode { armed: false, .. })
-        })
-        .await
-    }
-
-    /// Flies the installed sampler until `budget` transitions are in:
-    /// the segments, or how the run ended early and what it had collected.
-    async fn collect(
-        &mut self,
-        budget: usize,
-        history: HistorySpec,
-    ) -> Result<Result<Vec<Segment>, (Ended, u64)>> {
-        let mut c = Collector::with_history(budget, history);
-        let ended = self
-            .run(std::future::pending(), |e| {
-                c.on_event(e);
-                c.full()
-            })
-            .await?;
-        Ok(match ended {
-            Ended::Done => Ok(c.take()),
-            other => Err((other, c.steps as u64)),
-        })
-    }
-}
-
 async fn online(a: &AdaptArgs, s: Setup) -> Result<ExitCode> {
     let timeout = seconds("--timeout", a.timeout)?;
-    let envelope = if a.no_envelope {
-        None
-    } else {
-        Some(SafetyEnvelope {
-            margin_m: a.envelope_margin,
-            tilt_limit_rad: a.tilt_limit_deg.to_radians(),
-            ..SafetyEnvelope::default()
-        })
-    };
-    let ccfg = CompanionConfig {
+    let envelope = (!a.no_envelope).then(|| SafetyEnvelope {
+        margin_m: a.envelope_margin,
+        tilt_limit_rad: a.tilt_limit_deg.to_radians(),
+        ..SafetyEnvelope::default()
+    });
+    let companion = CompanionConfig {
         vehicle_sysid: (a.sysid != 0).then_some(a.sysid),
         episodes: u32::MAX,
         lockstep: a.lockstep,
@@ -618,170 +339,79 @@ async fn online(a: &AdaptArgs, s: Setup) -> Result<ExitCode> {
         envelope,
         ..CompanionConfig::default()
     };
-    ccfg.validate().context("safety envelope")?;
+    companion.validate().context("safety envelope")?;
     let tlog = a
         .tlog
         .as_ref()
-        .map(|p| TlogWriter::create(p).context("--tlog"))
-        .transpose()?;
-    let mut session = Session::new(&s.policy, &s.demos, s.cfg.clone(), session_config(a, &s))?;
-    // The companion starts out flying the first inner step's sampler.
-    let Some(Order::Collect {
-        sampler, budget, ..
-    }) = session.poll()
-    else {
-        anyhow::bail!("an adaptation session starts with a flight");
-    };
-    let history = s.policy.history();
-    let own_sysid = ccfg.vehicle_sysid.unwrap_or(1);
-    let signing = a.signing.to_config()?;
-    let companion = Companion::new(ccfg, sampler).context("companion")?;
-    let link = Link::open(&a.connect).await?;
-    let bound = link
-        .local_addr()
-        .map_or(String::new(), |l| format!(" (local {l})"));
-    eprintln!(
-        "metafly adapt: {}{bound}, policy {}, {} demo pairs, {} inner steps of {:.1} s flight",
-        a.connect,
-        a.policy.display(),
-        s.demos.pairs.len(),
-        a.steps,
-        s.steps_per_inner as f64 / RATE_HZ
-    );
-    let (driver, keeper) =
-        link_opts::companion_driver(companion, own_sysid, signing.as_ref(), link, tlog, timeout)?;
-    let mut on = Online {
-        driver,
-        keeper,
-        shutdown: Shutdown::on_signals(),
+        .map(|p| TlogWriter::create(p).context("--tlog"));
+    let tlog = tlog.transpose()?;
+    let mut session = session(a, &s)?;
+    let cfg = OnlineConfig {
+        connect: a.connect.clone(),
+        companion,
+        signing: a.signing.to_config()?,
+        tlog,
+        timeout,
         quiet: a.quiet,
-        trips: 0,
+        history: s.policy.history(),
     };
+    let opened = |local: Option<std::net::SocketAddr>| {
+        let bound = local.map_or(String::new(), |l| format!(" (local {l})"));
+        eprintln!(
+            "metafly adapt: {}{bound}, policy {}, {} demo pairs, {} inner steps of {:.1} s flight",
+            a.connect,
+            a.policy.display(),
+            s.demos.pairs.len(),
+            a.steps,
+            s.steps_per_inner as f64 / RATE_HZ
+        );
+    };
+    let mut on = Online::open(cfg, &mut session, opened, link_opts::warn_unpersisted).await?;
     let b = bar(a.steps, a.quiet);
-
-    // What to say and do when the run stops early.
-    let stop_early = |why: Ended, steps_done: usize, pairs: u64| -> ExitCode {
+    let mut report = |r: Report<'_>| match r {
+        Report::Line(l) => eprintln!("{l}"),
+        Report::Flying => b.set_message("flying"),
+        Report::Computing => b.set_message("computing"),
+        Report::Stepped(r) => {
+            say(&b, report::step_line(r));
+            b.inc(1);
+        }
+        Report::Evaluating => {
+            b.finish_and_clear();
+            eprintln!(
+                "evaluating: {} whole episodes each for the original and the adapted policy",
+                a.eval_flights
+            );
+        }
+    };
+    if let Some(e) = on.adapt(&mut session, &mut report).await? {
         b.finish_and_clear();
         let what = format!(
-            "{steps_done} of {} inner steps done, {pairs} pairs ({:.1} s of flight) collected",
+            "{} of {} inner steps done, {} pairs ({:.1} s of flight) collected",
+            e.steps_done,
             a.steps,
-            pairs as f64 / RATE_HZ
+            e.pairs,
+            e.pairs as f64 / RATE_HZ
         );
-        match why {
-            Ended::LinkLost(e) => {
+        return Ok(match e.why {
+            Stopped::LinkLost(e) => {
                 eprintln!("error: {e}; adaptation stopped: {what}; the input policy is kept, nothing written");
                 ExitCode::from(1)
             }
-            _ => {
+            Stopped::Interrupted => {
                 eprintln!("interrupted: {what}; the input policy is untouched, nothing written");
                 ExitCode::from(130)
             }
-        }
-    };
-
-    // Fly, learn while the vehicle holds on its own controller, fly
-    // again; then evaluate. The first sampler is already the companion's.
-    let mut flight_budget = Some(budget);
-    loop {
-        if let Some(budget) = flight_budget.take() {
-            b.set_message("flying");
-            match on.collect(budget, history).await? {
-                Ok(segments) => session.collected(segments),
-                Err((why, n)) => {
-                    let pairs = session.pairs() + n;
-                    return Ok(stop_early(why, session.reports().len(), pairs));
-                }
-            }
-            continue;
-        }
-        let Some(order) = session.poll() else {
-            anyhow::bail!("the adaptation session waits for an answer it was not given");
-        };
-        match order {
-            Order::Collect {
-                sampler, budget, ..
-            } => {
-                on.driver.endpoint_mut().set_policy(sampler);
-                on.restart(Pilot::Policy);
-                flight_budget = Some(budget);
-            }
-            Order::Compute(work) => {
-                b.set_message("computing");
-                let job = tokio::task::spawn_blocking(move || work.run());
-                on.restart(Pilot::Vehicle { arm: false });
-                let result = RefCell::new(None);
-                let goal = async {
-                    if let Ok(c) = job.await {
-                        *result.borrow_mut() = Some(c);
-                    }
-                };
-                let ended = on.run(goal, |_| false).await?;
-                if !matches!(ended, Ended::Done) {
-                    return Ok(stop_early(ended, session.reports().len(), session.pairs()));
-                }
-                let Some(c) = result.into_inner() else {
-                    anyhow::bail!("the adaptation thread ended without a result");
-                };
-                let r = session.computed(c)?;
-                say(&b, step_line(r));
-                b.inc(1);
-            }
-            Order::Evaluate { flight, policy, .. } => {
-                if flight == 0 {
-                    b.finish_and_clear();
-                    eprintln!(
-                        "evaluating: {} whole episodes each for the original and the adapted policy",
-                        a.eval_flights
-                    );
-                }
-                // The vehicle finishes its episode on its own controller
-                // before a new one starts under ours.
-                match on.wait_disarmed().await? {
-                    Ended::Done => {}
-                    other => {
-                        return Ok(stop_early(other, session.reports().len(), session.pairs()))
-                    }
-                }
-                on.driver.endpoint_mut().set_policy(policy);
-                on.restart(Pilot::Policy);
-                let mut sc = Scorer::default();
-                let ended = on
-                    .run(std::future::pending(), |e| {
-                        sc.on_event(e);
-                        !sc.outcomes.is_empty()
-                    })
-                    .await?;
-                if !matches!(ended, Ended::Done) {
-                    return Ok(stop_early(ended, session.reports().len(), session.pairs()));
-                }
-                let o = EpisodeOutcome {
-                    seed: (flight / 2) as u64,
-                    ..sc.outcomes[0]
-                };
-                session.evaluated(o, sc.steps);
-            }
-            Order::Done => break,
-        }
-    }
-    if on.shutdown.fired() {
-        return Ok(stop_early(
-            Ended::Interrupted,
-            session.reports().len(),
-            session.pairs(),
-        ));
+        });
     }
     let f = session.finish();
     let concluded = conclude(&s, &f, "")?;
-    // Leave the vehicle to its own controller.
-    on.restart(Pilot::Vehicle { arm: false });
-    let _ = on.run(async {}, |_| false).await;
+    on.release(&mut report).await;
     if a.json {
-        let link = Some(on.driver.link_stats());
-        print_json(a, &s, &f, "mavlink", concluded, on.trips, link)?;
+        let (trips, link) = (on.envelope_trips(), Some(on.link_stats()));
+        print_json(a, &s, &f, "mavlink", &concluded, trips, link)?;
     }
-    if let Some(k) = on.keeper.take() {
-        k.finish()?;
-    }
+    on.finish()?;
     Ok(ExitCode::SUCCESS)
 }
 

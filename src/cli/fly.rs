@@ -34,8 +34,6 @@ use metafly::sim::params::TaskParams;
 
 use super::link_opts::{self, LinkSigning, SigningArgs};
 
-pub use metafly::mav::proto::COMPANION_COMPID;
-
 /// A target `X,Z` (m) (z down: `4,-5` is 5 m up).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct TargetArg(pub [f32; 2]);
@@ -283,16 +281,6 @@ struct Summary<'a> {
     usage: Option<UsageSummary>,
 }
 
-/// `, signed (link id N)` for the start-up line, or nothing.
-pub fn signing_text(s: Option<&LinkSigning>) -> String {
-    s.map_or(String::new(), |s| {
-        format!(
-            ", MAVLink 2 signing on (link id {}), unsigned frames refused",
-            s.config.link_id
-        )
-    })
-}
-
 fn mode_text(armed: bool, mode: Option<Mode>, custom: u32) -> String {
     let m = mode.map_or(format!("mode {custom}"), |m| {
         format!("{m:?}").to_uppercase()
@@ -347,7 +335,7 @@ async fn fly(cfg: FlyConfig) -> Result<ExitCode> {
             " guarded on model {name}"
         )),
         if episodes == 1 { "" } else { "s" },
-        signing_text(signing.as_ref())
+        LinkSigning::describe(signing.as_ref())
     );
     let (tlog_path, tlog) = match tlog {
         Some((p, w)) => (Some(p), Some(w)),

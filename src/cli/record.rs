@@ -156,7 +156,7 @@ async fn record(
         "metafly record: {}{bound}, AUTO flies, recording {until} into {}{}",
         a.connect,
         a.out.display(),
-        super::fly::signing_text(signing.as_ref())
+        link_opts::LinkSigning::describe(signing.as_ref())
     );
     let (mut driver, keeper) =
         link_opts::companion_driver(companion, own_sysid, signing.as_ref(), link, tlog, timeout)?;

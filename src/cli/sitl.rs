@@ -206,7 +206,7 @@ async fn sitl(cfg: SitlConfig) -> Result<ExitCode> {
         },
         cfg.vehicle.first_seed,
         names.join(", "),
-        super::fly::signing_text(cfg.signing.as_ref())
+        LinkSigning::describe(cfg.signing.as_ref())
     );
     let (tlog_path, tlog) = match cfg.tlog {
         Some((p, w)) => (Some(p), Some(w)),

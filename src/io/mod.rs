@@ -12,16 +12,22 @@
 //!   `handle_message(Instant::now(), ..)`; sleep until `poll_timeout()`;
 //!   `poll_transmit()` → [`crate::mav::Encoder`] → every link; every frame
 //!   both ways into the .tlog; a shutdown future; flush at the end.
+//! * [`adapt`]: on-site adaptation over MAVLink, a
+//!   [`crate::learn::adapt::Session`]'s orders flown on a companion link.
 //! * [`usage`]: the process's CPU time and resident memory (Linux `/proc`).
 //! * [`realtime`]: SCHED_FIFO and locked memory for `--realtime`.
 //! * [`shutdown`]: SIGINT/SIGTERM as one process-wide cancellation token.
+//! * [`signing`]: MAVLink 2 signing settings of a command, the persisted
+//!   signing timestamp kept beside a driver, the drivers that sign.
 //!
 //! `docs/runtime.md` describes the runtime built on these.
 
+pub mod adapt;
 pub mod driver;
 pub mod link;
 pub mod realtime;
 pub mod shutdown;
+pub mod signing;
 pub mod url;
 pub mod usage;
 

@@ -148,6 +148,7 @@
 //! that demos and policy provably share layout and mapping.
 
 mod collect;
+pub mod report;
 mod session;
 
 pub use collect::{collect_offline, Collector};
