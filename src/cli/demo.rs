@@ -5,6 +5,7 @@
 //! table, and writes a .tlog and a PNG picture of the flights (paths,
 //! pitch and motor commands; drawn by the library's
 //! `experiments::plot::flight_plot`). `--fast` runs both sides in lockstep.
+//! The loopback wiring is `io::loopback::demo`; this file prints.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -13,12 +14,11 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use clap::Args;
 
-use metafly::companion::{Companion, CompanionConfig, Event};
-use metafly::experiments::plot::{flight_plot, Flight, FlightSample};
-use metafly::io::Note;
+use metafly::companion::{Companion, CompanionConfig};
+use metafly::experiments::plot::flight_plot;
+use metafly::io::loopback::{demo, DemoNote};
 use metafly::mav::proto::ARRIVAL_RADIUS_M;
 use metafly::mav::tlog::TlogWriter;
-use metafly::vehicle::{EndReason, EpisodeReport, VehicleEvent};
 
 use super::bench::scenario_arg;
 use super::fly::runtime;
@@ -101,86 +101,36 @@ pub fn run(a: DemoArgs) -> Result<ExitCode> {
     let started = Instant::now();
     // Both sides are tasks of this thread's current-thread runtime.
     a.realtime.apply();
-    let (reports, mut tracks, records) = runtime()?.block_on(async {
-        let (mut cd, port) = super::loopback::companion_side(companion, Some(tlog)).await?;
-        let mut vd = super::loopback::vehicle_side(vcfg, port).await?;
-        println!(
+    let mut note = |n: DemoNote<'_>| {
+        match n {
+        DemoNote::Connected(port) => println!(
             "vehicle udpout:127.0.0.1:{port} -> companion udpin:127.0.0.1:{port}, tlog {}",
             tlog_path.display()
-        );
-        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-        let mut reports: Vec<(EpisodeReport, f64)> = Vec::new();
-        let mut ep_start = Instant::now();
-        let vehicle = vd.run(
-            async {
-                let _ = stop_rx.await;
-            },
-            |n, _| match n {
-                Note::Event(VehicleEvent::EpisodeStarted { .. }) => ep_start = Instant::now(),
-                Note::Event(VehicleEvent::EpisodeEnded(r)) => {
-                    let wall = ep_start.elapsed().as_secs_f64();
-                    println!(
-                        "episode {:>2}  seed {:>5}  return {:>8.1}  {:<10}  final distance {:>6.3} m  {:>4.1} s",
-                        r.episode + 1,
-                        r.seed,
-                        r.ret,
-                        r.end.as_str(),
-                        r.final_distance_m,
-                        wall
-                    );
-                    reports.push((r, wall));
-                }
-                Note::Event(VehicleEvent::OffboardFailsafe { episode }) => {
-                    println!("episode {:>2}: OFFBOARD lost, vehicle in AUTO", episode + 1)
-                }
-                _ => {}
-            },
-        );
-        let mut tracks: Vec<Flight> = Vec::new();
-        let mut flying = false;
-        let mut t0_ms = 0u32;
-        let companion = async {
-            let r = cd
-                .run(std::future::pending(), |n, _| match n {
-                    Note::Event(Event::EpisodeStarted(_)) => {
-                        flying = true;
-                        tracks.push(Flight::default());
-                    }
-                    Note::Event(Event::EpisodeEnded(_)) => flying = false,
-                    Note::Event(Event::Step(s)) if flying => {
-                        if let Some(t) = tracks.last_mut() {
-                            if t.samples.is_empty() {
-                                t0_ms = s.time_boot_ms;
-                            }
-                            t.samples.push(FlightSample {
-                                t_s: f64::from(s.time_boot_ms.wrapping_sub(t0_ms)) / 1000.0,
-                                x_m: s.state.x,
-                                alt_m: -s.state.z,
-                                pitch_rad: s.state.pitch,
-                                thrust: s.thrust_setpoint.map(|u| u.map(f64::from)),
-                            });
-                            t.target = Some((f64::from(s.target[0]), -f64::from(s.target[1])));
-                        }
-                    }
-                    Note::Event(Event::LinkLost) => println!("companion: link lost"),
-                    _ => {}
-                })
-                .await;
-            let _ = stop_tx.send(());
-            r
-        };
-        let (v, c) = tokio::join!(vehicle, companion);
-        v?;
-        let c = c?;
-        Ok::<_, anyhow::Error>((reports, tracks, c.tlog_records))
-    })?;
+        ),
+        DemoNote::Episode(r, wall) => println!(
+            "episode {:>2}  seed {:>5}  return {:>8.1}  {:<10}  final distance {:>6.3} m  {:>4.1} s",
+            r.episode + 1,
+            r.seed,
+            r.ret,
+            r.end.as_str(),
+            r.final_distance_m,
+            wall
+        ),
+        DemoNote::Failsafe(episode) => {
+            println!("episode {:>2}: OFFBOARD lost, vehicle in AUTO", episode + 1)
+        }
+        DemoNote::LinkLost => println!("companion: link lost"),
+    }
+    };
+    let run = runtime()?.block_on(demo(companion, vcfg, tlog, &mut note))?;
+    let (reports, records) = (&run.reports, run.tlog_records);
 
     println!();
     println!(
         "{:>3} {:>6} {:>9} {:<11} {:>8} {:>6} {:>7}",
         "ep", "seed", "return", "end", "final m", "steps", "wall s"
     );
-    for (r, wall) in &reports {
+    for (r, wall) in reports {
         println!(
             "{:>3} {:>6} {:>9.1} {:<11} {:>8.3} {:>6} {:>7.1}",
             r.episode + 1,
@@ -193,10 +143,7 @@ pub fn run(a: DemoArgs) -> Result<ExitCode> {
         );
     }
     let n = reports.len().max(1) as f64;
-    let arrived = reports
-        .iter()
-        .filter(|(r, _)| r.end == EndReason::TimeLimit && r.final_distance_m <= ARRIVAL_RADIUS_M)
-        .count();
+    let arrived = run.arrived();
     println!(
         "mean return {:.1}, arrived {arrived}/{} (time limit within {ARRIVAL_RADIUS_M} m), mean final distance {:.3} m, {:.1} s",
         reports.iter().map(|(r, _)| r.ret).sum::<f64>() / n,
@@ -205,13 +152,7 @@ pub fn run(a: DemoArgs) -> Result<ExitCode> {
         started.elapsed().as_secs_f64()
     );
     println!("tlog {} ({records} records)", tlog_path.display());
-    // The companion's episodes and the vehicle's reports are the same
-    // episodes in the same order.
-    for (t, (r, _)) in tracks.iter_mut().zip(&reports) {
-        t.seed = Some(r.seed);
-        t.ret = Some(r.ret);
-    }
-    match flight_plot(&png_path, &tracks, [8.0, 8.0]) {
+    match flight_plot(&png_path, &run.tracks, [8.0, 8.0]) {
         Ok(()) => println!(
             "plot {} (paths in the 8 x 8 m box: dot = start, cross = target, ring = end; pitch and motor commands against time)",
             png_path.display()

@@ -14,7 +14,6 @@ mod eval;
 mod experiment;
 mod fly;
 mod link_opts;
-mod loopback;
 mod record;
 mod recoverable;
 mod sim;

@@ -12,34 +12,30 @@
 //!   with memory locked ([`metafly::io::realtime`]).
 //! * **missed control ticks**: real-time OFFBOARD physics steps of the
 //!   vehicle that found no control received since the previous tick
-//!   ([`VehicleEvent::MissedControl`]), plus OFFBOARD failsafes and the
+//!   (`VehicleEvent::MissedControl`), plus OFFBOARD failsafes and the
 //!   companion's link losses.
 //! * **RSS** of the process (`/proc/self/status`) at the end of each window.
 //!
 //! Memory is constant by construction: latencies go into fixed-size
 //! histograms, episodes into running sums; no .tlog, no plot.
-//! Each window is a line on stdout and a row of `OUT/soak.csv`.
+//! Each window is a line on stdout and a row of `OUT/soak.csv`. The two
+//! sides' wiring is `io::loopback::soak`; this file prints.
 
-use std::cell::Cell;
 use std::path::PathBuf;
 use std::process::{Child, Command, ExitCode, Stdio};
-use std::rc::Rc;
 use std::str::FromStr;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 
-use metafly::bench::soak::{SoakMeter, Window};
 use metafly::companion::{Companion, CompanionConfig};
+use metafly::io::loopback::{soak, SoakSetup, WindowRow};
 use metafly::io::usage::Usage;
-use metafly::io::Note;
 use metafly::mav::proto::ARRIVAL_RADIUS_M;
 use metafly::policy::PolicyFile;
-use metafly::vehicle::{EndReason, VehicleConfig, VehicleEvent};
+use metafly::vehicle::VehicleConfig;
 
 use super::common::{Csv, RealtimeArgs};
-use super::fly::{runtime, stop_signal};
 
 /// A length of time on the command line: `90`, `90s`, `15m`, `1h`.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -112,19 +108,6 @@ impl Drop for Hog {
     }
 }
 
-/// With `--realtime`, SCHED_FIFO for the calling thread, or a warning.
-fn realtime_thread(rt: RealtimeArgs, side: &str) {
-    if !rt.realtime {
-        return;
-    }
-    match metafly::io::realtime::set_fifo(rt.rt_priority) {
-        Ok(p) => eprintln!("real time: {side} thread SCHED_FIFO priority {p}"),
-        Err(e) => eprintln!(
-            "warning: real time: SCHED_FIFO refused for the {side} thread ({e}); normal scheduling"
-        ),
-    }
-}
-
 fn ms(d: Duration) -> f64 {
     d.as_secs_f64() * 1e3
 }
@@ -186,142 +169,56 @@ pub fn run(plan: SoakPlan) -> Result<ExitCode> {
     }
     let started = Instant::now();
     let start_usage = Usage::now();
-
-    let missed = AtomicU64::new(0);
-    let failsafes = AtomicU64::new(0);
-    let episodes = AtomicU64::new(0);
-    let arrived = AtomicU64::new(0);
-    // Set when the soak's time is up: the episode the stop cuts short is not judged.
-    let stopping = AtomicBool::new(false);
-    let mut rss_rows: Vec<u64> = Vec::new();
-    let mut total = Window::default();
+    let setup = SoakSetup {
+        companion,
+        vehicle: plan.vehicle,
+        duration: plan.duration,
+        window: plan.window,
+        rt_priority: plan.realtime.realtime.then_some(plan.realtime.rt_priority),
+    };
     let mut csv_err: Option<anyhow::Error> = None;
-    let (port_tx, port_rx) = std::sync::mpsc::channel::<u16>();
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let vehicle_cfg = plan.vehicle;
-    let rt = plan.realtime;
-
-    // The vehicle and the companion each on a thread and a current-thread
-    // runtime of their own, so a stall of one side shows as that side's
-    // miss (the vehicle's missed ticks, the companion's jitter).
-    std::thread::scope(|scope| -> Result<()> {
-        let vehicle = std::thread::Builder::new()
-            .name("vehicle".into())
-            .spawn_scoped(scope, || -> Result<()> {
-                realtime_thread(rt, "vehicle");
-                let port_rx = port_rx;
-                let Ok(port) = port_rx.recv() else {
-                    return Ok(()); // the companion failed to start
-                };
-                runtime()?.block_on(async {
-                    let mut vd = super::loopback::vehicle_side(vehicle_cfg, port).await?;
-                    vd.run(
-                        async {
-                            let _ = stop_rx.await;
-                        },
-                        |n, _| match n {
-                            Note::Event(VehicleEvent::MissedControl { .. }) => {
-                                missed.fetch_add(1, Ordering::Relaxed);
-                            }
-                            Note::Event(VehicleEvent::OffboardFailsafe { .. }) => {
-                                failsafes.fetch_add(1, Ordering::Relaxed);
-                            }
-                            Note::Event(VehicleEvent::EpisodeEnded(r))
-                                if !stopping.load(Ordering::Relaxed) =>
-                            {
-                                episodes.fetch_add(1, Ordering::Relaxed);
-                                if r.end == EndReason::TimeLimit
-                                    && r.final_distance_m <= ARRIVAL_RADIUS_M
-                                {
-                                    arrived.fetch_add(1, Ordering::Relaxed);
-                                }
-                            }
-                            _ => {}
-                        },
-                    )
-                    .await?;
-                    Ok(())
-                })
-            })
-            .context("starting the vehicle thread")?;
-        realtime_thread(rt, "companion");
-        let companion_result = runtime().and_then(|r| {
-            r.block_on(async {
-                let (mut cd, port) = super::loopback::companion_side(companion, None).await?;
-                let _ = port_tx.send(port);
-                let mut meter = SoakMeter::new(started, plan.window);
-                let stop = async {
-                    stop_signal(Some(plan.duration), Rc::new(Cell::new(None))).await;
-                    stopping.store(true, Ordering::Relaxed);
-                };
-                let r = cd
-                    .run(stop, |n, _| {
-                        let now = Instant::now();
-                        if let Note::Event(e) = &n {
-                            meter.on_event(now, e);
-                        }
-                        let m = missed.load(Ordering::Relaxed);
-                        let f = failsafes.load(Ordering::Relaxed);
-                        let Some((index, t, win)) = meter.poll_window(now, m, f) else {
-                            return;
-                        };
-                        let u = Usage::now();
-                        let (rss, peak) = u.map_or((0, 0), |u| (u.rss_kib, u.peak_rss_kib));
-                        rss_rows.push(rss);
-                        let eps = episodes.load(Ordering::Relaxed);
-                        println!(
-                            "{:>6} {:>8.0} {:>9} {:>6.3} ms {:>6.3} ms {:>6.3} ms {:>6} {:>5} {:>5} {:>5} {:>8.2}",
-                            index,
-                            t,
-                            win.setpoints,
-                            ms(win.jitter.percentile(50.0)),
-                            ms(win.jitter.percentile(99.0)),
-                            ms(win.jitter.max()),
-                            win.missed,
-                            win.failsafes,
-                            win.link_losses,
-                            eps,
-                            rss as f64 / 1024.0
-                        );
-                        let row = csv.row(&[
-                            index.to_string(),
-                            format!("{t:.1}"),
-                            win.setpoints.to_string(),
-                            format!("{:.4}", ms(win.jitter.percentile(50.0))),
-                            format!("{:.4}", ms(win.jitter.percentile(99.0))),
-                            format!("{:.4}", ms(win.jitter.max())),
-                            win.missed.to_string(),
-                            win.failsafes.to_string(),
-                            win.link_losses.to_string(),
-                            eps.to_string(),
-                            rss.to_string(),
-                            peak.to_string(),
-                        ]);
-                        if let Err(e) = row {
-                            csv_err.get_or_insert(e);
-                        }
-                    })
-                    .await;
-                total = meter.total;
-                r.map(|_| ()).map_err(anyhow::Error::from)
-            })
-        });
-        // Stops the vehicle whatever happened to the companion (a failed
-        // start drops `port_tx`, which also ends the vehicle thread).
-        let _ = stop_tx.send(());
-        drop(port_tx);
-        let vehicle_result = vehicle
-            .join()
-            .map_err(|_| anyhow::anyhow!("the vehicle thread panicked"))?;
-        companion_result?;
-        vehicle_result
-    })?;
+    let mut on_window = |w: WindowRow| {
+        let win = &w.window;
+        let (index, t, eps, rss) = (w.index, w.t_s, w.episodes, w.rss_kib);
+        println!(
+            "{:>6} {:>8.0} {:>9} {:>6.3} ms {:>6.3} ms {:>6.3} ms {:>6} {:>5} {:>5} {:>5} {:>8.2}",
+            index,
+            t,
+            win.setpoints,
+            ms(win.jitter.percentile(50.0)),
+            ms(win.jitter.percentile(99.0)),
+            ms(win.jitter.max()),
+            win.missed,
+            win.failsafes,
+            win.link_losses,
+            eps,
+            rss as f64 / 1024.0
+        );
+        let row = csv.row(&[
+            index.to_string(),
+            format!("{t:.1}"),
+            win.setpoints.to_string(),
+            format!("{:.4}", ms(win.jitter.percentile(50.0))),
+            format!("{:.4}", ms(win.jitter.percentile(99.0))),
+            format!("{:.4}", ms(win.jitter.max())),
+            win.missed.to_string(),
+            win.failsafes.to_string(),
+            win.link_losses.to_string(),
+            eps.to_string(),
+            rss.to_string(),
+            w.peak_rss_kib.to_string(),
+        ]);
+        if let Err(e) = row {
+            csv_err.get_or_insert(e);
+        }
+    };
+    let totals = soak(setup, started, &mut on_window, |l| eprintln!("{l}"))?;
     if let Some(e) = csv_err.take() {
         return Err(e.context(format!("writing {}", csv_path.display())));
     }
 
-    let t = total;
-    let rss = rss_rows;
+    let t = totals.total;
+    let rss = totals.rss_kib;
     let wall = started.elapsed().as_secs_f64();
     let usage = match (start_usage, Usage::now()) {
         (Some(a), Some(b)) => Some(b.since(&a)),
@@ -332,8 +229,8 @@ pub fn run(plan: SoakPlan) -> Result<ExitCode> {
         "soak: {:.0} s, {} windows, {} episodes ({} arrived within {ARRIVAL_RADIUS_M} m at the time limit), {} setpoints",
         wall,
         rss.len(),
-        episodes.load(Ordering::Relaxed),
-        arrived.load(Ordering::Relaxed),
+        totals.episodes,
+        totals.arrived,
         t.setpoints
     );
     println!(
@@ -365,7 +262,7 @@ pub fn run(plan: SoakPlan) -> Result<ExitCode> {
             u.peak_rss_kib.max(u.rss_kib) as f64 / 1024.0
         );
     }
-    let (eps, arr) = (episodes.into_inner(), arrived.into_inner());
+    let (eps, arr) = (totals.episodes, totals.arrived);
     let ok = t.failsafes == 0 && eps > 0 && arr == eps;
     Ok(if ok {
         ExitCode::SUCCESS

@@ -14,6 +14,10 @@
 //!   both ways into the .tlog; a shutdown future; flush at the end.
 //! * [`adapt`]: on-site adaptation over MAVLink, a
 //!   [`crate::learn::adapt::Session`]'s orders flown on a companion link.
+//! * [`fly`]: one policy flown against a vehicle (`metafly fly`), its
+//!   event lines and summary.
+//! * [`loopback`]: the in-process SITL and companion of `metafly demo`
+//!   and `demo --soak` over loopback UDP.
 //! * [`usage`]: the process's CPU time and resident memory (Linux `/proc`).
 //! * [`realtime`]: SCHED_FIFO and locked memory for `--realtime`.
 //! * [`shutdown`]: SIGINT/SIGTERM as one process-wide cancellation token.
@@ -24,7 +28,9 @@
 
 pub mod adapt;
 pub mod driver;
+pub mod fly;
 pub mod link;
+pub mod loopback;
 pub mod realtime;
 pub mod shutdown;
 pub mod signing;

@@ -1,7 +1,8 @@
 //! Shutdown at the I/O edge: Ctrl-C (SIGINT) or SIGTERM, seen once for the
 //! whole process and shared as a cancellation token, so a signal that
 //! arrives between two driver runs (a session flies, computes and flies
-//! again) is not lost.
+//! again) is not lost; and a command's stop at a signal or after its
+//! duration ([`stop_signal`]).
 
 use tokio_util::sync::CancellationToken;
 
@@ -21,6 +22,32 @@ pub async fn interrupted() {
     tokio::select! {
         _ = tokio::signal::ctrl_c() => {}
         _ = term => {}
+    }
+}
+
+/// Why a command stopped before it was done.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Stop {
+    /// Ctrl-C or SIGTERM.
+    Signal,
+    /// Its duration elapsed.
+    Duration,
+}
+
+/// Resolves on Ctrl-C, SIGTERM or after `duration`, recording which.
+pub async fn stop_signal(
+    duration: Option<std::time::Duration>,
+    why: std::rc::Rc<std::cell::Cell<Option<Stop>>>,
+) {
+    let timer = async {
+        match duration {
+            Some(d) => tokio::time::sleep(d).await,
+            None => std::future::pending().await,
+        }
+    };
+    tokio::select! {
+        _ = interrupted() => why.set(Some(Stop::Signal)),
+        _ = timer => why.set(Some(Stop::Duration)),
     }
 }
 
