@@ -204,8 +204,6 @@ pub fn runtime() -> Result<tokio::runtime::Runtime> {
         .context("starting the tokio runtime")
 }
 
-pub use metafly::io::shutdown::{stop_signal, Stop};
-
 pub fn run(a: FlyArgs) -> Result<ExitCode> {
     let (realtime, json) = (a.realtime, a.json);
     let cfg = config(a)?;

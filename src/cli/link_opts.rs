@@ -1,14 +1,14 @@
 //! The signing flags of every command that talks MAVLink (`fly`, `sitl`,
 //! and whatever flattens [`SigningArgs`]); what they become and the
-//! timestamp file's keeper are [`metafly::io::signing`].
+//! timestamp file's keeper are [`metafly::io::signing`], which also says
+//! the keeper's one warning through [`warn_unpersisted`].
 
 use std::path::PathBuf;
 
 use anyhow::Result;
 use clap::Args;
 
-pub use metafly::io::signing::{companion_driver, enable, signer_for, LinkSigning};
-use metafly::io::signing::{KeySource, TimestampFileError, TimestampKeeper};
+use metafly::io::signing::{KeySource, LinkSigning, TimestampFileError};
 
 /// MAVLink 2 signing options (flatten into a command's `Args`).
 #[derive(Args, Debug, Clone, Default)]
@@ -47,13 +47,4 @@ impl SigningArgs {
 pub fn warn_unpersisted(e: TimestampFileError) {
     let e = anyhow::Error::from(e);
     eprintln!("warning: signing timestamp not persisted: {e:#}");
-}
-
-/// Runs `fut` (a driver's run) with the keeper renewing the reservation
-/// beside it, then stores the final timestamp.
-pub async fn with_keeper<T>(
-    keeper: Option<TimestampKeeper>,
-    fut: impl std::future::Future<Output = T>,
-) -> Result<T> {
-    Ok(metafly::io::signing::with_keeper(keeper, warn_unpersisted, fut).await?)
 }

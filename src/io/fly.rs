@@ -118,7 +118,7 @@ pub enum Flown {
     /// Stopped cleanly; `interrupted` by a signal.
     Done {
         /// The summary.
-        summary: Summary,
+        summary: Box<Summary>,
         /// A signal stopped it.
         interrupted: bool,
     },
@@ -335,7 +335,7 @@ pub async fn fly(
     };
     let interrupted = why.get() == Some(Stop::Signal) && done_text == "interrupted";
     Ok(Flown::Done {
-        summary,
+        summary: Box::new(summary),
         interrupted,
     })
 }

@@ -18,6 +18,9 @@
 //!   event lines and summary.
 //! * [`loopback`]: the in-process SITL and companion of `metafly demo`
 //!   and `demo --soak` over loopback UDP.
+//! * [`record`]: demonstrations recorded while the vehicle flies itself
+//!   (`metafly record`).
+//! * [`sitl`]: the SITL vehicle on its links (`metafly sitl`).
 //! * [`usage`]: the process's CPU time and resident memory (Linux `/proc`).
 //! * [`realtime`]: SCHED_FIFO and locked memory for `--realtime`.
 //! * [`shutdown`]: SIGINT/SIGTERM as one process-wide cancellation token.
@@ -32,8 +35,10 @@ pub mod fly;
 pub mod link;
 pub mod loopback;
 pub mod realtime;
+pub mod record;
 pub mod shutdown;
 pub mod signing;
+pub mod sitl;
 pub mod url;
 pub mod usage;
 
