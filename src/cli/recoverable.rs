@@ -12,7 +12,7 @@ use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 
 use metafly::experiments::recoverable::{
-    label_episodes, labels_path, Certify, EvalLabels, LabelSet, Proof, SearchConfig,
+    label_episodes, labels_path, Certify, EvalLabels, LabelRun, LabelSet, SearchConfig,
 };
 use metafly::learn::eval::EpisodeOutcome;
 use metafly::policy::{Policy, PolicyFile};
@@ -147,67 +147,21 @@ pub fn run(a: RecoverableArgs<'_>) -> Result<ExitCode> {
         bar.inc(1);
     });
     bar.finish_and_clear();
-    let wall = t0.elapsed().as_secs_f64();
-    let steps: u64 = labels.iter().map(|l| l.steps).sum();
-    let cmd: Vec<String> = std::env::args().collect();
-    let notes = vec![
-        format!("seeds: {}..={}", a.seed, last),
-        format!("search: {}", cfg.describe()),
-        if a.search_only {
-            "certificates: none (--search-only)".to_string()
-        } else {
-            format!(
-                "certificates: auto, obs_auto{}",
-                files
-                    .iter()
-                    .map(|(n, _)| format!(", policy:{n}"))
-                    .collect::<String>()
-            )
-        },
-        format!("code_revision: {CODE_REVISION}"),
-        format!("command: {}", cmd.join(" ")),
-        format!(
-            "sim_steps_total: {steps}; wall_time_s: {wall:.1}; threads: {}",
-            rayon::current_num_threads()
-        ),
-    ];
-    let set = LabelSet::new(&scenario.name, notes, labels);
+    let names: Vec<String> = files.iter().map(|(n, _)| n.clone()).collect();
+    let run = LabelRun {
+        seeds: (a.seed, last),
+        search: &cfg,
+        certificates: (!a.search_only).then_some(&names[..]),
+        code_revision: CODE_REVISION,
+        command: &std::env::args().collect::<Vec<_>>(),
+        wall_s: t0.elapsed().as_secs_f64(),
+        threads: rayon::current_num_threads(),
+    };
+    let set = LabelSet::new(&scenario.name, run.notes(&labels), labels);
     let path = labels_path(a.out_dir, &scenario.name);
     set.write(&path)?;
-
-    let count = |p: &dyn Fn(&Proof) -> bool| set.labels.values().filter(|l| p(&l.proof)).count();
-    let unsurv = set.unsurvivable();
-    println!(
-        "## recoverable: scenario {} seeds {}..={} ({wall:.1} s, {:.1} M simulated steps)",
-        scenario.name,
-        a.seed,
-        last,
-        steps as f64 * 1e-6
-    );
-    println!("search budget per episode: {}", cfg.describe());
-    println!(
-        "survivable {} (AUTO {}, AUTO from observations {}, policies {}, search {}), unsurvivable {}",
-        a.episodes - unsurv.len(),
-        count(&|p| *p == Proof::Auto),
-        count(&|p| *p == Proof::ObsAuto),
-        count(&|p| matches!(p, Proof::Policy(_))),
-        count(&|p| *p == Proof::Search),
-        unsurv.len()
-    );
-    println!("unsurvivable seeds {unsurv:?}");
-    for l in set.labels.values() {
-        if l.proof == Proof::Search || !l.survivable {
-            println!(
-                "  seed {}: {} by {} after {:.1} M steps; best {} steps, floor clearance {:.1} px, box clearance {:.1} px",
-                l.seed,
-                if l.survivable { "survivable" } else { "unsurvivable" },
-                l.proof.as_csv(),
-                l.steps as f64 * 1e-6,
-                l.best.steps,
-                l.best.floor_clearance_px,
-                l.best.box_clearance_px
-            );
-        }
+    for line in run.report(&set) {
+        println!("{line}");
     }
     println!("wrote {}", path.display());
     Ok(ExitCode::SUCCESS)

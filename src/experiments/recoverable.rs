@@ -941,6 +941,96 @@ impl LabelSet {
     }
 }
 
+/// How a labelling run went, for its labels file and its report.
+pub struct LabelRun<'a> {
+    /// First and last episode seed.
+    pub seeds: (u64, u64),
+    /// The search budget.
+    pub search: &'a SearchConfig,
+    /// Names of the certificate policies; `None` with the search alone.
+    pub certificates: Option<&'a [String]>,
+    /// The code revision of the labeller.
+    pub code_revision: &'a str,
+    /// Its command line.
+    pub command: &'a [String],
+    /// Wall time \[s\].
+    pub wall_s: f64,
+    /// Threads it ran on.
+    pub threads: usize,
+}
+
+impl LabelRun<'_> {
+    /// The notes a labels file keeps about the run that made `labels`.
+    pub fn notes(&self, labels: &[Label]) -> Vec<String> {
+        let (first, last) = self.seeds;
+        let steps: u64 = labels.iter().map(|l| l.steps).sum();
+        vec![
+            format!("seeds: {first}..={last}"),
+            format!("search: {}", self.search.describe()),
+            match self.certificates {
+                None => "certificates: none (--search-only)".to_string(),
+                Some(names) => format!(
+                    "certificates: auto, obs_auto{}",
+                    names
+                        .iter()
+                        .map(|n| format!(", policy:{n}"))
+                        .collect::<String>()
+                ),
+            },
+            format!("code_revision: {}", self.code_revision),
+            format!("command: {}", self.command.join(" ")),
+            format!(
+                "sim_steps_total: {steps}; wall_time_s: {:.1}; threads: {}",
+                self.wall_s, self.threads
+            ),
+        ]
+    }
+
+    /// The report of the run that made `set`: totals by proof, the
+    /// unsurvivable seeds, a line per episode the search decided.
+    pub fn report(&self, set: &LabelSet) -> Vec<String> {
+        let (first, last) = self.seeds;
+        let steps: u64 = set.labels.values().map(|l| l.steps).sum();
+        let count =
+            |p: &dyn Fn(&Proof) -> bool| set.labels.values().filter(|l| p(&l.proof)).count();
+        let unsurv = set.unsurvivable();
+        let mut lines = vec![
+            format!(
+                "## recoverable: scenario {} seeds {first}..={last} ({:.1} s, {:.1} M simulated steps)",
+                set.scenario,
+                self.wall_s,
+                steps as f64 * 1e-6
+            ),
+            format!("search budget per episode: {}", self.search.describe()),
+            format!(
+                "survivable {} (AUTO {}, AUTO from observations {}, policies {}, search {}), unsurvivable {}",
+                set.labels.len() - unsurv.len(),
+                count(&|p| *p == Proof::Auto),
+                count(&|p| *p == Proof::ObsAuto),
+                count(&|p| matches!(p, Proof::Policy(_))),
+                count(&|p| *p == Proof::Search),
+                unsurv.len()
+            ),
+            format!("unsurvivable seeds {unsurv:?}"),
+        ];
+        for l in set.labels.values() {
+            if l.proof == Proof::Search || !l.survivable {
+                lines.push(format!(
+                    "  seed {}: {} by {} after {:.1} M steps; best {} steps, floor clearance {:.1} px, box clearance {:.1} px",
+                    l.seed,
+                    if l.survivable { "survivable" } else { "unsurvivable" },
+                    l.proof.as_csv(),
+                    l.steps as f64 * 1e-6,
+                    l.best.steps,
+                    l.best.floor_clearance_px,
+                    l.best.box_clearance_px
+                ));
+            }
+        }
+        lines
+    }
+}
+
 /// The default labels file of a scenario: `<dir>/recoverable_<name>.csv`.
 pub fn labels_path(dir: &Path, scenario: &str) -> std::path::PathBuf {
     dir.join(format!("recoverable_{scenario}.csv"))
