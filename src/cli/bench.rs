@@ -118,6 +118,19 @@ pub fn scenario_arg(s: &str) -> Result<Scenario> {
     }
 }
 
+/// A bench's report: pretty JSON with `--json`, else its text.
+fn print_report<R: serde::Serialize + std::fmt::Display>(
+    report: &R,
+    json: bool,
+) -> Result<ExitCode> {
+    if json {
+        println!("{}", serde_json::to_string_pretty(report)?);
+    } else {
+        print!("{report}");
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
 pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
     match cmd {
         BenchCommand::Link {
@@ -166,12 +179,7 @@ pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
                 fly_seconds,
             };
             let report = bench_link::run(&cfg)?;
-            if json {
-                println!("{}", serde_json::to_string_pretty(&report)?);
-            } else {
-                print!("{report}");
-            }
-            Ok(ExitCode::SUCCESS)
+            print_report(&report, json)
         }
         BenchCommand::Sim {
             scenario,
@@ -209,12 +217,7 @@ pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
                 thread_counts: threads,
             };
             let report = bench_sim::run(&cfg);
-            if json {
-                println!("{}", serde_json::to_string_pretty(&report)?);
-            } else {
-                print!("{report}");
-            }
-            Ok(ExitCode::SUCCESS)
+            print_report(&report, json)
         }
         BenchCommand::Ppo {
             seconds,
@@ -234,12 +237,7 @@ pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
                 ..PpoBenchConfig::default()
             };
             let report = bench_ppo::run(&cfg);
-            if json {
-                println!("{}", serde_json::to_string_pretty(&report)?);
-            } else {
-                print!("{report}");
-            }
-            Ok(ExitCode::SUCCESS)
+            print_report(&report, json)
         }
         BenchCommand::Adapt {
             policy,
@@ -269,12 +267,7 @@ pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
             let sc = scenario_arg(&scenario)?;
             let report =
                 metafly::bench::guard::run(&p, &policy.display().to_string(), &sc, seed, episodes);
-            if json {
-                println!("{}", serde_json::to_string_pretty(&report)?);
-            } else {
-                print!("{report}");
-            }
-            Ok(ExitCode::SUCCESS)
+            print_report(&report, json)
         }
         BenchCommand::Nn => {
             print!("{}", metafly::bench::nn::run());
