@@ -630,17 +630,34 @@ fn read_overlay<T: serde::Serialize + serde::de::DeserializeOwned>(
 
 /// The `--init` file's networks; `what` continues them (a critic is needed).
 fn load_init(path: &Option<PathBuf>, what: &str) -> Result<Option<Start>> {
-    Ok(path
-        .as_deref()
-        .map(|p| Start::continuing(p, what))
-        .transpose()?)
+    let Some(p) = path else { return Ok(None) };
+    let f = PolicyFile::load(p)?;
+    anyhow::ensure!(
+        f.model().critic.is_some(),
+        "{}: has no critic to continue {what} with",
+        p.display()
+    );
+    Ok(Some(Start::of_file(&f)))
 }
 
-/// The history layout of `--init`, if given ([`driver::history_of_init`]).
+/// The history layout a learner trains with: the `--init` file's, which a
+/// configuration may repeat but not contradict; else the configuration's.
+/// Written back into the configuration's `history` and `history_mean`.
 fn history_of_init(init: &Option<PathBuf>, len: &mut usize, mean: &mut bool) -> Result<()> {
-    if let Some(p) = init {
-        driver::history_of_init(p, len, mean)?;
-    }
+    let Some(p) = init else {
+        return Ok(());
+    };
+    let h = PolicyFile::load(p)?.history();
+    anyhow::ensure!(
+        (*len == 0 || *len == h.len) && (!*mean || h.mean),
+        "{}: reads a history of {} steps in layout {} but the configuration asks for {} steps{}",
+        p.display(),
+        h.len,
+        h.layout(),
+        len,
+        if *mean { " with the mean action" } else { "" }
+    );
+    (*len, *mean) = (h.len, h.mean);
     Ok(())
 }
 

@@ -23,8 +23,6 @@
 //! that print it time the callback ([`Progress::last`] marks the end of
 //! training, before the final evaluation) and stamp it into the file.
 
-use std::path::Path;
-
 use serde::Serialize;
 
 use crate::learn::distill::{DistillConfig, DistillError, Distiller, RoundStats};
@@ -141,70 +139,6 @@ impl Start {
             normaliser: f.normaliser().clone(),
         }
     }
-}
-
-impl Start {
-    /// The networks of the policy file at `path`, which `what` (a learner)
-    /// continues: it needs the file's critic.
-    pub fn continuing(path: &Path, what: &str) -> Result<Start, InitError> {
-        let f = PolicyFile::load(path)?;
-        if f.model().critic.is_none() {
-            return Err(InitError::NoCritic {
-                path: path.display().to_string(),
-                what: what.to_string(),
-            });
-        }
-        Ok(Start::of_file(&f))
-    }
-}
-
-/// A `--init` policy file that cannot start a learner.
-#[derive(Debug, thiserror::Error)]
-pub enum InitError {
-    /// The file could not be read.
-    #[error(transparent)]
-    Load(#[from] PolicyFileError),
-    /// It has no critic to continue with.
-    #[error("{path}: has no critic to continue {what} with")]
-    NoCritic {
-        /// The file.
-        path: String,
-        /// The learner.
-        what: String,
-    },
-    /// Its history is not the one the configuration asks for.
-    #[error("{path}: reads a history of {len} steps in layout {layout} but the configuration asks for {asked} steps{with_mean}")]
-    History {
-        /// The file.
-        path: String,
-        /// The file's history length.
-        len: usize,
-        /// The file's layout.
-        layout: String,
-        /// The configuration's length.
-        asked: usize,
-        /// ` with the mean action` when the configuration asks for it.
-        with_mean: &'static str,
-    },
-}
-
-/// The history layout a learner trains with: the `--init` file's, which a
-/// configuration may repeat but not contradict (a length of 0 is the
-/// schedules' default, not a request); else the configuration's. Written
-/// back into the configuration's `len` and `mean`.
-pub fn history_of_init(path: &Path, len: &mut usize, mean: &mut bool) -> Result<(), InitError> {
-    let h = PolicyFile::load(path)?.history();
-    if !((*len == 0 || *len == h.len) && (!*mean || h.mean)) {
-        return Err(InitError::History {
-            path: path.display().to_string(),
-            len: h.len,
-            layout: h.layout().to_string(),
-            asked: *len,
-            with_mean: if *mean { " with the mean action" } else { "" },
-        });
-    }
-    (*len, *mean) = (h.len, h.mean);
-    Ok(())
 }
 
 /// The periodic deterministic evaluation of the current policy.
