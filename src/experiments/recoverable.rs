@@ -53,6 +53,7 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
 use crate::control::{Auto, Cascade, Controller, ObsPilot};
+use crate::experiments::csvio::Fixed;
 use crate::policy::Policy;
 use crate::sim::env::{python_draws, Env, EnvLanes, Phase};
 use crate::sim::obs::FrameState;
@@ -794,25 +795,34 @@ impl LabelSet {
     /// The CSV text: `# scenario: <name>`, the notes as `# ` lines, the
     /// header, one row per seed ascending.
     pub fn to_csv(&self) -> String {
+        // The `#` lines are not CSV records (a note's commas must stay
+        // unquoted for the reader), so only the table goes through the
+        // writer.
         let mut s = format!("# scenario: {}\n", self.scenario);
         for n in &self.notes {
             s += &format!("# {n}\n");
         }
-        s += CSV_HEADER;
-        s.push('\n');
-        for l in self.labels.values() {
-            s += &format!(
-                "{},{},{},{},{},{:.2},{:.2}\n",
-                l.seed,
-                l.survivable,
-                l.proof.as_csv(),
-                l.steps,
-                l.best.steps,
-                l.best.floor_clearance_px,
-                l.best.box_clearance_px
-            );
-        }
-        s
+        let mut w = csv::WriterBuilder::new()
+            .has_headers(false)
+            .from_writer(s.into_bytes());
+        let mut table = || -> Result<(), csv::Error> {
+            w.write_record(CSV_HEADER.split(','))?;
+            for l in self.labels.values() {
+                w.serialize((
+                    l.seed,
+                    l.survivable,
+                    l.proof.as_csv(),
+                    l.steps,
+                    l.best.steps,
+                    Fixed::<2>(l.best.floor_clearance_px),
+                    Fixed::<2>(l.best.box_clearance_px),
+                ))?;
+            }
+            Ok(())
+        };
+        table().expect("writing CSV into memory cannot fail");
+        let bytes = w.into_inner().expect("an in-memory CSV flushes");
+        String::from_utf8(bytes).expect("the CSV of UTF-8 fields is UTF-8")
     }
 
     /// Parses [`LabelSet::to_csv`]'s format; `origin` names the source in errors.
@@ -928,6 +938,96 @@ impl LabelSet {
         let tmp = path.with_extension("csv.tmp");
         std::fs::write(&tmp, self.to_csv()).map_err(io)?;
         std::fs::rename(&tmp, path).map_err(io)
+    }
+}
+
+/// How a labelling run went, for its labels file and its report.
+pub struct LabelRun<'a> {
+    /// First and last episode seed.
+    pub seeds: (u64, u64),
+    /// The search budget.
+    pub search: &'a SearchConfig,
+    /// Names of the certificate policies; `None` with the search alone.
+    pub certificates: Option<&'a [String]>,
+    /// The code revision of the labeller.
+    pub code_revision: &'a str,
+    /// Its command line.
+    pub command: &'a [String],
+    /// Wall time \[s\].
+    pub wall_s: f64,
+    /// Threads it ran on.
+    pub threads: usize,
+}
+
+impl LabelRun<'_> {
+    /// The notes a labels file keeps about the run that made `labels`.
+    pub fn notes(&self, labels: &[Label]) -> Vec<String> {
+        let (first, last) = self.seeds;
+        let steps: u64 = labels.iter().map(|l| l.steps).sum();
+        vec![
+            format!("seeds: {first}..={last}"),
+            format!("search: {}", self.search.describe()),
+            match self.certificates {
+                None => "certificates: none (--search-only)".to_string(),
+                Some(names) => format!(
+                    "certificates: auto, obs_auto{}",
+                    names
+                        .iter()
+                        .map(|n| format!(", policy:{n}"))
+                        .collect::<String>()
+                ),
+            },
+            format!("code_revision: {}", self.code_revision),
+            format!("command: {}", self.command.join(" ")),
+            format!(
+                "sim_steps_total: {steps}; wall_time_s: {:.1}; threads: {}",
+                self.wall_s, self.threads
+            ),
+        ]
+    }
+
+    /// The report of the run that made `set`: totals by proof, the
+    /// unsurvivable seeds, a line per episode the search decided.
+    pub fn report(&self, set: &LabelSet) -> Vec<String> {
+        let (first, last) = self.seeds;
+        let steps: u64 = set.labels.values().map(|l| l.steps).sum();
+        let count =
+            |p: &dyn Fn(&Proof) -> bool| set.labels.values().filter(|l| p(&l.proof)).count();
+        let unsurv = set.unsurvivable();
+        let mut lines = vec![
+            format!(
+                "## recoverable: scenario {} seeds {first}..={last} ({:.1} s, {:.1} M simulated steps)",
+                set.scenario,
+                self.wall_s,
+                steps as f64 * 1e-6
+            ),
+            format!("search budget per episode: {}", self.search.describe()),
+            format!(
+                "survivable {} (AUTO {}, AUTO from observations {}, policies {}, search {}), unsurvivable {}",
+                set.labels.len() - unsurv.len(),
+                count(&|p| *p == Proof::Auto),
+                count(&|p| *p == Proof::ObsAuto),
+                count(&|p| matches!(p, Proof::Policy(_))),
+                count(&|p| *p == Proof::Search),
+                unsurv.len()
+            ),
+            format!("unsurvivable seeds {unsurv:?}"),
+        ];
+        for l in set.labels.values() {
+            if l.proof == Proof::Search || !l.survivable {
+                lines.push(format!(
+                    "  seed {}: {} by {} after {:.1} M steps; best {} steps, floor clearance {:.1} px, box clearance {:.1} px",
+                    l.seed,
+                    if l.survivable { "survivable" } else { "unsurvivable" },
+                    l.proof.as_csv(),
+                    l.steps as f64 * 1e-6,
+                    l.best.steps,
+                    l.best.floor_clearance_px,
+                    l.best.box_clearance_px
+                ));
+            }
+        }
+        lines
     }
 }
 
@@ -1268,6 +1368,27 @@ mod tests {
         let back = LabelSet::parse(&s.to_csv(), "test").unwrap();
         assert_eq!(back, s);
         assert_eq!(back.unsurvivable(), vec![2]);
+    }
+
+    #[test]
+    fn the_shipped_labels_are_written_back_byte_for_byte() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/results");
+        let mut seen = 0;
+        for e in std::fs::read_dir(&dir).unwrap() {
+            let p = e.unwrap().path();
+            let name = p.file_name().unwrap().to_string_lossy().into_owned();
+            if !(name.starts_with("recoverable_") && name.ends_with(".csv")) {
+                continue;
+            }
+            let text = std::fs::read_to_string(&p).unwrap();
+            let set = LabelSet::parse(&text, &name).unwrap();
+            assert!(
+                set.to_csv() == text,
+                "{name} is not written back as shipped"
+            );
+            seen += 1;
+        }
+        assert!(seen > 0, "no recoverable_*.csv in {}", dir.display());
     }
 
     #[test]
