@@ -200,6 +200,7 @@ pub fn run() -> NnReport {
         (HistorySpec::new(8), vec![64, 64], Activation::Tanh),
         (HistorySpec::new(8), vec![128, 128], Activation::Relu),
         (HistorySpec::with_mean(8), vec![128, 128], Activation::Relu),
+        (HistorySpec::with_zoom(8), vec![128, 128], Activation::Relu),
         (HistorySpec::new(16), vec![128, 128], Activation::Relu),
     ] {
         let ac = ActorCritic::mlp(spec.input_dim(), &hidden, 2, act).expect("sizes");
