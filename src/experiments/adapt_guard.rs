@@ -33,6 +33,10 @@ use crate::sim::scenario::{Scenario, ScenarioError};
 
 /// Inner steps K of each adaptation.
 pub const STEPS: u32 = 5;
+/// The scenarios outside the meta-training ranges, where the target is that
+/// adaptation does no harm rather than AUTO's failure rate.
+pub const OUTSIDE: [&str; 2] = ["very-heavy", "very-laggy"];
+
 /// The K at which the adapted file is measured.
 pub const EVAL_AT: [u32; 3] = [1, 3, 5];
 
@@ -333,12 +337,24 @@ fn write_outputs(
         }
         let (g, a) = (fail(&first, 3).0, 100.0 * auto.failure_rate);
         let (un, ad) = (pct(&first, 1).0, pct(&first, 3).0);
-        report.check(
-            format!(
-                "{name}: after K = {STEPS}, adapted + guard fails {g:.1} % against AUTO's {a:.1} % (within 1 point) and keeps {ad:.1} % of AUTO's return against {un:.1} % unadapted"
-            ),
-            g <= a + 1.0 && ad >= un,
-        );
+        if OUTSIDE.contains(&name) {
+            // Outside the training ranges the target is no harm: adapted and
+            // guarded, no more failures and no less return than unadapted.
+            let u = fail(&first, 1).0;
+            report.check(
+                format!(
+                    "{name} (outside the training ranges): after K = {STEPS}, adapted + guard fails {g:.1} % against {u:.1} % unadapted and keeps {ad:.1} % of AUTO's return against {un:.1} % unadapted"
+                ),
+                g <= u && ad >= un,
+            );
+        } else {
+            report.check(
+                format!(
+                    "{name}: after K = {STEPS}, adapted + guard fails {g:.1} % against AUTO's {a:.1} % (within 1 point) and keeps {ad:.1} % of AUTO's return against {un:.1} % unadapted"
+                ),
+                g <= a + 1.0 && ad >= un,
+            );
+        }
     }
     report.lines = lines;
     Ok(report)
