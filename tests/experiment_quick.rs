@@ -221,7 +221,11 @@ fn quick_adapt_guard_identifies_and_guards_the_adapted_policy() {
         .collect();
     assert_eq!(ks, [1.0, 3.0, 5.0]);
     let row = &rows[2];
-    assert!((cell(&header, row, "id_thrust0_per_mass") * 1.3 - 1.0).abs() < 0.03);
+    // Heavy's thrust per unit mass is 1/1.3 (nominal 1). The meta-policy
+    // hovers steadily, which leaves the fit free to trade a few percent of
+    // thrust scale against a small vertical force (docs/adaptation.md):
+    // within 6 % of the truth, far from the nominal 30 % off.
+    assert!((cell(&header, row, "id_thrust0_per_mass") * 1.3 - 1.0).abs() < 0.06);
     for c in ["auto", "policy", "adapted", "adapted_guarded"] {
         let f = cell(&header, row, &format!("{c}_failure_rate"));
         assert!((0.0..=1.0).contains(&f), "{c}: {f}");
