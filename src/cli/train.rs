@@ -14,7 +14,7 @@ use metafly::learn::run::{
     SelectWhen, Selection, Start, Stats,
 };
 use metafly::learn::seeds;
-use metafly::policy::PolicyFile;
+use metafly::policy::{HistorySpec, PolicyFile};
 use metafly::sim::scenario::Scenario;
 
 use super::bench::scenario_arg;
@@ -279,12 +279,7 @@ fn ppo(a: PpoArgs) -> Result<ExitCode> {
     cfg.validate().map_err(anyhow::Error::msg)?;
     // The file's layout wins over the schedule's default of 0; a
     // configuration that asks for another length is a mistake.
-    history_of_init(
-        &a.init,
-        &mut cfg.history,
-        &mut cfg.history_mean,
-        &mut cfg.history_zoom,
-    )?;
+    cfg.set_history_spec(history_of_init(&a.init, cfg.history_spec())?);
     let spec = RunSpec {
         init: load_init(&a.init, "PPO")?,
         learner: Learner::Ppo { cfg, scenario, mix },
@@ -646,36 +641,31 @@ fn load_init(path: &Option<PathBuf>, what: &str) -> Result<Option<Start>> {
 }
 
 /// The history layout a learner trains with: the `--init` file's, which a
-/// configuration may repeat but not contradict; else the configuration's.
-/// Written back into the configuration's `history`, `history_mean` and
-/// `history_zoom`.
-fn history_of_init(
-    init: &Option<PathBuf>,
-    len: &mut usize,
-    mean: &mut bool,
-    zoom: &mut bool,
-) -> Result<()> {
+/// configuration may repeat but not contradict; else the configuration's
+/// own (`asked`).
+fn history_of_init(init: &Option<PathBuf>, asked: HistorySpec) -> Result<HistorySpec> {
     let Some(p) = init else {
-        return Ok(());
+        return Ok(asked);
     };
     let h = PolicyFile::load(p)?.history();
     anyhow::ensure!(
-        (*len == 0 || *len == h.len) && (!*mean || h.mean) && (!*zoom || h.zoom),
+        (asked.len == 0 || asked.len == h.len)
+            && (!asked.mean || h.mean)
+            && (!asked.zoom || h.zoom),
         "{}: reads a history of {} steps in layout {} but the configuration asks for {} steps{}",
         p.display(),
         h.len,
         h.layout(),
-        len,
-        if *zoom {
+        asked.len,
+        if asked.zoom {
             " with the mean action and the magnified errors"
-        } else if *mean {
+        } else if asked.mean {
             " with the mean action"
         } else {
             ""
         }
     );
-    (*len, *mean, *zoom) = (h.len, h.mean, h.zoom);
-    Ok(())
+    Ok(h)
 }
 
 fn load_demos(path: &std::path::Path, keep: Option<usize>) -> Result<metafly::learn::demos::Demos> {
@@ -717,12 +707,8 @@ fn gail(a: GailArgs) -> Result<ExitCode> {
         &a.run.config,
     )?;
     cfg.gail.validate()?;
-    history_of_init(
-        &a.run.init,
-        &mut cfg.ppo.history,
-        &mut cfg.ppo.history_mean,
-        &mut cfg.ppo.history_zoom,
-    )?;
+    cfg.ppo
+        .set_history_spec(history_of_init(&a.run.init, cfg.ppo.history_spec())?);
     let history = cfg.ppo.history_spec();
     let max_steps = scenario.params.mdp.max_steps;
     let expert = match (&a.demo.demos, &a.demo.expert) {
@@ -771,12 +757,8 @@ fn reptile(a: ReptileArgs) -> Result<ExitCode> {
     let scenario = scenario_arg(&a.run.scenario).context("loading the scenario")?;
     let mut cfg = read_overlay(ReptileConfig::reptile(), &a.run.config)?;
     apply_meta_args(&mut cfg, &a.meta);
-    history_of_init(
-        &a.run.init,
-        &mut cfg.ppo.history,
-        &mut cfg.ppo.history_mean,
-        &mut cfg.ppo.history_zoom,
-    )?;
+    cfg.ppo
+        .set_history_spec(history_of_init(&a.run.init, cfg.ppo.history_spec())?);
     cfg.validate()?;
     let dist = TaskDistribution::new(scenario.clone(), cfg.zone_fraction);
     run_learner(&a.run, Learner::Reptile { cfg, dist }, scenario)
@@ -788,12 +770,8 @@ fn reptile_gail(a: ReptileGailArgs) -> Result<ExitCode> {
     let scenario = scenario_arg(&a.run.scenario).context("loading the scenario")?;
     let mut cfg = read_overlay(ReptileConfig::reptile_gail(), &a.run.config)?;
     apply_meta_args(&mut cfg, &a.meta);
-    history_of_init(
-        &a.run.init,
-        &mut cfg.ppo.history,
-        &mut cfg.ppo.history_mean,
-        &mut cfg.ppo.history_zoom,
-    )?;
+    cfg.ppo
+        .set_history_spec(history_of_init(&a.run.init, cfg.ppo.history_spec())?);
     cfg.validate()?;
     let history = cfg.ppo.history_spec();
     let pool = match (&a.demo.demos, &a.demo.expert) {

@@ -214,9 +214,7 @@ impl MetaRecipe {
 fn student_net(cfg: &mut PpoConfig, student: &DistillConfig) {
     cfg.hidden = student.hidden.clone();
     cfg.activation = student.activation;
-    cfg.history = student.history;
-    cfg.history_mean = student.history_mean;
-    cfg.history_zoom = student.history_zoom;
+    cfg.set_history_spec(student.history_spec());
 }
 
 /// A trained network with its normaliser and input layout.

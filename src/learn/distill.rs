@@ -250,6 +250,11 @@ impl DistillConfig {
         }
     }
 
+    /// Trains with the inputs of `h` (its length and layout).
+    pub fn set_history_spec(&mut self, h: HistorySpec) {
+        (self.history, self.history_mean, self.history_zoom) = (h.len, h.mean, h.zoom);
+    }
+
     /// The actor-critic architecture of this configuration.
     pub fn model(&self) -> ActorCritic {
         ActorCritic::mlp(
